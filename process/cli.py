@@ -8,6 +8,9 @@ import sys
 
 from capture.cliutil import run
 
+from .compress.benchmark import PIPELINES as COMPRESS_PIPELINES, CompressConfig
+from .scene import ProcessError
+
 
 def _scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("session", help="a station session or a published SceneHub4D scene (the folder with rgbd/)")
@@ -47,8 +50,50 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--n-random", type=int, default=50)
     v.add_argument("--seed", type=int, default=42)
     v.add_argument("--out", default=None, help="output root (default: the session)")
+    c = sub.add_parser("compress", help="compression benchmark (Section 5): Draco meshes against H.265 depth",
+                       description="Bitrate against multi-view SSIM, Chamfer and RMSE of every pipeline point "
+                                   "(docs/accuracy.md, Compression). Writes compress.json, compress.md and "
+                                   "fig9_compression.png under --out.")
+    _scene_args(c)
+    d = CompressConfig()
+
+    def listed(values) -> str:
+        return ",".join(f"{v:g}" for v in values)
+    c.add_argument("--frames", default=None, help="e.g. 1-30 (default: all; every camera must have every frame)")
+    c.add_argument("--pipelines", default=",".join(COMPRESS_PIPELINES),
+                   help=f"comma-separated, of {', '.join(COMPRESS_PIPELINES)} (default: all)")
+    c.add_argument("--qps", default=listed(d.qps), help="H.265 QPs of the depth pipelines")
+    c.add_argument("--draco-bits", default=listed(d.draco_bits), help="Draco position bits (0: lossless)")
+    c.add_argument("--decimation", default=listed(d.decimation_pct),
+                   help="%% of the mesh's triangles removed before Draco")
+    c.add_argument("--colour-qp", default=str(d.colour_qp), help="QP of the colour streams, or 'lossless' (PNG)")
+    c.add_argument("--x265-preset", default=d.x265_preset,
+                   choices=("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower",
+                            "veryslow"),
+                   help="libx265 speed preset (default ultrafast; docs/benchmarks.md has the trade)")
+    c.add_argument("--holes", choices=("fill", "zero"), default=d.holes,
+                   help="depth holes in the video pipelines: filled + lossless mask (default), or coded as 0")
+    c.add_argument("--voxel", type=float, default=d.voxel_m, metavar="M", help="point-cloud voxel filter (0: none)")
+    c.add_argument("--mesh-voxel", type=float, default=d.mesh_voxel_m, metavar="M",
+                   help="TSDF voxel of the Draco pipeline")
+    c.add_argument("--eval-frames", type=int, default=d.eval_frames,
+                   help=f"frames the distortion is measured on, spread over the range (default {d.eval_frames})")
+    c.add_argument("--scale", type=float, default=d.render_scale,
+                   help=f"render size / camera image size (default {d.render_scale:g})")
+    c.add_argument("--n-random", type=int, default=d.n_random, help="random poses when the session has no cam_views")
+    c.add_argument("--seed", type=int, default=d.seed)
+    c.add_argument("--out", required=True, metavar="DIR")
+    c.add_argument("--json", action="store_true", help="print the JSON document")
+    c.add_argument("--no-progress", action="store_true")
     _metrics_args(sub)
     return p
+
+
+def _numbers(spec: str, what: str, kind=int) -> tuple:
+    try:
+        return tuple(kind(s) for s in spec.split(",") if s.strip())
+    except ValueError:
+        raise ProcessError(f"{what} {spec!r}: comma-separated numbers expected") from None
 
 
 def _metrics_args(sub) -> None:
@@ -180,8 +225,39 @@ def _views(args):
     return 0
 
 
+def _compress(args):
+    from .compress.benchmark import run_benchmark
+    from .compress.report import table_markdown, write_report
+    from .metrics.cli import jsonable
+    from .scene import parse_frames
+    scene = open_from_args(args)
+    frames = parse_frames(args.frames, scene.frames)
+    colour_qp = None if args.colour_qp.strip().lower() == "lossless" else _numbers(args.colour_qp, "--colour-qp")
+    if colour_qp is not None and len(colour_qp) != 1:
+        raise ProcessError(f"--colour-qp {args.colour_qp!r}: one QP, or 'lossless'")
+    cfg = CompressConfig(pipelines=tuple(p.strip() for p in args.pipelines.split(",") if p.strip()),
+                         qps=_numbers(args.qps, "--qps"), draco_bits=_numbers(args.draco_bits, "--draco-bits"),
+                         decimation_pct=_numbers(args.decimation, "--decimation", float),
+                         colour_qp=None if colour_qp is None else colour_qp[0], holes=args.holes,
+                         x265_preset=args.x265_preset, voxel_m=args.voxel or None, mesh_voxel_m=args.mesh_voxel,
+                         eval_frames=args.eval_frames, render_scale=args.scale, n_random=args.n_random, seed=args.seed)
+    doc = run_benchmark(scene, frames, cfg, progress=not args.no_progress)
+    files = write_report(doc, args.out)
+    if args.json:
+        print(json.dumps(jsonable(doc), indent=1, allow_nan=False))
+    else:
+        print(f"{scene.name}: {len(frames)} frames coded, distortion on frames {doc['eval_frames']}, "
+              f"{doc['elapsed_s']:.0f} s")
+        print(table_markdown(doc))
+        for note in doc["notes"]:
+            print(f"note: {note}")
+        print(f"wrote {files['json']}, {files['table']}, {files['plot']}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run(_parser(), argv, {"run": _run, "views": _views, "metrics": _metrics})
+    return run(_parser(), argv, {"run": _run, "views": _views, "metrics": _metrics,
+                                 "compress": _compress})
 
 
 if __name__ == "__main__":

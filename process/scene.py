@@ -56,27 +56,31 @@ class Scene:
     """Per camera (scale, offset_mm) of ``z_measured = scale · z_true + offset``, removed from
     every depth image read: the calibration's ``depth_bias`` (empty when it has none)."""
 
-    def views(self, n: int) -> tuple[list[View], dict[str, str]]:
-        """The views of frame ``n``, and the cameras missing from it with why."""
+    def view(self, camera: str, n: int) -> View:
+        """Camera ``camera`` at frame ``n``; a :class:`ProcessError` says why it is unusable."""
         import cv2
         from capture.session import depth_relpath, rgb_relpath
+        if n not in self.camera_frames[camera]:
+            raise ProcessError(f"{camera} frame {n}: no rgb image for this frame")
+        color = cv2.imread(str(self.root / rgb_relpath(camera, n)), cv2.IMREAD_COLOR)
+        depth = cv2.imread(str(self.root / depth_relpath(camera, n)), cv2.IMREAD_UNCHANGED)
+        if color is None:
+            raise ProcessError(f"{self.root / rgb_relpath(camera, n)} cannot be read")
+        if depth is None or depth.dtype != np.uint16 or depth.shape != color.shape[:2]:
+            raise ProcessError(f"{self.root / depth_relpath(camera, n)} is missing or not uint16 of the colour's size")
+        if camera in self.depth_bias:
+            from calibrate.depth_bias import apply_depth_bias
+            depth = apply_depth_bias(depth, *self.depth_bias[camera])
+        return View(camera, n, color, depth, self.K[camera], self.world_to_camera[camera])
+
+    def views(self, n: int) -> tuple[list[View], dict[str, str]]:
+        """The views of frame ``n``, and the cameras missing from it with why."""
         views, missing = [], {}
         for cam in self.cameras:
-            if n not in self.camera_frames[cam]:
-                missing[cam] = "no rgb image for this frame"
-                continue
-            color = cv2.imread(str(self.root / rgb_relpath(cam, n)), cv2.IMREAD_COLOR)
-            depth = cv2.imread(str(self.root / depth_relpath(cam, n)), cv2.IMREAD_UNCHANGED)
-            if color is None:
-                missing[cam] = f"{self.root / rgb_relpath(cam, n)} cannot be read"
-                continue
-            if depth is None or depth.dtype != np.uint16 or depth.shape != color.shape[:2]:
-                missing[cam] = f"{self.root / depth_relpath(cam, n)} is missing or not uint16 of the colour's size"
-                continue
-            if cam in self.depth_bias:
-                from calibrate.depth_bias import apply_depth_bias
-                depth = apply_depth_bias(depth, *self.depth_bias[cam])
-            views.append(View(cam, n, color, depth, self.K[cam], self.world_to_camera[cam]))
+            try:
+                views.append(self.view(cam, n))
+            except ProcessError as e:
+                missing[cam] = str(e).removeprefix(f"{cam} frame {n}: ")
         return views, missing
 
 

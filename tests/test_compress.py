@@ -131,7 +131,8 @@ def _nearest_error(a, b):
 def test_draco_within_its_quantisation(bits):
     from process.compress.mesh import draco_round_trip, quantisation_bound
     v, t = _grid_mesh()
-    dv, dt, size = draco_round_trip(v, t, bits)
+    c = draco_round_trip(v, t, bits)
+    dv, dt, size = c.vertices, c.triangles, c.size_bytes
     assert len(dt) == len(t) and size > 0
     # every decoded vertex is within the per-coordinate bound of some input vertex
     bound = (0.05 * 29) / ((1 << bits) - 1) / 2 if bits else 1.45 * 2.0 ** -24
@@ -147,20 +148,20 @@ def test_draco_size_grows_with_bits():
     v, t = _grid_mesh()
     # from 8 bits on (steps finer than the 5 cm grid) more bits cost more; at 2–4 bits vertices
     # merge and the connectivity coder sees degenerate triangles, so size need not be monotone there
-    sizes = [draco_round_trip(v, t, q)[2] for q in (8, 14)]
+    sizes = [draco_round_trip(v, t, q).size_bytes for q in (8, 14)]
     assert sizes[0] < sizes[1], sizes
-    assert draco_round_trip(v, t, 0)[2] > sizes[-1]   # float32 positions cost more than 14 bits
+    assert draco_round_trip(v, t, 0).size_bytes > sizes[-1]   # float32 positions cost more than 14 bits
 
 
 def test_draco_ladder_decimates_to_95_and_99_pct():
     from process.compress.mesh import draco_ladder
     from process.metrics._io import Mesh
     v, t = _grid_mesh(40)
-    pts = draco_ladder(Mesh(v, t, None, None, None), bits=(0,), timeout_s=None)
+    pts = list(draco_ladder(Mesh(v, t, None, None, None), bits=(0,), timeout_s=None))
     assert [p.reduction_pct for p in pts] == [95, 99]
     for p in pts:   # lossless Draco keeps the decimated triangle count: round(T·(1 − r))
-        assert len(p.triangles) <= round(len(t) * (1 - p.reduction_pct / 100)) + 2
-    assert pts[0].size_bytes > pts[1].size_bytes
+        assert len(p.coded.triangles) <= round(len(t) * (1 - p.reduction_pct / 100)) + 2
+    assert pts[0].coded.size_bytes > pts[1].coded.size_bytes
 
 
 # --- lossless ------------------------------------------------------------------------------
@@ -181,13 +182,121 @@ def pk_delta_decode(d):
     return delta_decode(d)
 
 
-def test_lossless_sizes_beat_raw_on_real_depth(depth_clip):
-    from process.compress.lossless import delta_bytes, png_bytes
+def test_lossless_coders_are_exact_and_beat_raw_on_real_depth(depth_clip):
+    from process.compress.lossless import delta_compress, delta_decompress, png_decode, png_encode
     d = depth_clip[0]
-    raw = d.nbytes
-    assert png_bytes(d) < raw
-    name, n = delta_bytes(d)
-    assert name in ("zstd", "zlib") and n < raw
+    png, zst = png_encode(d), delta_compress(d)
+    assert np.array_equal(png_decode(png), d) and np.array_equal(delta_decompress(zst, d.shape), d)
+    assert len(png) < d.nbytes and len(zst) < d.nbytes
 
 
 # --- CLI -----------------------------------------------------------------------------------
+def _json_out(capsys):
+    import json
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.fixture(scope="module")
+def sim_truth(sim_capture, tmp_path_factory):
+    import json
+    from sim.truth import truth_calibration
+    cal = tmp_path_factory.mktemp("compress") / "calibration.json"
+    cal.write_text(json.dumps(truth_calibration(sim_capture)))
+    return sim_capture, cal
+
+
+def test_cli_lossless_pipeline_is_exact_and_bitrate_falls_with_qp(sim_truth, tmp_path, capsys):
+    from process.cli import main
+    session, cal = sim_truth
+    out = tmp_path / "c"
+    assert main(["compress", str(session), "--calibration", str(cal), "--pipelines", "h265-y,lossless",
+                 "--qps", "5,45", "--colour-qp", "lossless", "--eval-frames", "1", "--voxel", "0.04",
+                 "--scale", "0.1", "--n-random", "2", "--no-progress", "--out", str(out), "--json"]) == 0
+    doc = _json_out(capsys)
+    pts = {(p["pipeline"], p["setting"]): p for p in doc["points"]}
+    assert set(pts) == {("h265-y", "QP 5"), ("h265-y", "QP 45"), ("lossless", "PNG 16-bit"),
+                        ("lossless", "delta + zstd 3")}
+    for key in (("lossless", "PNG 16-bit"), ("lossless", "delta + zstd 3")):
+        # an uncompressed pipeline (lossless depth and colour) reconstructs exactly what it was given
+        assert pts[key]["ssim"] == 1.0 and pts[key]["chamfer_m"] == 0.0 and pts[key]["rmse_m"] == 0.0
+    lo, hi = pts[("h265-y", "QP 5")], pts[("h265-y", "QP 45")]
+    assert lo["depth_mbps"] > hi["depth_mbps"] and lo["chamfer_m"] < hi["chamfer_m"] and lo["ssim"] > hi["ssim"]
+    # near-lossless coding of 8-bit codes: mean error within the quantiser's half step (the
+    # largest camera's: its sequence's depth range over 254 steps)
+    step_mm = max((b - a) / 254 for a, b in (c["y_range_mm"] for c in doc["per_camera"].values()))
+    assert lo["chamfer_m"] * 1e3 < step_mm / 2
+    # the bitrate is the bytes of all cameras at 30 fps over the frames coded
+    assert pts[("lossless", "PNG 16-bit")]["colour_mbps"] == doc["colour"]["mbps"] > 0
+    assert doc["n_frames"] == 2 and doc["eval_frames"] == [1]
+    for name in ("compress.json", "compress.md", "fig9_compression.png"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_draco_pipeline_points_and_their_pareto_front(sim_truth):
+    from process.compress.benchmark import CompressConfig, run_benchmark
+    from process.scene import open_scene
+    session, cal = sim_truth
+    scene = open_scene(session, calibration=cal)
+    doc = run_benchmark(scene, [1, 2], CompressConfig(pipelines=("draco",), draco_bits=(0, 4, 14), decimation_pct=(95,),
+                                                      mesh_voxel_m=0.05, eval_frames=1, render_scale=0.1, n_random=2),
+                        progress=False)
+    pts = {p["quantization_bits"]: p for p in doc["points"]}
+    assert set(pts) == {0, 4, 14} and all(p["reduction_pct"] == 95 for p in pts.values())
+    assert pts[0]["depth_mbps"] > pts[14]["depth_mbps"] > pts[4]["depth_mbps"]
+    # 14 bits is within 0.1 mm of lossless on a room-sized mesh; 4 bits (15 steps) is centimetres off
+    assert abs(pts[14]["chamfer_m"] - pts[0]["chamfer_m"]) < 1e-4 < pts[4]["chamfer_m"] - pts[0]["chamfer_m"]
+    assert pts[4]["ssim"] < pts[14]["ssim"] < 1
+    assert pts[4]["pareto_ssim"] and pts[14]["pareto_ssim"]        # the cheapest point is always on the front
+    assert pts[0]["colour_mbps"] == doc["colour"]["mbps"] and doc["colour"]["codec"] == "H.265 yuv420p QP 30"
+
+
+def test_cli_errors_are_one_line(sim_truth, tmp_path, capsys):
+    from process.cli import main
+    session, cal = sim_truth
+    base = ["compress", str(session), "--calibration", str(cal), "--out", str(tmp_path / "x"), "--no-progress"]
+    for extra, words in ((["--pipelines", "h264"], "--pipelines h264: choose from"),
+                         (["--qps", "60"], "--qps (60,): H.265 QPs are 0…51"),
+                         (["--colour-qp", "high"], "--colour-qp 'high'"),
+                         (["--frames", "1-9"], "not in the session")):
+        assert main(base + extra) == 2
+        err = capsys.readouterr().err.strip()
+        assert words in err and "\n" not in err, err
+    assert not (tmp_path / "x").exists()
+
+
+# --- benchmark pieces ----------------------------------------------------------------------
+
+def test_fill_keeps_valid_depth_and_fills_holes_within_their_border():
+    yy, xx = np.mgrid[0:60, 0:80]
+    d = (1000 + 10 * xx + 5 * yy).astype(np.uint16)
+    holey = d.copy()
+    holey[20:40, 30:50] = 0
+    filled = pk.fill_invalid(holey)
+    assert np.array_equal(filled[holey > 0], d[holey > 0]) and filled.min() > 0
+    border = d[19:41, 29:51]
+    assert border.min() <= filled[20:40, 30:50].min() and filled[20:40, 30:50].max() <= border.max()
+    assert np.abs(np.diff(filled.astype(int), axis=1)).max() < 40      # no jump left where the hole was
+    empty = np.zeros((4, 5), np.uint16)
+    assert np.array_equal(pk.fill_invalid(empty), empty) and np.array_equal(pk.fill_invalid(d), d)
+
+
+def test_hole_mask_round_trips():
+    from process.compress.lossless import mask_compress, mask_decompress
+    m = np.random.default_rng(1).random((37, 53)) > 0.5
+    assert np.array_equal(mask_decompress(mask_compress(m), m.shape), m)
+
+
+def test_pareto_front_and_eval_frames():
+    from process.compress.benchmark import eval_frames, pareto_front
+    rate, ssim = [1, 2, 3, 4], [0.5, 0.4, 0.9, 0.9]
+    assert pareto_front(rate, ssim, higher_is_better=True).tolist() == [True, False, True, False]
+    assert pareto_front(rate, [3, 1, 2, 0.5], higher_is_better=False).tolist() == [True, True, False, True]
+    assert eval_frames(list(range(1, 31)), 3) == [1, 15, 30] and eval_frames([4, 5], 5) == [4, 5]
+
+
+def test_depth_range_spans_the_valid_depth():
+    from process.compress.benchmark import depth_range_mm
+    a = np.array([[0, 1200], [3000, 0]], np.uint16)
+    b = np.array([[5000, 0], [800, 0]], np.uint16)
+    assert depth_range_mm([a, b]) == (800, 5000)
+    assert depth_range_mm([np.zeros((2, 2), np.uint16)]) == (pk.NEAR_MM, pk.FAR_MM)

@@ -10,6 +10,7 @@ coordinate errs by at most R / (2^q − 1) / 2.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,22 +22,36 @@ COMPRESSION_LEVEL = 10
 
 
 @dataclass
+class DracoCoded:
+    """A decoded Draco mesh: ``vertices`` float64, ``triangles`` int64, the bitstream size and
+    the encode and decode times."""
+    vertices: np.ndarray
+    triangles: np.ndarray
+    size_bytes: int
+    encode_s: float
+    decode_s: float
+
+
+@dataclass
 class DracoPoint:
     reduction_pct: float
     quantization_bits: int
-    size_bytes: int
-    vertices: np.ndarray
-    triangles: np.ndarray
+    coded: DracoCoded
+    decimation_s: float
+    """Time of the decimation this point's mesh came from (shared by its quantisations)."""
 
 
 def draco_round_trip(vertices: np.ndarray, triangles: np.ndarray, quantization_bits: int,
-                     compression_level: int = COMPRESSION_LEVEL) -> tuple[np.ndarray, np.ndarray, int]:
-    """Encode with DracoPy and decode: (vertices float64, triangles int64, size in bytes)."""
+                     compression_level: int = COMPRESSION_LEVEL) -> DracoCoded:
+    """Encode with DracoPy and decode."""
     import DracoPy
+    t0 = time.perf_counter()
     buf = DracoPy.encode(np.asarray(vertices, np.float64), np.asarray(triangles, np.uint32),
                          quantization_bits=int(quantization_bits), compression_level=int(compression_level))
+    t1 = time.perf_counter()
     m = DracoPy.decode(buf)
-    return np.asarray(m.points, np.float64), np.asarray(m.faces, np.int64).reshape(-1, 3), len(buf)
+    v, t = np.asarray(m.points, np.float64), np.asarray(m.faces, np.int64).reshape(-1, 3)
+    return DracoCoded(v, t, len(buf), t1 - t0, time.perf_counter() - t1)
 
 
 def quantisation_bound(vertices: np.ndarray, quantization_bits: int) -> float:
@@ -49,12 +64,11 @@ def quantisation_bound(vertices: np.ndarray, quantization_bits: int) -> float:
 
 
 def draco_ladder(mesh, *, reductions_pct=DECIMATION_PCT, bits=DRACO_BITS, timeout_s: float | None = 300.0):
-    """Every (decimation, quantisation) point of ``mesh`` (a process.metrics Mesh)."""
+    """Every (decimation, quantisation) point of ``mesh`` (a process.metrics Mesh), in order."""
     from process.metrics.decimate import decimate
-    out = []
     for r in reductions_pct:
+        t = time.perf_counter()
         d = decimate(mesh, r, timeout_s=timeout_s)
+        decimation_s = time.perf_counter() - t
         for q in bits:
-            v, t, n = draco_round_trip(d.vertices, d.triangles, q)
-            out.append(DracoPoint(r, q, n, v, t))
-    return out
+            yield DracoPoint(r, q, draco_round_trip(d.vertices, d.triangles, q), decimation_s)

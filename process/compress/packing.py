@@ -1,7 +1,10 @@
 """Depth packings into video planes (issue 9), each a pure numpy encode/decode pair.
 
 ``h265-y`` — depth quantised into the luma plane only.
-    Quantiser: linear over the Kinect NFOV range [NEAR_MM, FAR_MM] = [500, 3860] mm. With
+    Quantiser: linear over [near_mm, far_mm] — by default the Kinect NFOV unbinned operating
+    range [NEAR_MM, FAR_MM] = [500, 3860] mm; the benchmark spans each camera stream's own
+    valid depth instead (sent with the stream), because a room's far walls lie beyond 3.86 m
+    (45–49 % of the simulated lab's valid depth does). With
     ``bits`` b the codes are 0 … 2^b − 1; code 0 is reserved for "no depth" (depth 0 or outside
     the range, which the Kinect reports as 0 anyway beyond its range), so valid depth uses the
     n = 2^b − 2 steps of codes 1 … 2^b − 1:
@@ -9,7 +12,7 @@
         step_mm = (FAR_MM − NEAR_MM) / n,   code = 1 + round((d − NEAR_MM) / step_mm)
 
     Dequantisation (``code → NEAR_MM + (code − 1)·step_mm``) errs by at most step_mm / 2 for any
-    depth in range: 8 bits: 3360/254 = 13.23 mm step, ≤ 6.61 mm error; 12 bits (Main12,
+    depth in range: over 500–3860 mm, 8 bits: 3360/254 = 13.23 mm step, ≤ 6.61 mm error; 12 bits (Main12,
     gray12le): 3360/4094 = 0.821 mm step, ≤ 0.410 mm error. Codes round-trip exactly
     (quantise(dequantise(c)) == c for every code).
 
@@ -128,3 +131,32 @@ def pack_split(depth_mm: np.ndarray) -> np.ndarray:
 
 def unpack_split(planes: np.ndarray) -> np.ndarray:
     return ((np.asarray(planes[0]).astype(np.uint16) << 8) | np.asarray(planes[1]).astype(np.uint16)).astype(np.uint16)
+
+
+def fill_invalid(depth_mm: np.ndarray) -> np.ndarray:
+    """``depth_mm`` with its holes (0) filled smoothly from the valid depth around them
+    (push-pull: valid-weighted means down an image pyramid, interpolated back up into the
+    holes); valid pixels keep their value exactly.
+
+    Why: a hole is a jump to 0 in the picture the codec sees, and H.265 spends bits on the
+    jump and rings around it — decoded, the ringing is depth in mid-air between the surface
+    and the camera. Filled, the picture is smooth there; which pixels are holes travels
+    beside it as a lossless mask (:func:`process.compress.lossless.mask_compress`)."""
+    import cv2
+    d = np.asarray(depth_mm)
+    valid = d > 0
+    if valid.all() or not valid.any():
+        return d.copy()
+    value = np.where(valid, d, 0).astype(np.float32)
+    weight = valid.astype(np.float32)
+    pyramid = []
+    while min(value.shape) > 1:
+        pyramid.append((value, weight))
+        size = ((value.shape[1] + 1) // 2, (value.shape[0] + 1) // 2)
+        value = cv2.resize(value, size, interpolation=cv2.INTER_AREA)
+        weight = cv2.resize(weight, size, interpolation=cv2.INTER_AREA)
+    est = np.full(value.shape, value.sum() / max(weight.sum(), 1e-12), np.float32)
+    for value, weight in reversed(pyramid):
+        up = cv2.resize(est, (value.shape[1], value.shape[0]), interpolation=cv2.INTER_LINEAR)
+        est = np.where(weight > 0, value / np.maximum(weight, 1e-12), up)
+    return np.where(valid, d, np.clip(np.rint(est), 1, 65535)).astype(d.dtype)

@@ -13,6 +13,7 @@ libx265 was built with the 12-bit library; the codec lists ``gray12le``/``yuv444
 from __future__ import annotations
 
 import io
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -27,6 +28,8 @@ class Coded:
     """Decoded frames, in the layout they were given."""
     size_bytes: int
     """Bitstream size (the whole raw HEVC stream: parameter sets and all frames)."""
+    encode_s: float = 0.0
+    decode_s: float = 0.0
 
 
 def _codec_formats() -> set[str]:
@@ -80,10 +83,17 @@ def _from_frame(frame, pix_fmt: str) -> np.ndarray:
     return frame.to_ndarray(format=pix_fmt)
 
 
-def encode_decode(frames: Sequence[np.ndarray], qp: int, pix_fmt: str, fps: int = FPS) -> Coded:
+PRESET = "ultrafast"
+"""libx265's speed preset. At QP 25 on the simulated lab's depth, veryfast saves 6–9 % of the
+size for 2.0–2.5× the encode time and medium 8–18 % for 2.5–3.2× (docs/benchmarks.md,
+Compression): ultrafast keeps a 4-camera benchmark in minutes."""
+
+
+def encode_decode(frames: Sequence[np.ndarray], qp: int, pix_fmt: str, fps: int = FPS, preset: str = PRESET) -> Coded:
     """Encode ``frames`` at constant ``qp`` with libx265 in ``pix_fmt``; return them decoded and the size."""
     import av
     frames = list(frames)
+    t0 = time.perf_counter()
     shape = frames[0].shape
     h, w = (shape[1], shape[2]) if pix_fmt.startswith("yuv444") else shape[:2]
     buf = io.BytesIO()
@@ -91,7 +101,7 @@ def encode_decode(frames: Sequence[np.ndarray], qp: int, pix_fmt: str, fps: int 
         st = out.add_stream("libx265", rate=fps)
         st.width, st.height, st.pix_fmt = w, h, pix_fmt
         # log-level none: x265 prints its banner to stderr otherwise; qp: constant quantiser
-        st.options = {"x265-params": f"qp={int(qp)}:log-level=none", "preset": "ultrafast"}
+        st.options = {"x265-params": f"qp={int(qp)}:log-level=none", "preset": preset}
         for i, a in enumerate(frames):
             f = _to_frame(a, pix_fmt)
             f.pts = i
@@ -100,10 +110,11 @@ def encode_decode(frames: Sequence[np.ndarray], qp: int, pix_fmt: str, fps: int 
         for pkt in st.encode(None):
             out.mux(pkt)
     data = buf.getvalue()
+    t1 = time.perf_counter()
     decoded = []
     with av.open(io.BytesIO(data), "r", format="hevc") as inp:
         for f in inp.decode(video=0):
             decoded.append(_from_frame(f, pix_fmt))
     if len(decoded) != len(frames):
         raise RuntimeError(f"decoded {len(decoded)} frames of {len(frames)}")
-    return Coded(decoded, len(data))
+    return Coded(decoded, len(data), t1 - t0, time.perf_counter() - t1)
