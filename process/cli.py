@@ -89,7 +89,8 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _numbers(spec: str, what: str, kind=int) -> tuple:
+def numbers(spec: str, what: str, kind=int) -> tuple:
+    """``"5,15,25"`` → (5, 15, 25); a one-line error naming the option otherwise."""
     try:
         return tuple(kind(s) for s in spec.split(",") if s.strip())
     except ValueError:
@@ -232,12 +233,12 @@ def _compress(args):
     from .scene import parse_frames
     scene = open_from_args(args)
     frames = parse_frames(args.frames, scene.frames)
-    colour_qp = None if args.colour_qp.strip().lower() == "lossless" else _numbers(args.colour_qp, "--colour-qp")
+    colour_qp = None if args.colour_qp.strip().lower() == "lossless" else numbers(args.colour_qp, "--colour-qp")
     if colour_qp is not None and len(colour_qp) != 1:
         raise ProcessError(f"--colour-qp {args.colour_qp!r}: one QP, or 'lossless'")
     cfg = CompressConfig(pipelines=tuple(p.strip() for p in args.pipelines.split(",") if p.strip()),
-                         qps=_numbers(args.qps, "--qps"), draco_bits=_numbers(args.draco_bits, "--draco-bits"),
-                         decimation_pct=_numbers(args.decimation, "--decimation", float),
+                         qps=numbers(args.qps, "--qps"), draco_bits=numbers(args.draco_bits, "--draco-bits"),
+                         decimation_pct=numbers(args.decimation, "--decimation", float),
                          colour_qp=None if colour_qp is None else colour_qp[0], holes=args.holes,
                          x265_preset=args.x265_preset, voxel_m=args.voxel or None, mesh_voxel_m=args.mesh_voxel,
                          eval_frames=args.eval_frames, render_scale=args.scale, n_random=args.n_random, seed=args.seed)

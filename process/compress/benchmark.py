@@ -173,16 +173,6 @@ def _identity(a):
     return a
 
 
-def _png_colour(a: np.ndarray) -> bytes:
-    import cv2
-    return cv2.imencode(".png", a)[1].tobytes()
-
-
-def _png_colour_decode(b: bytes) -> np.ndarray:
-    import cv2
-    return cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)
-
-
 def _video_codecs(cfg: CompressConfig, near_mm: float, far_mm: float) -> dict[str, tuple[str, Callable, Callable]]:
     """pipeline → (pix_fmt, pack, unpack) of the depth video pipelines asked for; the Y-only
     quantisers span ``near_mm`` … ``far_mm``."""
@@ -221,7 +211,7 @@ def _code_camera(views: list[View], frames: list[int], keep: set[int], cfg: Comp
     colours = [v.color for v in views]
     depths = [v.depth_mm for v in views]
     if cfg.colour_qp is None:
-        colour = _intra(colours, frames, keep, _png_colour, _png_colour_decode, "colour PNG")
+        colour = _intra(colours, frames, keep, png_encode, png_decode, "colour PNG")
     else:
         colour = _video(colours, frames, keep, cfg.colour_qp, "yuv420p", _identity, _identity, cfg)
     tick("colour")
@@ -246,8 +236,7 @@ def _code_camera(views: list[View], frames: list[int], keep: set[int], cfg: Comp
         shape = depths[0].shape
         depth[("lossless", "PNG 16-bit")] = _intra(depths, frames, keep, png_encode, png_decode, "depth PNG")
         depth[("lossless", f"delta + zstd {ZSTD_LEVEL}")] = _intra(
-            depths, frames, keep, partial(delta_compress, level=ZSTD_LEVEL), partial(delta_decompress, shape=shape),
-            "delta + zstd")
+            depths, frames, keep, delta_compress, partial(delta_decompress, shape=shape), "delta + zstd")
         tick("lossless")
     return colour, depth, shared
 
@@ -381,6 +370,7 @@ def run_benchmark(scene: Scene, frames: Sequence[int], config: CompressConfig | 
     t0 = time.perf_counter()
     colour: dict[str, _Stream] = {}
     per_camera: dict[str, dict] = {}
+    originals: dict[int, list[View]] = {}       # the evaluated frames' views, as read
     depth: dict[tuple[str, str], dict[str, _Stream]] = {}
     try:
         for cam in scene.cameras:
@@ -390,6 +380,9 @@ def run_benchmark(scene: Scene, frames: Sequence[int], config: CompressConfig | 
                 raise ProcessError(f"{e} (compression codes every camera over every frame: choose --frames "
                                    "without gaps)") from None
             colour[cam], streams, per_camera[cam] = _code_camera(views, frames, keep, cfg, tick)
+            for v in views:
+                if v.frame in keep:
+                    originals.setdefault(v.frame, []).append(v)
             for key, s in streams.items():
                 depth.setdefault(key, {})[cam] = s
             del views
@@ -398,7 +391,7 @@ def run_benchmark(scene: Scene, frames: Sequence[int], config: CompressConfig | 
         K, size_px = render_camera(scene, cfg.render_scale)
         per_frame: dict[tuple[str, str], list[dict]] = {}
         for n in evals:
-            ref_views = [scene.view(cam, n) for cam in scene.cameras]
+            ref_views = originals[n]
             colour_views = [replace(v, color=colour[v.camera].decoded[n]) for v in ref_views]
             decoded = {key: [replace(v, depth_mm=cams[v.camera].decoded[n]) for v in colour_views]
                        for key, cams in depth.items()}

@@ -13,10 +13,11 @@ from __future__ import annotations
 import numpy as np
 
 
-def png_encode(depth_mm: np.ndarray) -> bytes:
-    """16-bit PNG, as the session stores depth (OpenCV's default compression level)."""
+def png_encode(image: np.ndarray) -> bytes:
+    """PNG of the image as it is (OpenCV's default level): 16-bit for depth, as the session
+    stores it, 8-bit BGR for colour."""
     import cv2
-    ok, buf = cv2.imencode(".png", np.asarray(depth_mm, np.uint16))
+    ok, buf = cv2.imencode(".png", np.asarray(image))
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()

@@ -41,13 +41,19 @@ class DracoPoint:
     """Time of the decimation this point's mesh came from (shared by its quantisations)."""
 
 
+def draco_encode(vertices: np.ndarray, triangles: np.ndarray, quantization_bits: int,
+                 compression_level: int = COMPRESSION_LEVEL) -> bytes:
+    import DracoPy
+    return DracoPy.encode(np.asarray(vertices, np.float64), np.asarray(triangles, np.uint32),
+                          quantization_bits=int(quantization_bits), compression_level=int(compression_level))
+
+
 def draco_round_trip(vertices: np.ndarray, triangles: np.ndarray, quantization_bits: int,
                      compression_level: int = COMPRESSION_LEVEL) -> DracoCoded:
     """Encode with DracoPy and decode."""
     import DracoPy
     t0 = time.perf_counter()
-    buf = DracoPy.encode(np.asarray(vertices, np.float64), np.asarray(triangles, np.uint32),
-                         quantization_bits=int(quantization_bits), compression_level=int(compression_level))
+    buf = draco_encode(vertices, triangles, quantization_bits, compression_level)
     t1 = time.perf_counter()
     m = DracoPy.decode(buf)
     v, t = np.asarray(m.points, np.float64), np.asarray(m.faces, np.int64).reshape(-1, 3)

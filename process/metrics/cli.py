@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli import open_from_args
+from ..cli import numbers, open_from_args
 
 __all__ = ["gcs_command", "siti_command", "ssim_command", "gcs_ssim_command", "compare_command", "vti_command",
            "perturb_command", "describe_command", "jsonable"]
@@ -47,13 +47,6 @@ def _emit(args, doc: dict, lines: list[str]) -> int:
 def _frames(args, scene):
     from ..scene import parse_frames
     return parse_frames(getattr(args, "frames", None), scene.frames)
-
-
-def _floats(spec: str, what: str) -> list[float]:
-    try:
-        return [float(s) for s in spec.split(",") if s.strip()]
-    except ValueError:
-        raise ValueError(f"{what} {spec!r}: comma-separated numbers expected") from None
 
 
 def _f(x, fmt=".4g"):
@@ -166,7 +159,7 @@ def gcs_ssim_command(args) -> int:
     poses = session_poses(scene, n_random=args.n_random, seed=args.seed)
     K, size = render_camera(scene, args.scale)
     search = "ladder" if args.plot else args.search
-    r = gcs_ssim_threshold(mesh, poses, K, size, tau=args.tau, levels_pct=_floats(args.levels, "--levels"),
+    r = gcs_ssim_threshold(mesh, poses, K, size, tau=args.tau, levels_pct=list(numbers(args.levels, "--levels", float)),
                            search=search, timeout_s=args.timeout or None, measure_bytes=bool(args.plot))
     plots = [str(write_png(Path(args.plot), deep_dive_plot(r)))] if args.plot else []
     doc = {"mesh": str(args.mesh), "gcs_ssim": r.gcs_ssim, "tau": r.tau, "reduction_pct": r.reduction_pct,
@@ -241,7 +234,7 @@ def perturb_command(args) -> int:
     if not views:
         raise ValueError(f"frame {n}: no usable view ({missing})")
     geometries = ["ptcl", "mesh"] if args.mesh else ["ptcl"]
-    rows = perturbation_analysis(views, errors_px=_floats(args.errors, "--errors"), kinds=args.kinds.split(","),
+    rows = perturbation_analysis(views, errors_px=list(numbers(args.errors, "--errors", float)), kinds=args.kinds.split(","),
                                  geometries=geometries, seed=args.seed)
     plots = [str(write_png(args.plot, perturbation_plot(rows)))] if args.plot else []
     doc = {"session": str(scene.root), "frame": n, "rows": [r.__dict__ for r in rows], "plots": plots,

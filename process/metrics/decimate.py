@@ -124,9 +124,8 @@ def draco_bytes(vertices: np.ndarray, triangles: np.ndarray, *, quantization_bit
                 compression_level: int = 10) -> int:
     """Size in bytes of the geometry as Draco encodes it (DracoPy; 14-bit positions and level 10,
     the paper's finest lossy point)."""
-    import DracoPy
-    return len(DracoPy.encode(np.asarray(vertices, np.float64), np.asarray(triangles, np.uint32),
-                              quantization_bits=quantization_bits, compression_level=compression_level))
+    from ..compress.mesh import draco_encode
+    return len(draco_encode(vertices, triangles, quantization_bits, compression_level))
 
 
 @dataclass
