@@ -167,6 +167,23 @@ def describe(out: Path, capture: Path, aligned: Path, processed: Path, frames: s
     return desc
 
 
+def compress(out: Path, capture: Path, aligned: Path) -> Path:
+    """The compression benchmark (Section 5) on every captured frame, on fewer points than the
+    full sweep (QP 5/25/45, Draco 0/8/14 bits, distortion on one frame) to keep the demo short."""
+    from process.cli import main as process_main
+    comp = out / "compress"
+    done = comp / "compress.json"
+    inputs = (capture / "session.json", aligned / "calibration.json")
+    if done.exists() and all(done.stat().st_mtime > p.stat().st_mtime for p in inputs):
+        print(f"[compress] reused {done} (newer than the capture and the alignment)")
+        return comp
+    print("[compress] bitrate against multi-view SSIM, Chamfer and RMSE of each pipeline point:")
+    if process_main(["compress", str(capture), "--calibration", str(aligned / "calibration.json"), "--qps", "5,25,45",
+                     "--draco-bits", "0,8,14", "--eval-frames", "1", "--out", str(comp)]) != 0:
+        raise SystemExit("compression benchmark failed")
+    return comp
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim.demo", description=__doc__)
     p.add_argument("--out", default="demo_out", help="where the demo writes (default demo_out/)")
@@ -186,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     aligned = align_rig(out, capture, calibration)
     processed = process_capture(out, capture, aligned, args.process_frames)
     description = describe(out, capture, aligned, processed, args.process_frames)
+    compressed = compress(out, capture, aligned)
     print(f"\nDemo done in {time.perf_counter() - t0:.0f} s. Made:")
     print(f"  {capture}/rgbd/cam*/rgb, trans_depth   the dataset layout (1920×1080, registered depth)")
     print(f"  {capture}/spool, frames.jsonl          the raw record: MJPEG colour + depth as the Kinects deliver it")
@@ -197,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  {processed}/geometry                      point clouds, textured meshes, splats (+ COLMAP, transforms.json)")
     print(f"  {processed}/camera_pose/cam_views          the pose variants: original, shifted, interpolated, random")
     print(f"  {description}/table4.md, *.png            the dataset description: Table-4 row, SI–TI and depth-SI–V-TI plots")
+    print(f"  {compressed}/compress.json, fig9_compression.png   the compression benchmark: rate against distortion")
     return 0 if report["complete"] == report["framesets"] else 1
 
 
