@@ -1,11 +1,18 @@
 """The metrics on the synthetic lab against its ground truth, and what they cost
 (docs/accuracy.md, "Metrics (issue 7)").
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_metrics.py SIM_SESSION --mesh MESH.ply \
-        [--parts gcs,siti,geometry,vti,render,threshold,perturb] [--out DIR]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_metrics.py SIM_SESSION [--mesh MESH.ply] \
+        [--parts gcs,siti,geometry,vti,render,threshold,perturb] [--depth-bias raw|removed] [--out DIR]
 
-SIM_SESSION is a ``station-sim make`` output (its ground_truth/ is read); MESH a TSDF mesh of
-its first frame (``process.tsdf.tsdf_mesh`` with the true calibration, any voxel size).
+SIM_SESSION is a ``station-sim make`` output (its ground_truth/ is read). MESH is a TSDF mesh
+of its first frame; without ``--mesh`` the bench makes it (``process.tsdf.tsdf_mesh`` of the
+same views at ``--tsdf-voxel``, 2 cm by default), so mesh and clouds share one depth.
+
+The true calibration carries the simulator's per-unit depth bias, and ``open_scene`` removes a
+calibration's bias itself. ``--depth-bias raw`` (the default: the depth as the sensor reports
+it, what docs/accuracy.md's metrics table measures) opens the scene without it; ``removed``
+lets ``open_scene`` remove it, once. A ``--mesh`` made by ``station-process run`` has it
+removed unless that ran with ``--no-depth-bias``.
 """
 from __future__ import annotations
 
@@ -14,7 +21,6 @@ import json
 import tempfile
 import time
 from pathlib import Path
-
 
 import _common  # noqa: F401 — puts the repository on sys.path
 
@@ -25,10 +31,24 @@ from process.scene import open_scene
 from sim.truth import truth_calibration
 
 
+def open_bench_scene(session: Path, calibration: Path, depth_bias: str):
+    """The scene the metrics are measured on: ``depth_bias`` "raw" keeps the depth as the
+    sensor reported it; "removed" lets ``open_scene`` take the calibration's bias out (once:
+    nothing here removes it again)."""
+    if depth_bias not in ("raw", "removed"):
+        raise ValueError(f"--depth-bias {depth_bias!r}: 'raw' or 'removed'")
+    scene = open_scene(session, calibration=calibration, depth_bias=depth_bias == "removed")
+    if depth_bias == "removed" and (lacking := [c for c in scene.cameras if c not in scene.depth_bias]):
+        raise ValueError(f"{calibration}: no depth_bias for {lacking}")
+    return scene
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("session", type=Path)
-    ap.add_argument("--mesh", type=Path, required=True)
+    ap.add_argument("--mesh", type=Path, default=None)
+    ap.add_argument("--tsdf-voxel", type=float, default=0.02, help="voxel (m) of the mesh made without --mesh")
+    ap.add_argument("--depth-bias", choices=("raw", "removed"), default="raw")
     ap.add_argument("--parts", default="gcs,siti,geometry,vti,render,threshold,perturb")
     ap.add_argument("--out", type=Path, default=Path("bench_out/metrics"))
     ap.add_argument("--scale", type=float, default=0.25)
@@ -37,10 +57,22 @@ def main() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     cal = Path(tempfile.mkdtemp()) / "calibration.json"
     cal.write_text(json.dumps(truth_calibration(a.session)))
-    scene = open_scene(a.session, calibration=cal)
+    scene = open_bench_scene(a.session, cal, a.depth_bias)
     views = {n: scene.views(n)[0] for n in scene.frames}
-    out: dict = {"session": str(a.session), "mesh": str(a.mesh)}
-    mesh = load_mesh(a.mesh)
+    out: dict = {"session": str(a.session), "depth_bias": a.depth_bias,
+                 "depth_bias_removed": {c: list(b) for c, b in scene.depth_bias.items()}}
+    if a.mesh is not None:
+        mesh = load_mesh(a.mesh)
+        out["mesh"] = str(a.mesh)
+    else:
+        from process.metrics._io import mesh_from_arrays
+        from process.tsdf import MeshConfig, tsdf_mesh
+        t = time.perf_counter()
+        V, T, C, _ = tsdf_mesh(views[scene.frames[0]], MeshConfig(voxel_m=a.tsdf_voxel))
+        mesh = mesh_from_arrays(V, T, C)
+        out["mesh"] = {"tsdf_voxel_m": a.tsdf_voxel, "frame": scene.frames[0], "triangles": len(T),
+                       "seconds": round(time.perf_counter() - t, 2)}
+    print(json.dumps({k: out[k] for k in ("depth_bias", "mesh")}), flush=True)
 
     def timed(name, fn):
         t = time.perf_counter()

@@ -160,6 +160,22 @@ def cloud_row(views, gt_V, gt_T, gt_samples, visible, rng_seed: int) -> dict:
             **errors(distances_to_mesh(pts, gt_V, gt_T), gt_to_rec, visible)}
 
 
+def bench_views(session: Path, calibration: Path, frame: int) -> tuple[list, list, dict]:
+    """Frame ``frame``'s views as measured (``raw``) and with the calibration's depth bias
+    removed (``unbiased``), and the cameras missing with why.
+
+    ``open_scene`` removes a calibration's ``depth_bias`` itself, and the truth calibration
+    carries one: so the "as measured" rows must open the scene without it, and the "bias
+    removed" row must not remove it a second time."""
+    from process.scene import open_scene
+    raw, missing = open_scene(session, calibration=calibration, depth_bias=False).views(frame)
+    corrected = open_scene(session, calibration=calibration)
+    if lacking := [c for c in corrected.cameras if c not in corrected.depth_bias]:
+        raise ValueError(f"{calibration}: no depth_bias for {lacking}, so the bias-removed row would be the raw one")
+    unbiased, _ = corrected.views(frame)
+    return raw, unbiased, missing
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("session", type=Path)
@@ -170,8 +186,6 @@ def main() -> None:
     p.add_argument("--json", default=None)
     a = p.parse_args()
     import open3d as o3d
-    from calibrate.depth_bias import apply_depth_bias
-    from process.scene import View, open_scene
     from sim.truth import truth_calibration
     cal_doc = truth_calibration(a.session)
     with tempfile.TemporaryDirectory() as tmp:
@@ -179,7 +193,7 @@ def main() -> None:
         out.mkdir(parents=True, exist_ok=True)
         cal = out / "calibration.json"
         cal.write_text(json.dumps(cal_doc))
-        views, missing = open_scene(a.session, calibration=cal).views(a.frame)
+        views, unbiased, missing = bench_views(a.session, cal, a.frame)
         gt = o3d.io.read_triangle_mesh(str(a.session / "ground_truth" / "mesh" / f"{a.frame}.ply"))
         gt_V, gt_T = np.asarray(gt.vertices), np.asarray(gt.triangles)
         gt_samples = sample_surface(gt_V, gt_T, N_SAMPLES, np.random.default_rng(1))
@@ -190,10 +204,6 @@ def main() -> None:
             rows.append(mesh_row(views, vox, gt_V, gt_T, gt_samples, visible, out, a.repeat, 0, f"mesh {vox * 1e3:g} mm"))
             print({k: v for k, v in rows[-1].items() if not k.endswith("runs_s")}, flush=True)
         # What the per-unit depth bias costs: the same mesh with the true bias taken out.
-        bias = cal_doc["depth_bias"]
-        unbiased = [View(v.camera, v.frame, v.color, apply_depth_bias(v.depth_mm, bias[v.camera]["scale"],
-                                                                      bias[v.camera]["offset_mm"]), v.K,
-                         v.world_to_camera) for v in views]
         rows.append(mesh_row(unbiased, 0.01, gt_V, gt_T, gt_samples, visible, out, 1, 0, "mesh 10 mm, depth bias removed"))
         print({k: v for k, v in rows[-1].items() if not k.endswith("runs_s")}, flush=True)
     result = {"machine": machine(), "session": str(a.session), "frame": a.frame, "missing": missing,

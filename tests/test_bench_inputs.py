@@ -1,0 +1,77 @@
+"""The benchmarks' inputs: what the mesh and metrics benches measure is the depth they say.
+
+``open_scene`` removes a calibration's depth bias itself, and the simulator's true calibration
+carries one, so a bench that also applied it got the bias removed twice (issue 13, item 7).
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from calibrate.depth_bias import apply_depth_bias
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+def _bench(name: str):
+    if str(BENCH) not in sys.path:
+        sys.path.insert(0, str(BENCH))
+    return importlib.import_module(name)
+
+
+@pytest.fixture
+def biased(make_session, tmp_path):
+    """A two-camera published-layout session and a calibration.json whose depth bias differs
+    per camera (a scale and an offset large enough that removing it twice shows)."""
+    made = make_session(tmp_path, station=False, n_cameras=2, frame_numbers=(1,))
+    bias = {"cam0": {"scale": 1.003, "offset_mm": -8.3}, "cam1": {"scale": 0.997, "offset_mm": 2.6}}
+    doc = {"cameras": [{"name": cam, "K": made.optimal[k].K.tolist(), "world_to_camera": made.world_to_camera[k].tolist()}
+                       for k, cam in enumerate(made.camera_names)], "depth_bias": bias}
+    cal = tmp_path / "calibration.json"
+    cal.write_text(json.dumps(doc))
+    files = {cam: cv2.imread(str(made.path / "rgbd" / cam / "trans_depth" / "1_depth.png"), cv2.IMREAD_UNCHANGED)
+             for cam in made.camera_names}
+    return made, cal, bias, files
+
+
+def test_mesh_bench_removes_the_bias_once(biased):
+    made, cal, bias, files = biased
+    raw, unbiased, missing = _bench("accuracy_process_mesh").bench_views(made.path, cal, 1)
+    assert not missing and [v.camera for v in raw] == [v.camera for v in unbiased] == made.camera_names
+    for r, u in zip(raw, unbiased):
+        b = bias[r.camera]
+        once = apply_depth_bias(files[r.camera], b["scale"], b["offset_mm"])
+        np.testing.assert_array_equal(r.depth_mm, files[r.camera])
+        np.testing.assert_array_equal(u.depth_mm, once)
+        # the regression this guards is visible: a second removal moves depth by millimetres
+        twice = apply_depth_bias(once, b["scale"], b["offset_mm"])
+        assert np.abs(twice.astype(int) - once.astype(int))[once > 0].mean() > 2
+
+
+def test_metrics_bench_depth_is_raw_or_removed_once(biased):
+    made, cal, bias, files = biased
+    bench = _bench("accuracy_metrics")
+    raw = bench.open_bench_scene(made.path, cal, "raw")
+    removed = bench.open_bench_scene(made.path, cal, "removed")
+    for cam in made.camera_names:
+        b = bias[cam]
+        np.testing.assert_array_equal(raw.view(cam, 1).depth_mm, files[cam])
+        np.testing.assert_array_equal(removed.view(cam, 1).depth_mm, apply_depth_bias(files[cam], b["scale"], b["offset_mm"]))
+
+
+def test_a_bias_removed_row_without_a_bias_is_refused(biased, tmp_path):
+    made, cal, _, _ = biased
+    doc = json.loads(cal.read_text())
+    del doc["depth_bias"]["cam1"]
+    partial = tmp_path / "partial.json"
+    partial.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="cam1"):
+        _bench("accuracy_process_mesh").bench_views(made.path, partial, 1)
+    with pytest.raises(ValueError, match="cam1"):
+        _bench("accuracy_metrics").open_bench_scene(made.path, partial, "removed")
