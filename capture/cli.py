@@ -42,8 +42,15 @@ def _parser() -> argparse.ArgumentParser:
     f = sub.add_parser("finalize", help="spool → dataset layout: decode, undistort, register depth, write PNGs",
                        description="Write the dataset-layout PNGs of every journaled camera-frame (parallel over "
                                    "all cores, resumable, byte-identical on re-runs). Re-run after a "
-                                   "recalibration. The spool is kept unless --drop-spool.")
+                                   "recalibration with --calibration: only the cameras whose calibration "
+                                   "changed are re-made. The spool is kept unless --drop-spool.")
     f.add_argument("session")
+    f.add_argument("--calibration", default=None, metavar="FILE",
+                   help="calibration.json from `station-calibrate rig` (or its folder): register depth with its "
+                        "depth lenses and depth→colour and undistort colour with its lenses instead of the "
+                        "factory's; recorded in session.json, so later plain runs keep using it")
+    f.add_argument("--factory", action="store_true",
+                   help="go back to the factory calibration (forget the one session.json records)")
     f.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     f.add_argument("--drop-spool", action="store_true", help="remove the spool after a verified finalize")
     f.add_argument("--png-compression", type=int, default=None, help="PNG level (default: chosen by measurement)")
@@ -105,11 +112,19 @@ def _recover(args) -> int:
 
 def _finalize(args) -> int:
     from .finalize import finalize
+    if args.calibration is not None and args.factory:
+        raise ValueError("finalize: --calibration and --factory exclude each other")
     res = finalize(args.session, workers=args.workers, drop_spool=args.drop_spool,
-                   png_compression=args.png_compression, progress=not args.quiet)
+                   png_compression=args.png_compression, progress=not args.quiet,
+                   calibration=args.calibration, factory=args.factory)
+    for note in res.notes:
+        print(f"station-capture finalize: {note}", file=sys.stderr)
     print(json.dumps({"session": str(res.session), "framesets": res.framesets, "written": res.written,
                       "skipped": res.skipped, "missing": [m.to_dict() for m in res.missing],
                       "finalized": res.finalized, "spool_dropped": res.spool_dropped,
+                      "calibration": res.calibration or "factory", "calibration_digest": res.calibration_digest,
+                      "sources": res.sources, "remade_cameras": res.remade_cameras,
+                      "written_per_camera": res.written_per_camera, "notes": res.notes,
                       "seconds": round(res.elapsed_s, 2), "framesets_per_s": round(res.framesets_per_s, 2)},
                      indent=1))
     return 0 if res.finalized else 1

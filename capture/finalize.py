@@ -48,13 +48,17 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from capture._io import SessionError, _atomic_write_bytes, _camera_index, load_json
+from capture.camera_pose import write_camera_pose
+from capture.device import Intrinsics
+from capture.finalize_calibration import (CameraGeometry, calibration_geometry, factory_geometry,
+                                          geometry_digest)
 from capture.register import register_depth, undistort_color
 from capture.session import (JOURNAL_NAME, MANIFEST_NAME, Session, _jpeg_problem,
                              _package_version, depth_relpath, open_session, rgb_relpath)
@@ -100,6 +104,11 @@ class FinalizeResult:
     from an earlier run with the same parameters); ``missing`` are journaled camera-frames
     that have no dataset PNGs, with why; ``absent`` the cameras the journal itself lists as
     missing from a frameset. ``finalized`` says whether the session state is now "finalized".
+    ``calibration`` is the calibration.json that made the files (None: the factory
+    calibration), ``calibration_digest`` the digest of the numbers taken from it, ``sources``
+    per camera where its colour lens, depth lens and depth→colour came from, ``notes`` what the
+    calibration lacked or what was left undone, ``remade_cameras`` the cameras whose
+    parameters changed since the last run (all their frames re-made).
     """
     session: Path
     framesets: int
@@ -114,6 +123,12 @@ class FinalizeResult:
     workers: int = 1
     elapsed_s: float = 0.0
     params_digest: str = ""
+    calibration: str | None = None
+    calibration_digest: str | None = None
+    sources: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    remade_cameras: list[str] = field(default_factory=list)
+    written_per_camera: dict[str, int] = field(default_factory=dict)
 
     @property
     def framesets_per_s(self) -> float:
@@ -141,24 +156,57 @@ def _cv2_params(setting: dict) -> list[int]:
     return params
 
 
-def _params(session: Session, png: dict) -> tuple[dict, dict]:
+def _camera_params(g: CameraGeometry, factory) -> dict:
+    p = {"lens": g.lens.to_dict(), "K_optimal": np.asarray(g.K_optimal).tolist(), "factory": factory.to_dict()}
+    # Beyond today's three keys only what differs from them, so that a plain finalize's record
+    # and digests stay what they were, and a calibration that changes nothing re-makes nothing.
+    if not np.array_equal(g.undistort_to, g.K_optimal):
+        p["undistort_to"] = np.asarray(g.undistort_to).tolist()
+    if g.registration.depth.to_dict() != factory.depth.to_dict():
+        p["depth"] = g.registration.depth.to_dict()
+    if not np.array_equal(g.registration.depth_to_color, factory.depth_to_color):
+        p["depth_to_color"] = g.registration.depth_to_color.tolist()
+    return p
+
+
+def _relative(session: Session, path: str) -> str:
+    try:
+        return Path(path).relative_to(session.root).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def _params(session: Session, png: dict, geometry: dict[str, CameraGeometry]) -> tuple[dict, dict]:
     """The parameters that decide the output's content, and where each calibration came from."""
     cams, sources = {}, {}
     for cam in session.camera_names:
-        sc = session.cameras[cam]
+        g = geometry[cam]
         factory = session.rig.camera(cam).factory
-        if sc.intrinsics.size != factory.color.size:
-            raise SessionError(f"{session.root}: {cam}'s calibration ({sc.source}) is for "
-                               f"{sc.intrinsics.size[0]}×{sc.intrinsics.size[1]} px but the camera "
+        if g.lens.size != factory.color.size:
+            raise SessionError(f"{session.root}: {cam}'s calibration ({g.sources['colour']}) is for "
+                               f"{g.lens.width_px}×{g.lens.height_px} px but the camera "
                                f"recorded {factory.color.size[0]}×{factory.color.size[1]} px")
-        cams[cam] = {"lens": sc.intrinsics.to_dict(), "K_optimal": sc.optimal.K.tolist(),
-                     "factory": factory.to_dict()}
-        src = Path(sc.source)
-        try:
-            sources[cam] = src.relative_to(session.root).as_posix()
-        except ValueError:
-            sources[cam] = sc.source
+        cams[cam] = _camera_params(g, factory)
+        sources[cam] = _relative(session, g.sources["colour"])
     return {"png": {"library": "cv2", **png}, "register": dict(_REGISTER), "cameras": cams}, sources
+
+
+def _camera_digests(params: dict) -> dict[str, str]:
+    """One digest per camera over everything that decides that camera's PNGs, so that a
+    recalibration of one camera re-makes only that camera."""
+    return {cam: _digest({"png": params["png"], "register": params["register"], "camera": p})
+            for cam, p in params["cameras"].items()}
+
+
+def _previous_camera_digests(previous: dict | None) -> dict[str, str]:
+    if previous is None:
+        return {}
+    if isinstance(previous.get("camera_digests"), dict):
+        return previous["camera_digests"]
+    try:                          # a record from before per-camera digests: same inputs, same digests
+        return _camera_digests(previous["params"])
+    except (KeyError, TypeError, AttributeError):
+        return {}
 
 
 def _digest(params: dict) -> str:
@@ -173,18 +221,18 @@ def _digest(params: dict) -> str:
 _W: dict = {}
 
 
-def _init_worker(root: str, png: dict) -> None:
+def _init_worker(root: str, png: dict, geometry: dict[str, CameraGeometry]) -> None:
     cv2.setNumThreads(1)          # one frame per core; OpenCV's own threads would oversubscribe
     try:
-        _setup(Path(root), png)
+        _setup(Path(root), png, geometry)
     except Exception as e:        # a Pool whose initializer raises respawns it forever: report instead
         _W["init_error"] = f"worker could not open the session: {type(e).__name__}: {e}"
 
 
-def _setup(root: Path, png: dict) -> None:
+def _setup(root: Path, png: dict, geometry: dict[str, CameraGeometry]) -> None:
     session = open_session(root)
     _W.clear()
-    _W.update(root=root, session=session, rgb_params=_cv2_params(png["rgb"]),
+    _W.update(root=root, session=session, geometry=geometry, rgb_params=_cv2_params(png["rgb"]),
               depth_params=_cv2_params(png["depth"]))
 
 
@@ -203,8 +251,7 @@ def _make_frame(cam: str, n: int, kinds: tuple[str, ...] = ("rgb", "depth")) -> 
     else why not."""
     session: Session = _W["session"]
     root: Path = _W["root"]
-    sc = session.cameras[cam]
-    factory = session.rig.camera(cam).factory
+    g: CameraGeometry = _W["geometry"][cam]
     color, depth = session.read_spool(cam, n)
     if color is None:
         return "no colour in the spool"
@@ -218,16 +265,16 @@ def _make_frame(cam: str, n: int, kinds: tuple[str, ...] = ("rgb", "depth")) -> 
             return "colour JPEG could not be decoded"
     else:
         img = color
-    if img.shape[:2] != (sc.intrinsics.height_px, sc.intrinsics.width_px):
+    if img.shape[:2] != (g.lens.height_px, g.lens.width_px):
         return (f"colour is {img.shape[1]}×{img.shape[0]} px, the calibration is for "
-                f"{sc.intrinsics.width_px}×{sc.intrinsics.height_px} px")
+                f"{g.lens.width_px}×{g.lens.height_px} px")
     out = []
     if "rgb" in kinds:
-        out.append((root / rgb_relpath(cam, n), undistort_color(img, sc.intrinsics, sc.optimal.K),
+        out.append((root / rgb_relpath(cam, n), undistort_color(img, g.lens, g.undistort_to),
                     _W["rgb_params"]))
     if "depth" in kinds:
         out.append((root / depth_relpath(cam, n),
-                    register_depth(depth, factory, sc.optimal.K, sc.optimal.size, **_REGISTER),
+                    register_depth(depth, g.registration, g.K_optimal, g.size, **_REGISTER),
                     _W["depth_params"]))
     for path, image, params in out:
         ok, buf = cv2.imencode(".png", image, params)
@@ -295,10 +342,26 @@ def _write_json(path: Path, obj: dict) -> None:
 
 
 def _set_state(root: Path, state: str) -> None:
+    _update_manifest(root, state=state)
+
+
+_UNSET = object()
+
+
+def _update_manifest(root: Path, *, state: str | None = None, calibration=_UNSET) -> None:
+    """Set the manifest's state and/or its ``calibration`` record (None removes it); the file is
+    rewritten only when something changes, so a plain finalize leaves its bytes alone."""
     path = root / MANIFEST_NAME
     manifest = load_json(path)
-    if manifest.get("state") != state:
+    before = json.dumps(manifest, sort_keys=True)
+    if state is not None:
         manifest["state"] = state
+    if calibration is not _UNSET:
+        if calibration is None:
+            manifest.pop("calibration", None)
+        else:
+            manifest["calibration"] = calibration
+    if json.dumps(manifest, sort_keys=True) != before:
         _atomic_write_bytes(path, (json.dumps(manifest, indent=2, allow_nan=False) + "\n").encode(),
                             fsync=True)
 
@@ -383,8 +446,89 @@ def _drop_spool(session: Session, journal: list[dict]) -> None:
 # the entry point
 # --------------------------------------------------------------------------------------------
 
+def _file_digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _calibration_to_use(session: Session, calibration, factory: bool) -> Path | None:
+    """The calibration.json this run uses: the one given, else the one session.json says made
+    the files (a plain re-run keeps them consistent), else none (the factory calibration)."""
+    if calibration is not None:
+        if factory:
+            raise ValueError("finalize: give a calibration or factory=True, not both")
+        path = Path(calibration)
+        path = path / "calibration.json" if path.is_dir() else path
+        if not path.is_file():
+            raise SessionError(f"{path}: no such calibration file")
+        return path
+    record = session.manifest.get("calibration")
+    if factory or not isinstance(record, dict):
+        return None
+    path = Path(record.get("path", ""))
+    path = path if path.is_absolute() else session.root / path
+    if not path.is_file():
+        raise SessionError(f"{session.root / MANIFEST_NAME}: its files were made with the calibration "
+                           f"{record.get('path')!r}, which is gone: pass --calibration FILE, or --factory "
+                           "to go back to the factory calibration")
+    return path
+
+
+def _forget_calibration(session: Session) -> list[str]:
+    """Back to the factory calibration: drop session.json's calibration record and the
+    camera_pose/ files finalize wrote for it (unless someone changed them since)."""
+    record = session.manifest.get("calibration")
+    notes = []
+    if not isinstance(record, dict):
+        return notes
+    for rel, digest in (record.get("camera_pose") or {}).items():
+        path = session.root / rel
+        if path.is_file() and _file_digest(path) == digest:
+            path.unlink()
+        elif path.is_file():
+            notes.append(f"{path}: changed since finalize wrote it for {record.get('path')}: left in place")
+    _update_manifest(session.root, calibration=None)
+    return notes
+
+
+def _rgbd_now(session: Session, previous: dict | None) -> dict[str, CameraGeometry]:
+    """How the session's rgbd/ colour is made today: the previous finalize's lens and Ks, else
+    what a plain finalize would use."""
+    now = factory_geometry(session)
+    cams = ((previous or {}).get("params") or {}).get("cameras") or {}
+    for cam, g in now.items():
+        p = cams.get(cam)
+        try:
+            now[cam] = replace(g, lens=Intrinsics.from_dict(p["lens"]), K_optimal=np.asarray(p["K_optimal"], float),
+                               undistort_to=np.asarray(p.get("undistort_to", p["K_optimal"]), float))
+        except (KeyError, TypeError, ValueError):
+            pass                 # no usable record for this camera: as a plain finalize makes it
+    return now
+
+
+def _write_session_camera_pose(session: Session, geometry: dict[str, CameraGeometry]
+                               ) -> tuple[dict[str, str], list[str]]:
+    """camera_pose/ of the session, describing the rgbd/ images this run makes (their K and
+    the calibration's poses); relpath → sha256 of what was written."""
+    names = session.camera_names
+    unposed = [c for c in names if geometry[c].world_to_camera is None]
+    if unposed:
+        return {}, [f"{session.root / 'camera_pose'}: not written, the calibration has no world_to_camera "
+                    f"for {unposed}"]
+    scene = session.manifest.get("scene") or session.name
+    try:
+        paths = write_camera_pose(
+            session.root, scene, names, [session.rig.camera(c).serial for c in names],
+            [geometry[c].lens for c in names],
+            [Intrinsics(*geometry[c].size, geometry[c].K_optimal, np.zeros(8)) for c in names],
+            np.stack([geometry[c].world_to_camera for c in names]))
+    except SessionError as e:
+        return {}, [f"camera_pose/ not written: {e}"]
+    return {p.relative_to(session.root).as_posix(): _file_digest(p) for p in paths}, []
+
+
 def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop_spool: bool = False,
-             png_compression: int | None = None, progress: bool = True) -> FinalizeResult:
+             png_compression: int | None = None, progress: bool = True,
+             calibration: str | os.PathLike | None = None, factory: bool = False) -> FinalizeResult:
     """Write the dataset PNGs of every journaled camera-frame of a recorded session.
 
     Parameters
@@ -403,6 +547,15 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
         (:data:`DEFAULT_PNG`). Part of the parameters: changing it re-makes every frame.
     progress : bool
         Show a tqdm bar.
+    calibration : path, optional
+        A calibration.json from ``station-calibrate rig`` (or its folder): its colour lenses,
+        K_optimal, depth lenses and depth→colour replace the factory's (those it lacks stay the
+        factory's, said in ``notes``); session.json records it, and the session's camera_pose/
+        is written from it. Without it, a session whose session.json records a calibration is
+        finalized with that one again, any other as it always was.
+    factory : bool
+        Go back to the factory calibration: forget the recorded calibration and remove the
+        camera_pose/ files finalize wrote for it.
 
     Returns
     -------
@@ -418,31 +571,51 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
         raise SessionError(f"{root / MANIFEST_NAME}: state is 'recording' (still being written, or its "
                            "writer was killed: reopen it with SessionWriter(resume=True) and close it)")
     png = _png_settings(png_compression)
-    params, sources = _params(session, png)
-    digest = _digest(params)
-    journal, usable, unusable, absent = _plan(session)
-    journaled = sorted([(c, n) for c, n, _ in usable] + [(m.camera, m.n) for m in unusable],
-                       key=lambda f: _key(*f))
     state_path = root / FINALIZE_NAME
     previous = load_json(state_path) if state_path.exists() else None
     if not isinstance(previous, dict):
         previous = None
-    same = previous is not None and previous.get("params_digest") == digest
-    if not same:
+    cal_path = _calibration_to_use(session, calibration, factory)
+    notes: list[str] = []
+    if cal_path is None:
+        if factory and isinstance(session.manifest.get("calibration"), dict):
+            notes += _forget_calibration(session)
+            session = open_session(root)          # camera_pose/ may be gone: the colour lens with it
+        geometry = factory_geometry(session)
+    else:
+        geometry, cal_notes = calibration_geometry(cal_path, session, _rgbd_now(session, previous))
+        notes += cal_notes
+    params, sources = _params(session, png, geometry)
+    digest = _digest(params)
+    cam_digests = _camera_digests(params)
+    old_digests = _previous_camera_digests(previous)
+    changed = [c for c in session.camera_names if old_digests.get(c) != cam_digests[c]]
+    journal, usable, unusable, absent = _plan(session)
+    journaled = sorted([(c, n) for c, n, _ in usable] + [(m.camera, m.n) for m in unusable],
+                       key=lambda f: _key(*f))
+    if changed:
         if previous is not None and previous.get("spool_dropped"):
             raise SessionError(f"{state_path}: the spool was dropped after finalizing with other "
-                               "parameters; the dataset frames cannot be re-made")
+                               f"parameters (cameras {changed}); the dataset frames cannot be re-made")
         # Frames about to be re-made lose their old PNGs first, so that an interrupted run
         # cannot leave old-parameter files a resume would take as done. PNGs that cannot be
         # re-made (no spool) are left in place; those frames are reported missing.
-        _remove_stale(root, [(c, n) for c, n, why in usable if why is None])
+        _remove_stale(root, [(c, n) for c, n, why in usable if why is None and c in changed])
     for tmp in root.glob("rgbd/*/*/.*.tmp"):
         tmp.unlink()            # partial PNGs of an interrupted run
 
-    sizes = {c: session.cameras[c].optimal.size for c in session.camera_names}
+    cal_record = None
+    if cal_path is not None:
+        cal_digest = geometry_digest(geometry)
+        camera_pose, pose_notes = _write_session_camera_pose(session, geometry)
+        notes += pose_notes
+        cal_record = {"path": _recorded_path(cal_path, root), "digest": cal_digest, "camera_pose": camera_pose}
+        sources = {c: cal_record["path"] for c in session.camera_names}
+        _update_manifest(root, calibration=cal_record)
+    sizes = {c: geometry[c].size for c in session.camera_names}
     skipped, make, missing = 0, [], list(unusable)
     for cam, n, spool_why in usable:
-        kinds = _incomplete(root, cam, n, *sizes[cam]) if same else ("rgb", "depth")
+        kinds = _incomplete(root, cam, n, *sizes[cam]) if cam not in changed else ("rgb", "depth")
         if not kinds:
             skipped += 1
         elif spool_why:
@@ -451,19 +624,25 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
             make.append((cam, n, kinds))
     record = {
         "format": FINALIZE_FORMAT, "format_version": FINALIZE_VERSION, "state": "running",
-        "params_digest": digest, "params": params, "calibration_source": sources,
+        "params_digest": digest, "camera_digests": cam_digests, "params": params,
+        "calibration_source": sources,
+    }
+    if cal_record is not None:
+        record["calibration"] = {**cal_record, "cameras": _recorded_sources(geometry, root), "notes": notes}
+    record.update({
         "software": {"station": _package_version(), "opencv": cv2.__version__, "numpy": np.__version__},
         "framesets": len(journal), "camera_frames": len(journaled),
-    }
+    })
     _write_json(state_path, record)
 
     jobs = max(len(make), len(journaled) if drop_spool else 0, 1)
     n_workers = max(1, min(int(workers) if workers else _default_workers(), jobs))
     pool = None
     if n_workers > 1:
-        pool = mp.get_context("spawn").Pool(n_workers, initializer=_init_worker, initargs=(str(root), png))
+        pool = mp.get_context("spawn").Pool(n_workers, initializer=_init_worker,
+                                            initargs=(str(root), png, geometry))
     else:
-        _setup(root, png)
+        _setup(root, png, geometry)
     failed: list[MissingFrame] = []
     kept_why = None
     dropped = False
@@ -501,16 +680,37 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
         "written": len(journaled) - len(missing),
         "missing": [m.to_dict() for m in missing],
         "absent_at_capture": [m.to_dict() for m in _sorted_missing(absent)],
-        "spool_dropped": dropped or bool(previous and same and previous.get("spool_dropped")),
+        "spool_dropped": dropped or bool(previous and not changed and previous.get("spool_dropped")),
     })
     _write_json(state_path, record)
     if complete:
         _set_state(root, "finalized")
     elif state == "finalized":
         _set_state(root, "recorded")
+    bad = {(m.camera, m.n) for m in failed}
+    per_cam = {c: 0 for c in session.camera_names}
+    for cam, n, _ in make:
+        per_cam[cam] += (cam, n) not in bad
     return FinalizeResult(root, len(journal), len(journaled), len(make) - len(failed), skipped,
                           missing, _sorted_missing(absent), complete, record["spool_dropped"], kept_why,
-                          n_workers, time.perf_counter() - t0, digest)
+                          n_workers, time.perf_counter() - t0, digest,
+                          None if cal_record is None else cal_record["path"],
+                          None if cal_record is None else cal_record["digest"],
+                          _recorded_sources(geometry, root), notes, changed, per_cam)
+
+
+def _recorded_path(path: Path, root: Path) -> str:
+    """Relative to the session when inside it (so copies of a session record the same), else
+    absolute."""
+    try:
+        return path.resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        return str(path.resolve())
+
+
+def _recorded_sources(geometry: dict[str, CameraGeometry], root: Path) -> dict[str, dict]:
+    return {c: {k: v if v == "factory" or k == "depth_source" else _recorded_path(Path(v), root)
+                for k, v in g.sources.items()} for c, g in geometry.items()}
 
 
 def _check_before_drop(session: Session, journaled: list[tuple[str, int]], sizes: dict, pool) -> str | None:
