@@ -473,19 +473,27 @@ def _calibration_to_use(session: Session, calibration, factory: bool) -> Path | 
     return path
 
 
+_BACKUP_SUFFIX = ".before_calibration"
+
+
 def _forget_calibration(session: Session) -> list[str]:
-    """Back to the factory calibration: drop session.json's calibration record and the
-    camera_pose/ files finalize wrote for it (unless someone changed them since)."""
+    """Back to the factory calibration: drop session.json's calibration record, remove the
+    camera_pose/ files finalize wrote for it (unless someone changed them since) and put back
+    the ones they replaced."""
     record = session.manifest.get("calibration")
     notes = []
     if not isinstance(record, dict):
         return notes
     for rel, digest in (record.get("camera_pose") or {}).items():
         path = session.root / rel
-        if path.is_file() and _file_digest(path) == digest:
-            path.unlink()
-        elif path.is_file():
+        backup = path.with_name(path.name + _BACKUP_SUFFIX)
+        if path.is_file() and _file_digest(path) != digest:
             notes.append(f"{path}: changed since finalize wrote it for {record.get('path')}: left in place")
+            continue
+        if backup.is_file():
+            os.replace(backup, path)
+        elif path.is_file():
+            path.unlink()
     _update_manifest(session.root, calibration=None)
     return notes
 
@@ -508,13 +516,20 @@ def _rgbd_now(session: Session, previous: dict | None) -> dict[str, CameraGeomet
 def _write_session_camera_pose(session: Session, geometry: dict[str, CameraGeometry]
                                ) -> tuple[dict[str, str], list[str]]:
     """camera_pose/ of the session, describing the rgbd/ images this run makes (their K and
-    the calibration's poses); relpath → sha256 of what was written."""
+    the calibration's poses); relpath → sha256 of what was written. Files there that finalize
+    did not write are kept beside them (``…before_calibration``) for ``factory=True``."""
     names = session.camera_names
     unposed = [c for c in names if geometry[c].world_to_camera is None]
     if unposed:
         return {}, [f"{session.root / 'camera_pose'}: not written, the calibration has no world_to_camera "
                     f"for {unposed}"]
     scene = session.manifest.get("scene") or session.name
+    ours = (session.manifest.get("calibration") or {}).get("camera_pose") or {}
+    for rel in (f"camera_pose/intrinsics/{scene}_config.json", f"camera_pose/extrinsics/extrinsics_{scene}.npy"):
+        path = session.root / rel
+        backup = path.with_name(path.name + _BACKUP_SUFFIX)
+        if path.is_file() and ours.get(rel) != _file_digest(path) and not backup.exists():
+            os.replace(path, backup)
     try:
         paths = write_camera_pose(
             session.root, scene, names, [session.rig.camera(c).serial for c in names],

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from capture.device import FactoryCalibration, Intrinsics
 from capture.finalize import FINALIZE_NAME, finalize
 from capture.register import register_depth, undistort_color
 from capture.session import SessionError, depth_relpath, open_session, rgb_relpath
@@ -185,3 +186,221 @@ def test_refuses_a_session_still_recording(tmp_path, make_session):
     (made.path / "session.json").write_text(json.dumps(manifest))
     with pytest.raises(SessionError, match="recording"):
         finalize(made.path, workers=1, progress=False)
+
+
+# --------------------------------------------------------------------------------------------
+# finalize with a calibration (issue 13, item 4)
+# --------------------------------------------------------------------------------------------
+
+def _rot_y(deg):
+    a = np.deg2rad(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def _true_calibration(made) -> dict:
+    """A calibration.json whose colour lenses are the fixture's calibrated ones and whose depth
+    lenses and depth→colour are 'the truth': each deliberately off the factory's (2° and 2 cm
+    on depth→colour, 1 % on the depth focal length), so registering with one or the other
+    gives visibly different depth."""
+    cams = []
+    for k, cam in enumerate(made.camera_names):
+        f = made.rig.camera(cam).factory
+        K_depth = f.depth.K.copy()
+        K_depth[:2, :2] *= 1.01
+        K_depth[0, 2] += 0.5
+        d2c = f.depth_to_color.copy()
+        d2c[:3, :3] = _rot_y(2.0 + k) @ d2c[:3, :3]
+        d2c[:3, 3] += [0.02, -0.01, 0.005]
+        cams.append({"name": cam, "serial": made.serials[k], "image_size": [64, 48],
+                     "K": made.intrinsics[k].K.tolist(), "dist": made.intrinsics[k].dist.tolist(),
+                     "K_optimal": made.optimal[k].K.tolist(), "world_to_camera": made.world_to_camera[k].tolist(),
+                     "depth": {"image_size": [32, 24], "K": K_depth.tolist(), "dist": (f.depth.dist * 1.1).tolist()},
+                     "depth_to_color": d2c.tolist(), "depth_source": "calibrated"})
+    return {"cameras": cams}
+
+
+def _expected_with(root, cal_cam: dict, cam, n):
+    """rgb and registered depth of (cam, n) computed here from the spool and the calibration's
+    numbers with capture.register's functions (undistort to K_optimal, register with its depth
+    lens and depth→colour)."""
+    s = open_session(root)
+    color, depth = s.read_spool(cam, n)
+    img = cv2.imdecode(np.frombuffer(color, np.uint8), cv2.IMREAD_COLOR)
+    lens = Intrinsics(*cal_cam["image_size"], np.array(cal_cam["K"]), np.array(cal_cam["dist"]))
+    K_opt = np.array(cal_cam["K_optimal"])
+    d = cal_cam["depth"]
+    reg_cal = FactoryCalibration(lens, Intrinsics(*d["image_size"], np.array(d["K"]), np.array(d["dist"])),
+                                 np.array(cal_cam["depth_to_color"]))
+    return undistort_color(img, lens, K_opt), register_depth(depth, reg_cal, K_opt, lens.size)
+
+
+def _files(root):
+    return {p: (p.stat().st_ino, p.stat().st_mtime_ns, p.read_bytes()) for p in _pngs(root)}
+
+
+def _write_cal(path, cal):
+    path.write_text(json.dumps(cal))
+    return path
+
+
+def test_calibration_registers_with_its_depth_lens_and_depth_to_color(tmp_path, make_session):
+    made = _smooth_spool_depth(make_session(tmp_path, dataset=False))
+    cal = _true_calibration(made)
+    cal_path = _write_cal(tmp_path / "calibration.json", cal)
+    r = finalize(made.path, workers=1, progress=False, calibration=cal_path)
+
+    assert (r.written, r.skipped, r.finalized) == (6, 0, True)
+    assert r.calibration == str(cal_path.resolve()) and len(r.calibration_digest) == 64
+    assert r.notes == []
+    s = open_session(made.path)
+    for k, cam in enumerate(made.camera_names):
+        factory = made.rig.camera(cam).factory
+        for n in (1, 2, 3):
+            rgb, reg = _expected_with(made.path, cal["cameras"][k], cam, n)
+            np.testing.assert_array_equal(s.read_rgb(cam, n), rgb)
+            np.testing.assert_array_equal(s.read_depth(cam, n), reg)
+            _, depth = s.read_spool(cam, n)
+            with_factory = register_depth(depth, factory, made.optimal[k].K, (64, 48))
+            both = (reg > 0) & (with_factory > 0)
+            assert (reg > 0).mean() > 0.4 and both.mean() > 0.3
+            assert (reg[both] != with_factory[both]).mean() > 0.5      # the registration really moved
+        # The images, finalize's record, session.json and camera_pose/ all say the same K and lens.
+        np.testing.assert_array_equal(s.rgbd_intrinsics()[cam], cal["cameras"][k]["K_optimal"])
+        np.testing.assert_array_equal(s.cameras[cam].optimal.K, cal["cameras"][k]["K_optimal"])
+        np.testing.assert_array_equal(s.cameras[cam].intrinsics.dist, cal["cameras"][k]["dist"])
+        np.testing.assert_array_equal(s.cameras[cam].world_to_camera, cal["cameras"][k]["world_to_camera"])
+    rec = json.loads((made.path / FINALIZE_NAME).read_text())
+    assert rec["calibration"]["path"] == str(cal_path.resolve())
+    assert rec["calibration"]["digest"] == r.calibration_digest
+    assert rec["calibration"]["cameras"]["cam1"] == {"colour": str(cal_path.resolve()), "depth_source": "calibrated",
+                                                     "depth": str(cal_path.resolve()),
+                                                     "depth_to_color": str(cal_path.resolve())}
+    assert set(rec["camera_digests"]) == {"cam0", "cam1"}
+    manifest = json.loads((made.path / "session.json").read_text())
+    assert manifest["calibration"]["path"] == str(cal_path.resolve())
+    assert manifest["calibration"]["digest"] == r.calibration_digest
+    assert sorted(manifest["calibration"]["camera_pose"]) == [
+        "camera_pose/extrinsics/extrinsics_testroom.npy", "camera_pose/intrinsics/testroom_config.json"]
+    # The camera_pose/ the fixture had is kept beside, for --factory.
+    assert (made.path / "camera_pose/intrinsics/testroom_config.json.before_calibration").is_file()
+
+
+def test_recalibration_remakes_exactly_the_cameras_that_changed(tmp_path, make_session):
+    made = _smooth_spool_depth(make_session(tmp_path, dataset=False))
+    plain = tmp_path / "plain"
+    shutil.copytree(made.path, plain)
+    finalize(plain, workers=1, progress=False)
+    cal = _true_calibration(made)
+    cal_path = _write_cal(tmp_path / "cal.json", cal)
+    first = finalize(made.path, workers=1, progress=False, calibration=cal_path)
+    before = _files(made.path)
+
+    # Same calibration again (given, or remembered by session.json): nothing is touched.
+    for again in (finalize(made.path, workers=1, progress=False, calibration=cal_path),
+                  finalize(made.path, workers=1, progress=False)):
+        assert (again.written, again.skipped, again.remade_cameras) == (0, 6, [])
+        assert again.calibration_digest == first.calibration_digest
+        assert _files(made.path) == before
+
+    # cam1's depth→colour recalibrated: only cam1's frames are re-made, cam0's stay untouched.
+    T = np.array(cal["cameras"][1]["depth_to_color"])
+    T[:3, 3] += [0.003, 0.0, 0.0]
+    cal["cameras"][1]["depth_to_color"] = T.tolist()
+    _write_cal(cal_path, cal)
+    r = finalize(made.path, workers=1, progress=False, calibration=cal_path)
+    assert r.remade_cameras == ["cam1"] and r.written_per_camera == {"cam0": 0, "cam1": 3}
+    assert (r.written, r.skipped) == (3, 3) and r.calibration_digest != first.calibration_digest
+    after = _files(made.path)
+    for p, old in before.items():
+        if "/cam0/" in p.as_posix():
+            assert after[p] == old, p
+        elif "trans_depth" in p.as_posix():
+            assert after[p][2] != old[2], p
+        else:
+            assert after[p][2] == old[2], p            # cam1's colour did not change: same bytes
+    s = open_session(made.path)
+    for n in (1, 2, 3):
+        np.testing.assert_array_equal(s.read_depth("cam1", n), _expected_with(made.path, cal["cameras"][1], "cam1", n)[1])
+
+    # Back to the factory: the session is again exactly what a plain finalize makes of it.
+    r = finalize(made.path, workers=1, progress=False, factory=True)
+    assert r.calibration is None and r.written == 6
+    assert "calibration" not in json.loads((made.path / "session.json").read_text())
+    for rel in [p.relative_to(plain) for p in plain.rglob("*") if p.is_file() and "spool" not in p.parts]:
+        assert (made.path / rel).read_bytes() == (plain / rel).read_bytes(), rel
+    assert not list(made.path.rglob("*.before_calibration"))
+
+
+def test_calibration_without_depth_keys_keeps_the_factory_registration(tmp_path, make_session):
+    made = _smooth_spool_depth(make_session(tmp_path, dataset=False))
+    cal = _true_calibration(made)
+    for c in cal["cameras"]:
+        del c["depth"], c["depth_to_color"], c["depth_source"]
+    r = finalize(made.path, workers=1, progress=False, calibration=_write_cal(tmp_path / "c.json", cal))
+    assert r.sources["cam0"]["depth"] == r.sources["cam0"]["depth_to_color"] == "factory"
+    assert len(r.notes) == 2 and all("factory" in note and "c.json" in note for note in r.notes)
+    s = open_session(made.path)
+    _, depth = s.read_spool("cam1", 2)
+    np.testing.assert_array_equal(s.read_depth("cam1", 2), register_depth(
+        depth, made.rig.camera("cam1").factory, made.optimal[1].K, (64, 48)))
+
+
+def test_calibration_of_the_undistorted_images_keeps_their_colour(tmp_path, make_session):
+    made = _smooth_spool_depth(make_session(tmp_path, dataset=False))
+    cal = _true_calibration(made)
+    cal_path = _write_cal(tmp_path / "cal.json", cal)
+    finalize(made.path, workers=1, progress=False, calibration=cal_path)
+    before = _files(made.path)
+    # Made from rgbd/: K = the images' K_optimal, no distortion; cam0's depth→colour moved.
+    undist = json.loads(json.dumps(cal))
+    for c in undist["cameras"]:
+        c["K"], c["dist"] = c["K_optimal"], [0.0] * 8
+    T = np.array(undist["cameras"][0]["depth_to_color"])
+    T[:3, 3] += [-0.004, 0.002, 0.0]
+    undist["cameras"][0]["depth_to_color"] = T.tolist()
+    r = finalize(made.path, workers=1, progress=False, calibration=_write_cal(tmp_path / "undist.json", undist))
+
+    assert r.remade_cameras == ["cam0"] and any("colour is kept" in note for note in r.notes)
+    s = open_session(made.path)
+    for n in (1, 2, 3):
+        assert (made.path / rgb_relpath("cam0", n)).read_bytes() == before[made.path / rgb_relpath("cam0", n)][2]
+        _, reg = _expected_with(made.path, {**cal["cameras"][0], "depth_to_color": T.tolist()}, "cam0", n)
+        np.testing.assert_array_equal(s.read_depth("cam0", n), reg)
+    np.testing.assert_array_equal(s.rgbd_intrinsics()["cam0"], cal["cameras"][0]["K_optimal"])
+
+
+def _bad(cal, what):
+    c0 = cal["cameras"][0]
+    if what == "names":
+        c0["name"] = "cam5"
+    elif what == "size":
+        c0["image_size"] = [128, 96]
+    elif what == "nan":
+        c0["K"][0][0] = float("nan")
+    elif what == "depth_size":
+        c0["depth"]["image_size"] = [64, 48]
+    elif what == "not_rigid":
+        c0["depth_to_color"][0][0] = 1.5
+    elif what == "undistorted_elsewhere":
+        c0["K"], c0["dist"] = (np.array(c0["K_optimal"]) * [[1.1], [1.1], [1]]).tolist(), [0.0] * 8
+    elif what == "serial":
+        c0["serial"] = "999"
+    return cal
+
+
+@pytest.mark.parametrize("what, says", [
+    ("names", "cam5"), ("size", "128×96"), ("nan", "NaN"), ("depth_size", "depth.image_size"),
+    ("not_rigid", "rigid"), ("undistorted_elsewhere", "dist is all zero"), ("serial", "serial")])
+def test_bad_calibration_is_one_line_exit_2_and_touches_nothing(tmp_path, make_session, capsys, what, says):
+    from capture.cli import main
+    made = make_session(tmp_path, dataset=False)
+    finalize(made.path, workers=1, progress=False)
+    before = {p: p.read_bytes() for p in made.path.rglob("*") if p.is_file()}
+    bad = tmp_path / "bad_calibration.json"
+    bad.write_text(json.dumps(_bad(_true_calibration(made), what)))     # NaN is written as JSON NaN
+    capsys.readouterr()
+    rc = main(["finalize", str(made.path), "--calibration", str(bad), "--workers", "1", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and str(bad) in err and says in err, err
+    assert "Traceback" not in err
+    assert {p: p.read_bytes() for p in made.path.rglob("*") if p.is_file()} == before
