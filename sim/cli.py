@@ -22,6 +22,10 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--frames", type=int, default=10, help="number of framesets (default 10)")
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--actors", type=int, default=None, help="number of actors, 0–4 (default: from the seed, 1–4)")
+    m.add_argument("--factory-error", default="typical", choices=["none", "typical", "bad"],
+                   help="how far each unit's reported factory calibration is from its true lenses and "
+                        "depth→colour: typical ≈ σ 0.2 %% focal, 1.5 px principal point, 0.1° / 2 mm "
+                        "depth→colour; bad: one unit 0.6 %% focal and 0.5° / 1 cm (default typical)")
     m.add_argument("--workers", type=int, default=None, help="parallel render processes (default: all cores)")
     m.add_argument("--quiet", action="store_true", help="no progress bar")
     r = sub.add_parser("replay", help="play a session through the rig interface and report what the rig saw",
@@ -44,7 +48,8 @@ def _make(args) -> int:
     if args.actors is not None and not 0 <= args.actors <= 4:
         raise ValueError(f"--actors must be 0–4, got {args.actors}")
     res = make_session(args.out, scene=args.scene, sequence=args.sequence, frames=args.frames, seed=args.seed,
-                       n_actors=args.actors, workers=args.workers, progress=not args.quiet)
+                       n_actors=args.actors, workers=args.workers, progress=not args.quiet,
+                       factory_error=args.factory_error)
     print(f"wrote {res.n_frames} framesets ({res.sequence}) to {res.root} in {res.seconds:.1f} s")
     return 0
 

@@ -11,6 +11,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from calibrate.camera import invert_pose, look_at, optimal_intrinsics, pixel_rays
@@ -18,8 +19,8 @@ from capture.device import CameraInfo, FactoryCalibration, Intrinsics, Role, dep
 
 from .scene import CAPTURE_CENTER_M
 
-__all__ = ["SimCamera", "DepthModel", "make_rig", "color_sensor", "depth_sensor",
-           "NOMINAL_COLOR", "NOMINAL_DEPTH", "NOMINAL_DEPTH_TO_COLOR", "DEPTH_RANGE_M"]
+__all__ = ["SimCamera", "DepthModel", "make_rig", "color_sensor", "depth_sensor", "factory_report",
+           "FACTORY_ERRORS", "NOMINAL_COLOR", "NOMINAL_DEPTH", "NOMINAL_DEPTH_TO_COLOR", "DEPTH_RANGE_M"]
 
 NOMINAL_COLOR = Intrinsics(1920, 1080, np.array([[917.7, 0, 959.2], [0, 917.9, 549.5], [0, 0, 1]]),
                            np.array([0.330, -2.489, -1.62e-4, -1.29e-4, 1.454, 0.209, -2.303, 1.375]))
@@ -53,18 +54,124 @@ class DepthModel:
 
 @dataclass
 class SimCamera:
+    """One simulated unit. ``truth`` is its real lenses and depth→colour (what the images are
+    rendered with); ``info.factory`` is what the unit reports, off by the factory's error."""
     info: CameraInfo
     world_to_color: np.ndarray
     depth_model: DepthModel = field(default_factory=DepthModel)
+    truth: FactoryCalibration | None = None
+
+    def __post_init__(self):
+        if self.truth is None:
+            self.truth = self.info.factory
 
     @property
     def world_to_depth(self) -> np.ndarray:
-        return invert_pose(self.info.factory.depth_to_color) @ self.world_to_color
+        return invert_pose(self.truth.depth_to_color) @ self.world_to_color
 
     @property
     def K_optimal(self) -> np.ndarray:
+        """The undistorted colour camera finalize makes from the *reported* calibration."""
         c = self.info.factory.color
         return optimal_intrinsics(c.K, c.dist, c.width_px, c.height_px)
+
+    @property
+    def K_optimal_true(self) -> np.ndarray:
+        c = self.truth.color
+        return optimal_intrinsics(c.K, c.dist, c.width_px, c.height_px)
+
+
+#: ``--factory-error`` levels: how far a unit's reported calibration is from its true one.
+FACTORY_ERRORS = ("none", "typical", "bad")
+#: typical: 1-σ of the reported colour and depth lens (focal, relative; principal point, px;
+#: distortion, relative to the distortion's own displacement) and of depth→colour (rotation °,
+#: translation mm, magnitudes).
+TYPICAL_FOCAL_REL = 0.002
+TYPICAL_CENTRE_PX = 1.5
+TYPICAL_DISTORTION_REL = 0.02
+TYPICAL_D2C_DEG = 0.1
+TYPICAL_D2C_MM = 2.0
+#: bad: one unit of the rig (drawn from the seed) is this far off.
+BAD_FOCAL_REL = 0.006
+BAD_D2C_DEG = 0.5
+BAD_D2C_MM = 10.0
+
+
+def _random_direction(rng) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def _perturb_distortion(intr: Intrinsics, rel: float, rng) -> np.ndarray:
+    """A lens whose distortion displacement is off by a few % of itself.
+
+    The rational model's coefficients nearly cancel each other (k1–k3 against k4–k6): 2 %
+    independent errors on each move the colour image's corners by hundreds of pixels, which no
+    factory ships. A real factory error is a small error in the displacement field, so the
+    displacement is scaled by (1 + a + b·r²) and the numerator terms k1, k2, k3 and p1, p2 refit
+    to it, denominators kept.
+    """
+    w, h = intr.size
+    u, v = np.meshgrid(np.linspace(0, w - 1, 33), np.linspace(0, h - 1, 25))
+    px = np.c_[u.ravel(), v.ravel()]
+    d = intr.dist
+    xy = cv2.undistortPoints(px.reshape(-1, 1, 2), intr.K, d).reshape(-1, 2)
+    X = np.c_[xy, np.ones(len(xy))]
+    K0 = np.eye(3)
+    dist_xy = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K0, d)[0].reshape(-1, 2)
+    r2 = np.sum(xy ** 2, axis=1, keepdims=True)
+    a, b = rng.normal(0, rel, 2)
+    target = xy + (dist_xy - xy) * (1 + a + b * r2 / max(float(r2.max()), 1e-9))
+    free = [0, 1, 4]
+
+    def residual(p):
+        dd = d.copy()
+        dd[free] = p
+        return (cv2.projectPoints(X, np.zeros(3), np.zeros(3), K0, dd)[0].reshape(-1, 2) - target).ravel()
+
+    sol = least_squares(residual, d[free], method="lm")   # 825 points, 3 unknowns: milliseconds
+    out = d.copy()
+    out[free] = sol.x
+    out[2:4] = d[2:4] * (1 + rng.normal(0, rel, 2))
+    return out
+
+
+def _perturb_lens(intr: Intrinsics, rng, focal_rel: float, centre_px: float, dist_rel: float) -> Intrinsics:
+    K = intr.K.copy()
+    K[0, 0] *= 1 + rng.normal(0, focal_rel)
+    K[1, 1] *= 1 + rng.normal(0, focal_rel)
+    K[0, 2] += rng.normal(0, centre_px)
+    K[1, 2] += rng.normal(0, centre_px)
+    return Intrinsics(intr.width_px, intr.height_px, K, _perturb_distortion(intr, dist_rel, rng))
+
+
+def factory_report(truth: FactoryCalibration, level: str, rng, *, bad: bool = False) -> FactoryCalibration:
+    """What a unit whose true calibration is ``truth`` reports as its factory calibration.
+
+    ``level`` is one of :data:`FACTORY_ERRORS`; ``bad`` marks the rig's one bad unit under
+    ``level="bad"`` (the others of that rig are typical).
+    """
+    if level not in FACTORY_ERRORS:
+        raise ValueError(f"factory error must be one of {', '.join(FACTORY_ERRORS)}, got {level!r}")
+    if level == "none":
+        return truth
+    color = _perturb_lens(truth.color, rng, TYPICAL_FOCAL_REL, TYPICAL_CENTRE_PX, TYPICAL_DISTORTION_REL)
+    depth = _perturb_lens(truth.depth, rng, TYPICAL_FOCAL_REL, TYPICAL_CENTRE_PX, TYPICAL_DISTORTION_REL)
+    if bad:
+        # exactly the stated size, in a direction from the seed
+        K = color.K.copy()
+        K[0, 0] = truth.color.K[0, 0] * (1 + BAD_FOCAL_REL * rng.choice([-1.0, 1.0]))
+        color = Intrinsics(color.width_px, color.height_px, K, color.dist)
+        rot = np.deg2rad(BAD_D2C_DEG) * _random_direction(rng)
+        trans = BAD_D2C_MM * 1e-3 * _random_direction(rng)
+    else:
+        # per axis σ/√3: the magnitudes' RMS is the stated σ
+        rot = rng.normal(0, np.deg2rad(TYPICAL_D2C_DEG) / np.sqrt(3), 3)
+        trans = rng.normal(0, TYPICAL_D2C_MM * 1e-3 / np.sqrt(3), 3)
+    d2c = truth.depth_to_color.copy()
+    d2c[:3, :3] = Rotation.from_rotvec(rot).as_matrix() @ d2c[:3, :3]
+    d2c[:3, 3] += trans
+    return FactoryCalibration(color, depth, d2c)
 
 
 def _vary(intr: Intrinsics, rng, f_rel=0.008, c_px=6.0, k1=0.003, p=2e-5) -> Intrinsics:
@@ -83,9 +190,17 @@ def _vary(intr: Intrinsics, rng, f_rel=0.008, c_px=6.0, k1=0.003, p=2e-5) -> Int
 
 
 def make_rig(seed: int = 0, n_cameras: int = 4, *, radius_m: tuple[float, float] = (2.3, 3.0),
-             height_m: float = 1.7, depth_delay_step_usec: int = 160) -> list[SimCamera]:
-    """Four Kinects on tripods near the room's corners, facing the capture volume's centre."""
+             height_m: float = 1.7, depth_delay_step_usec: int = 160, factory_error: str = "typical") -> list[SimCamera]:
+    """Four Kinects on tripods near the room's corners, facing the capture volume's centre.
+
+    Each unit's true lenses and placement depend on the seed alone; ``factory_error`` (see
+    :func:`factory_report`) only changes what the units report, from its own random stream.
+    """
+    if factory_error not in FACTORY_ERRORS:
+        raise ValueError(f"factory error must be one of {', '.join(FACTORY_ERRORS)}, got {factory_error!r}")
     rng = np.random.default_rng(10_000 + seed)
+    frng = np.random.default_rng([10_000 + seed, 7])
+    bad_unit = int(frng.integers(n_cameras)) if factory_error == "bad" else -1
     delays = depth_delays_usec(n_cameras, depth_delay_step_usec)
     cams = []
     for i in range(n_cameras):
@@ -100,12 +215,13 @@ def make_rig(seed: int = 0, n_cameras: int = 4, *, radius_m: tuple[float, float]
         d2c = NOMINAL_DEPTH_TO_COLOR.copy()
         d2c[:3, :3] = Rotation.from_rotvec(rng.normal(0, np.deg2rad(0.1), 3)).as_matrix() @ d2c[:3, :3]
         d2c[:3, 3] += rng.normal(0, 0.001, 3)
-        factory = FactoryCalibration(_vary(NOMINAL_COLOR, rng), _vary(NOMINAL_DEPTH, rng, c_px=3.0), d2c)
+        truth = FactoryCalibration(_vary(NOMINAL_COLOR, rng), _vary(NOMINAL_DEPTH, rng, c_px=3.0), d2c)
+        reported = factory_report(truth, factory_error, frng, bad=i == bad_unit)
         info = CameraInfo(name=f"cam{i}", serial=f"{int(rng.integers(10**11, 10**12)):012d}",
-                          role=Role.MASTER if i == 0 else Role.SUBORDINATE, factory=factory,
+                          role=Role.MASTER if i == 0 else Role.SUBORDINATE, factory=reported,
                           depth_delay_off_color_usec=delays[i], subordinate_delay_off_master_usec=0)
         model = DepthModel(scale=float(1 + rng.normal(0, 0.002)), offset_mm=float(rng.normal(0, 3.0)))
-        cams.append(SimCamera(info, pose, model))
+        cams.append(SimCamera(info, pose, model, truth))
     return cams
 
 

@@ -6,7 +6,8 @@ Layout of OUT:
   recorded), ``rgbd/`` (the dataset layout, finalized with the factory calibration);
 - ``photogrammetry/<scene>/<scene>.obj|.mtl|.png``: the static room in its own frame;
 - ``ground_truth/``: ``sim.json`` (what was made, units), ``cameras.json`` (true colour and
-  depth lenses, depth→colour, world→colour and world→depth poses, depth bias), ``camera_pose/``
+  depth lenses, depth→colour, world→colour and world→depth poses, depth bias, and under
+  ``factory`` what the unit reports — the session's only calibration), ``camera_pose/``
   (the truth in SceneHub4D form), ``depth/cam{k}/{n}_color.png`` and ``{n}_depth.png``
   (true z-depth, raw colour and depth-camera geometry, uint16 in units of
   ``depth_unit_m``), ``mesh/{n}.ply`` (the scene's geometry at frame n, world frame),
@@ -107,12 +108,18 @@ def rig_info(world: SimWorld) -> RigInfo:
 
 def make_session(out: str | os.PathLike, *, scene: str = "lab", sequence: str = "capture", frames: int = 10,
                  seed: int = 0, n_actors: int | None = None, workers: int | None = None,
-                 progress: bool = True) -> MakeResult:
-    """Write a synthetic session and its ground truth to ``out`` (must not exist or be empty)."""
+                 progress: bool = True, factory_error: str = "typical") -> MakeResult:
+    """Write a synthetic session and its ground truth to ``out`` (must not exist or be empty).
+
+    ``factory_error`` ('none', 'typical', 'bad'; :func:`sim.kinect.factory_report`) is how far
+    the calibration the units report is from their true one; the images are rendered through
+    the true lenses and finalized with the reported calibration, as a real capture is.
+    """
 
     t0 = time.perf_counter()
     out = Path(out)
-    world = SimWorld.create(scene=scene, sequence=sequence, n_frames=frames, seed=seed, n_actors=n_actors)
+    world = SimWorld.create(scene=scene, sequence=sequence, n_frames=frames, seed=seed, n_actors=n_actors,
+                            factory_error=factory_error)
     for cam in world.cameras:          # computed once here, pickled to each worker
         world.rays(cam, "color"), world.rays(cam, "depth")
     rig = rig_info(world)
@@ -152,22 +159,24 @@ def _write_static_truth(out: Path, world: SimWorld, scene: str) -> None:
     gt.mkdir(parents=True, exist_ok=True)
     cams = world.cameras
     sim_info = {"scene": scene, "sequence": world.sequence, "seed": world.seed, "frames": world.n_frames,
-                "fps": world.fps, "depth_unit_m": GT_DEPTH_UNIT_M,
+                "fps": world.fps, "depth_unit_m": GT_DEPTH_UNIT_M, "factory_error": world.factory_error,
                 "world_frame": "metres; origin on the floor at the room centre; x along the 6.6 m width, "
                                "y along the 8.5 m length, z up",
-                "note": "the factory calibration the rig reports equals the true lenses and depth→colour; "
-                        "depth_model (scale, offset) is the per-unit depth bias applied to measurements"}
+                "note": "images are rendered through the true lenses and depth→colour (cameras.json); the "
+                        "factory calibration the rig reports (session.json, cameras.json 'factory') is off by "
+                        "the factory_error level; depth_model (scale, offset) is the per-unit depth bias "
+                        "applied to measurements"}
     _dump(gt / "sim.json", sim_info)
     _dump(gt / "cameras.json", {"cameras": [{
         "name": c.info.name, "serial": c.info.serial,
-        "color": c.info.factory.color.to_dict(), "depth": c.info.factory.depth.to_dict(),
-        "depth_to_color": c.info.factory.depth_to_color.tolist(),
+        "color": c.truth.color.to_dict(), "depth": c.truth.depth.to_dict(),
+        "depth_to_color": c.truth.depth_to_color.tolist(),
         "world_to_color": c.world_to_color.tolist(), "world_to_depth": c.world_to_depth.tolist(),
-        "K_optimal": c.K_optimal.tolist(), "depth_model": c.depth_model.to_dict()} for c in cams]})
-    opt = [Intrinsics(c.info.factory.color.width_px, c.info.factory.color.height_px, c.K_optimal, np.zeros(8))
-           for c in cams]
+        "K_optimal": c.K_optimal_true.tolist(), "depth_model": c.depth_model.to_dict(),
+        "factory": {**c.info.factory.to_dict(), "K_optimal": c.K_optimal.tolist()}} for c in cams]})
+    opt = [Intrinsics(c.truth.color.width_px, c.truth.color.height_px, c.K_optimal_true, np.zeros(8)) for c in cams]
     write_camera_pose(gt, scene, [c.info.name for c in cams], [c.info.serial for c in cams],
-                      [c.info.factory.color for c in cams], opt, np.stack([c.world_to_color for c in cams]))
+                      [c.truth.color for c in cams], opt, np.stack([c.world_to_color for c in cams]))
     # The photogrammetry mesh: the static room in an arbitrary frame with arbitrary scale.
     rng = np.random.default_rng([world.seed, 99])
     scale = float(rng.uniform(0.3, 3.0))

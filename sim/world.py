@@ -34,11 +34,12 @@ class SimWorld:
     seed: int = 0
     fps: float = 30.0
     board_world_from: list[np.ndarray] = field(default_factory=list)
+    factory_error: str = "typical"
     _rays: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def create(cls, *, scene: str = "lab", sequence: str = "capture", n_frames: int = 10, seed: int = 0,
-               n_actors: int | None = None, fps: float = 30.0) -> "SimWorld":
+               n_actors: int | None = None, fps: float = 30.0, factory_error: str = "typical") -> "SimWorld":
         if scene != "lab":
             raise ValueError(f"unknown scene {scene!r}: the simulator has 'lab'")
         if sequence not in SEQUENCES:
@@ -46,8 +47,8 @@ class SimWorld:
         if n_frames < 1:
             raise ValueError("a sequence needs at least one frame")
         lab = build_lab(seed, n_actors=n_actors)
-        cams = make_rig(seed)
-        world = cls(lab, cams, sequence, n_frames, seed, fps)
+        cams = make_rig(seed, factory_error=factory_error)
+        world = cls(lab, cams, sequence, n_frames, seed, fps, factory_error=factory_error)
         if sequence != "capture":
             world.board_world_from = board_poses(cams, lab.boards[sequence].pattern_size_m, n_frames,
                                                  np.random.default_rng([seed, 77]))
@@ -65,7 +66,7 @@ class SimWorld:
     def rays(self, cam: SimCamera, which: str):
         key = (cam.info.name, which)
         if key not in self._rays:
-            intr = cam.info.factory.color if which == "color" else cam.info.factory.depth
+            intr = cam.truth.color if which == "color" else cam.truth.depth
             self._rays[key] = camera_rays(intr)
         return self._rays[key]
 
@@ -86,7 +87,7 @@ class SimWorld:
         """One camera's images; ``lap(stage_name)``, if given, is called after each stage
         (the benchmark's per-stage timing)."""
         lap = lap or (lambda name: None)
-        fc = cam.info.factory
+        fc = cam.truth              # the lenses the light really goes through
         # colour
         rays, valid = self.rays(cam, "color")
         hits = renderer.cast(cam.world_to_color, rays)

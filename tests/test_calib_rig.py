@@ -68,7 +68,7 @@ def observe(cams: list[SimCamera], world_from_board: list[np.ndarray], rng, *, n
     obs = {c.info.name: {} for c in cams}
     for f, Twb in enumerate(world_from_board):
         for c in cams:
-            intr = c.info.factory.color
+            intr = c.truth.color
             Tcb = c.world_to_color @ Twb
             # the camera sees the printed side: board z points away from the viewer
             if Tcb[:3, 2] @ Tcb[:3, 3] / np.linalg.norm(Tcb[:3, 3]) < min_cos:
@@ -129,9 +129,9 @@ def _scenario(seed: int, n_frames: int, noise_px, *, intrinsics="zhang", cams=No
     poses = board_poses(cams, BOARD_SIZE_M, n_frames, rng)
     obs = observe(cams, poses, rng, noise_px=noise_px, outlier_rate=outlier_rate)
     if intrinsics == "zhang":
-        intr = {c.info.name: zhang_like(c.info.factory.color, rng) for c in cams}
+        intr = {c.info.name: zhang_like(c.truth.color, rng) for c in cams}
     else:
-        intr = {c.info.name: c.info.factory.color for c in cams}
+        intr = {c.info.name: c.truth.color for c in cams}
     return cams, poses, obs, intr
 
 
@@ -156,7 +156,7 @@ def test_rig_recovers_relative_poses_and_intrinsics(rig_low_noise):
     assert worst_tr < 2.0, errs
     assert res.rms_px <= 0.5
     for c, rc in zip(cams, res.cameras):
-        K, Kt = rc.K, c.info.factory.color.K
+        K, Kt = rc.K, c.truth.color.K
         assert rc.intrinsics_refined
         assert abs(K[0, 0] / Kt[0, 0] - 1) < 1e-3 and abs(K[1, 1] / Kt[1, 1] - 1) < 1e-3, (rc.name, K, Kt)
         assert abs(K[0, 2] - Kt[0, 2]) < 1.0 and abs(K[1, 2] - Kt[1, 2]) < 1.0, (rc.name, K, Kt)
@@ -177,7 +177,7 @@ def test_reported_uncertainty_covers_the_error(rig_low_noise):
         rot = rotation_angle_deg(rc.world_to_camera[:3, :3] @ true[:3, :3].T)
         assert rot <= 3 * rc.rotation_std_deg + 0.005, (rc.name, rot, rc.rotation_std_deg)
         assert centre_error_mm(c, cams[0], rc.world_to_camera) <= 3 * rc.translation_std_mm + 0.2
-        fx_err = abs(rc.K[0, 0] - c.info.factory.color.K[0, 0])
+        fx_err = abs(rc.K[0, 0] - c.truth.color.K[0, 0])
         assert fx_err <= 4 * rc.intrinsics_std["fx"], (rc.name, fx_err, rc.intrinsics_std)
 
 
@@ -211,8 +211,8 @@ def test_wide_noise_stays_within_its_reported_uncertainty():
         true = c.world_to_color @ invert_pose(cams[0].world_to_color)
         assert rotation_angle_deg(rc.world_to_camera[:3, :3] @ true[:3, :3].T) <= 3 * rc.rotation_std_deg + 0.005
         assert centre_error_mm(c, cams[0], rc.world_to_camera) <= 3 * rc.translation_std_mm + 0.2
-        assert abs(rc.K[0, 0] / c.info.factory.color.K[0, 0] - 1) < 2e-3
-        assert abs(rc.K[0, 0] - c.info.factory.color.K[0, 0]) <= 4 * rc.intrinsics_std["fx"]
+        assert abs(rc.K[0, 0] / c.truth.color.K[0, 0] - 1) < 2e-3
+        assert abs(rc.K[0, 0] - c.truth.color.K[0, 0]) <= 4 * rc.intrinsics_std["fx"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -225,7 +225,7 @@ def test_noise_free_corners_give_the_truth():
     errs = pose_errors(cams, res)
     assert max(e[0] for e in errs.values()) < 1e-5 and max(e[1] for e in errs.values()) < 1e-4, errs
     for c, rc in zip(cams, res.cameras):
-        np.testing.assert_allclose(rc.K, c.info.factory.color.K, rtol=1e-8, atol=1e-6)
+        np.testing.assert_allclose(rc.K, c.truth.color.K, rtol=1e-8, atol=1e-6)
     assert res.rms_px < 1e-6
 
 
@@ -322,7 +322,7 @@ def test_write_calibration_files(rig_low_noise, tmp_path):
 def _calibration_doc(cams) -> dict:
     T0 = cams[0].world_to_color
     return {"world": "cam0", "cameras": [
-        {"name": c.info.name, "image_size": [1920, 1080], "K": c.info.factory.color.K.tolist(),
+        {"name": c.info.name, "image_size": [1920, 1080], "K": c.truth.color.K.tolist(),
          "world_to_camera": (c.world_to_color @ invert_pose(T0)).tolist()} for c in cams]}
 
 

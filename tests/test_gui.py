@@ -260,7 +260,7 @@ def _observations(n_instants: int, seed: int):
     obs = {c.info.name: {} for c in cams}
     for f, world_from_board in enumerate(board_poses(cams, board.extent_m, n_instants, rng)):
         for c in cams:
-            intr = c.info.factory.color
+            intr = c.truth.color
             cam_from_board = c.world_to_color @ world_from_board
             if cam_from_board[:3, 2] @ cam_from_board[:3, 3] / np.linalg.norm(cam_from_board[:3, 3]) < 0.2:
                 continue                  # the camera sees the board's back

@@ -88,7 +88,7 @@ def test_charuco_corners_are_where_the_board_pose_says():
     corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(img)
     assert ids is not None and len(ids) >= 12
     obj = board.getChessboardCorners()[ids.ravel()]
-    fc = cam.info.factory.color
+    fc = cam.truth.color
     truth = project(transform_points(cam.world_to_color @ world.board_world_from[0], obj), fc.K, fc.dist)
     err = np.linalg.norm(corners.reshape(-1, 2) - truth, axis=1)
     assert np.median(err) < 0.15 and err.max() < 0.5
@@ -145,7 +145,7 @@ def test_chessboard_corners_are_where_the_board_pose_says():
     # inner corners of a 10 × 7-square board whose pattern starts at the board origin
     gx, gy = np.meshgrid(np.arange(1, 10), np.arange(1, 7))
     obj = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)] * 0.08
-    fc = cam.info.factory.color
+    fc = cam.truth.color
     truth = project(transform_points(cam.world_to_color @ world.board_world_from[0], obj), fc.K, fc.dist)
     # A 10 × 7 board is not symmetric under a half turn, so OpenCV's order is the board's own,
     # read from either end; take the order that matches.
