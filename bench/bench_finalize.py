@@ -2,7 +2,7 @@
 workers (docs/benchmarks.md, "Capture (issue 3)" → "Finalize").
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_finalize.py [--session DIR] [--repeat 5]
-        [--tile 8] [--workers 1,2] [--json FILE]
+        [--tile 8] [--workers 1,2] [--calibration C] [--json FILE]
 
 Without ``--session`` the source is the real Azure Kinect recording in
 ``../shared/data/real/azure_kinect/recording.mkv`` (one 720P capture, NFOV unbinned depth),
@@ -10,7 +10,8 @@ imported into a temporary session. ``--session`` takes any station session with 
 ``station-sim make`` output, a recording); it is only read.
 
 Stages are those of ``capture.finalize._make_frame``, timed around the same calls with the
-same parameters (finalize's PNG settings and register_depth arguments), one thread
+same parameters (finalize's PNG settings and register_depth arguments; the factory geometry,
+or with ``--calibration`` that calibration's lenses and depth→colour), one thread
 (``cv2.setNumThreads(1)``, as each finalize worker runs): read the spool files, decode the
 MJPEG, undistort the colour, register the depth, encode the two PNGs, write them (temporary
 name + rename, no fsync, as finalize does). Undistortion builds its remap tables on a lens's
@@ -42,14 +43,21 @@ STAGES = ("read spool", "decode MJPEG", "undistort", "register_depth", "PNG enco
           "write 2 files")
 
 
-def stage_times(session_dir: Path, cam: str, n: int, repeat: int, out_dir: Path) -> dict:
+def geometry(session, calibration: Path | None) -> dict:
+    """What finalize registers and undistorts with: the factory's, or ``calibration``'s."""
+    from capture.finalize_calibration import calibration_geometry, factory_geometry
+    g = factory_geometry(session)
+    return g if calibration is None else calibration_geometry(calibration, session, g)[0]
+
+
+def stage_times(session_dir: Path, cam: str, n: int, repeat: int, out_dir: Path, calibration: Path | None) -> dict:
     """Per stage: first call and the median of ``repeat`` further calls (s), for one camera-frame."""
     from capture._io import _atomic_write_bytes
     from capture.finalize import DEFAULT_PNG, _REGISTER, _cv2_params
     from capture.register import register_depth, undistort_color
     from capture.session import open_session
     s = open_session(session_dir)
-    sc, factory = s.cameras[cam], s.rig.camera(cam).factory
+    g = geometry(s, calibration)[cam]
     params = {k: _cv2_params(v) for k, v in DEFAULT_PNG.items()}
     runs: dict[str, list[float]] = {k: [] for k in STAGES}
     sizes = {}
@@ -61,10 +69,10 @@ def stage_times(session_dir: Path, cam: str, n: int, repeat: int, out_dir: Path)
         img = cv2.imdecode(np.frombuffer(color, np.uint8), cv2.IMREAD_COLOR) if isinstance(color, bytes) else color
         t["decode MJPEG"] = now() - lap
         lap = now()
-        rgb = undistort_color(img, sc.intrinsics, sc.optimal.K)
+        rgb = undistort_color(img, g.lens, g.undistort_to)
         t["undistort"] = now() - lap
         lap = now()
-        reg = register_depth(depth, factory, sc.optimal.K, sc.optimal.size, **_REGISTER)
+        reg = register_depth(depth, g.registration, g.K_optimal, g.size, **_REGISTER)
         t["register_depth"] = now() - lap
         lap = now()
         ok1, rgb_png = cv2.imencode(".png", rgb, params["rgb"])
@@ -122,7 +130,7 @@ def tiled_session(source: Path, dest: Path, copies: int) -> int:
     return frames
 
 
-def throughput(source: Path, work: Path, copies: int, workers: list[int]) -> list[dict]:
+def throughput(source: Path, work: Path, copies: int, workers: list[int], calibration: Path | None) -> list[dict]:
     from capture.finalize import finalize
     rows = {w: [] for w in workers}
     order = workers + workers[::-1]
@@ -130,7 +138,7 @@ def throughput(source: Path, work: Path, copies: int, workers: list[int]) -> lis
         d = work / f"tiled_{k}"
         camera_frames = tiled_session(source, d, copies)
         t = now()
-        r = finalize(d, workers=w, progress=False)
+        r = finalize(d, workers=w, progress=False, calibration=calibration)
         wall = now() - t
         assert r.finalized and r.written == camera_frames, r
         rows[w].append(wall)
@@ -147,6 +155,8 @@ def main() -> None:
     ap.add_argument("--tile", type=int, default=8)
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--cameras", default=None, help="comma list for the stage split (default: every camera)")
+    ap.add_argument("--calibration", type=Path, default=None,
+                    help="register and undistort with this calibration.json (as finalize --calibration)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     cv2.setNumThreads(1)
@@ -165,10 +175,11 @@ def main() -> None:
         n = s.journal()[0]["index"]
         cams = a.cameras.split(",") if a.cameras else list(s.journal()[0]["cameras"])
         (tmp / "png").mkdir()
-        stages = {c: stage_times(source, c, n, a.repeat, tmp / "png") for c in cams}
-        t_rows = throughput(Path(source), tmp, a.tile, [int(w) for w in a.workers.split(",")])
+        stages = {c: stage_times(source, c, n, a.repeat, tmp / "png", a.calibration) for c in cams}
+        t_rows = throughput(Path(source), tmp, a.tile, [int(w) for w in a.workers.split(",")], a.calibration)
     rows = [r for c in cams for r in stages[c]["rows"]]
     result = {"machine": machine(), "source": what, "frame": n, "repeat": a.repeat,
+              "calibration": str(a.calibration) if a.calibration else None,
               "sizes": {c: {k: v for k, v in stages[c].items() if k not in ("rows", "runs_s")} for c in cams},
               "stages": rows, "stage_runs_s": {c: stages[c]["runs_s"] for c in cams}, "throughput": t_rows}
     emit(result, [("stages per camera-frame (s)", rows, ["camera", "stage", "first_s", "median_s", "min_s", "max_s"]),
