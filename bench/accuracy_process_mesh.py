@@ -3,7 +3,7 @@ rendered back at the views (SSIM), and the fused point cloud for comparison (fig
 docs/accuracy.md and docs/benchmarks.md, "Processing (issue 6)" → "Mesh").
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_process_mesh.py SIM_SESSION [--frame 1]
-        [--voxels 0.02,0.01,0.005] [--repeat 1] [--out DIR] [--json FILE]
+        [--voxels 0.02,0.01,0.005] [--repeat 1] [--out DIR] [--json FILE] [--isolation]
 
 SIM_SESSION is a ``station-sim make`` capture session (it has ground_truth/); its true
 calibration (world = the room) is used, so only the meshing is measured.
@@ -18,6 +18,9 @@ data range 255 (C1 = (0.01·255)², C2 = (0.03·255)²), population moments, ave
 pixels where the rendered mesh is hit with the hit mask eroded by 3 px (so no window sees the
 black background), between the textured mesh ray-cast at each original view
 (``align.mesh.MeshRenderer``) and that view's captured colour.
+
+``--isolation`` measures only what the child interpreter costs: ``tsdf_mesh`` at the first of
+``--voxels`` with ``MeshConfig(isolate=True)`` and ``isolate=False``, ``--repeat`` times each.
 """
 from __future__ import annotations
 
@@ -160,6 +163,23 @@ def cloud_row(views, gt_V, gt_T, gt_samples, visible, rng_seed: int) -> dict:
             **errors(distances_to_mesh(pts, gt_V, gt_T), gt_to_rec, visible)}
 
 
+def emit_isolation(views, voxel_m: float, repeat: int, json_path) -> None:
+    """What running the fusion in a child interpreter costs: ``tsdf_mesh`` isolated and
+    in-process on the same views, alternating, the triangle counts checked equal."""
+    from process.tsdf import MeshConfig, tsdf_mesh
+    runs, tris = {True: [], False: []}, {}
+    for k in range(repeat):
+        for isolate in ((True, False) if k % 2 == 0 else (False, True)):
+            t = time.perf_counter()
+            _, T, _, stats = tsdf_mesh(views, MeshConfig(voxel_m=voxel_m, isolate=isolate))
+            runs[isolate].append(time.perf_counter() - t)
+            tris[isolate] = stats["triangles"]
+    rows = [{"isolate": iso, "voxel_mm": voxel_m * 1e3, "median_s": median(runs[iso]), "runs_s": runs[iso],
+             "triangles": tris[iso]} for iso in (True, False)]
+    emit({"machine": machine(), "rows": rows, "isolation_cost_s": median(runs[True]) - median(runs[False])},
+         [("tsdf_mesh isolated and in-process", rows, ["isolate", "voxel_mm", "median_s", "triangles"])], json_path)
+
+
 def bench_views(session: Path, calibration: Path, frame: int) -> tuple[list, list, dict]:
     """Frame ``frame``'s views as measured (``raw``) and with the calibration's depth bias
     removed (``unbiased``), and the cameras missing with why.
@@ -184,6 +204,8 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--out", type=Path, default=None, help="where the OBJ/PLY go while measured (default: a temp dir)")
     p.add_argument("--json", default=None)
+    p.add_argument("--isolation", action="store_true",
+                   help="only time tsdf_mesh at the first voxel in the child and in-process, --repeat each, alternating")
     a = p.parse_args()
     import open3d as o3d
     from sim.truth import truth_calibration
@@ -194,6 +216,9 @@ def main() -> None:
         cal = out / "calibration.json"
         cal.write_text(json.dumps(cal_doc))
         views, unbiased, missing = bench_views(a.session, cal, a.frame)
+        if a.isolation:
+            emit_isolation(views, float(a.voxels.split(",")[0]), a.repeat, a.json)
+            return
         gt = o3d.io.read_triangle_mesh(str(a.session / "ground_truth" / "mesh" / f"{a.frame}.ply"))
         gt_V, gt_T = np.asarray(gt.vertices), np.asarray(gt.triangles)
         gt_samples = sample_surface(gt_V, gt_T, N_SAMPLES, np.random.default_rng(1))
