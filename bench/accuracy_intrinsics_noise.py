@@ -20,7 +20,6 @@ import time
 from collections import Counter
 
 import cv2
-import numpy as np
 
 from _common import ROOT, emit, machine
 
