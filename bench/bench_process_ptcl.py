@@ -42,7 +42,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cal = Path(tmp) / "calibration.json"
         cal.write_text(json.dumps(truth_calibration(a.session)))
-        views, _ = open_scene(a.session, calibration=cal).views(1)
+        # The depth as the sensor reports it, as the docs' figures were measured: open_scene would
+        # otherwise remove the truth calibration's depth bias (the fusion's cost is the same, the
+        # voxel filter's point counts are not).
+        views, _ = open_scene(a.session, calibration=cal, depth_bias=False).views(1)
         ours, theirs, vox, ply, ply_vox = [], [], {}, [], []
         for _ in range(a.repeat):
             t = now(); cloud = fuse(views, PtclConfig()); ours.append(now() - t)
