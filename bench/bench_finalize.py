@@ -105,6 +105,11 @@ def tiled_session(source: Path, dest: Path, copies: int) -> int:
     first = s.journal()[0]
     dest.mkdir(parents=True)
     shutil.copy2(source / "session.json", dest / "session.json")
+    # the lens the stages were timed with: open_session takes it from these when they exist
+    if (source / "calibration.json").is_file():
+        shutil.copy2(source / "calibration.json", dest / "calibration.json")
+    if (source / "camera_pose").is_dir():
+        shutil.copytree(source / "camera_pose", dest / "camera_pose")
     for cam in s.camera_names:          # as SessionWriter leaves them: finalize writes into them
         for sub in ("rgb", "trans_depth"):
             (dest / "rgbd" / cam / sub).mkdir(parents=True)

@@ -75,3 +75,33 @@ def test_a_bias_removed_row_without_a_bias_is_refused(biased, tmp_path):
         _bench("accuracy_process_mesh").bench_views(made.path, partial, 1)
     with pytest.raises(ValueError, match="cam1"):
         _bench("accuracy_metrics").open_bench_scene(made.path, partial, "removed")
+
+
+def test_finalize_bench_times_what_finalize_writes(make_session, tmp_path):
+    """The stage split makes finalize's own PNGs byte for byte, and the tiled session the
+    throughput is measured on finalizes to the source frame's PNGs in every copy."""
+    from capture.finalize import finalize
+    from capture.session import depth_relpath, rgb_relpath
+    made = make_session(tmp_path, n_cameras=2, frame_numbers=(1, 2), dataset=False)
+    h, w = made.spool_depth["cam0", 1].shape
+    y, x = np.mgrid[0:h, 0:w]
+    for cam, n in made.spool_depth:          # random depth would not survive registration
+        np.save(made.path / "spool" / cam / f"{n}_depth.npy", (1500 + 10 * x + 5 * y + 37 * n).astype(np.uint16))
+    assert finalize(made.path, workers=1, progress=False).finalized
+    registered = cv2.imread(str(made.path / depth_relpath("cam0", 1)), cv2.IMREAD_UNCHANGED)
+    assert (registered > 0).mean() > 0.5           # the comparison below is of real depth
+    bench = _bench("bench_finalize")
+    out = tmp_path / "stages"
+    out.mkdir()
+    for cam in made.camera_names:
+        bench.stage_times(made.path, cam, 1, 1, out, None)
+        assert (out / f"{cam}_rgb.png").read_bytes() == (made.path / rgb_relpath(cam, 1)).read_bytes()
+        assert (out / f"{cam}_depth.png").read_bytes() == (made.path / depth_relpath(cam, 1)).read_bytes()
+    tiled = tmp_path / "tiled"
+    assert bench.tiled_session(made.path, tiled, 3) == 3 * len(made.camera_names)
+    r = finalize(tiled, workers=1, progress=False)
+    assert r.finalized and r.written == 3 * len(made.camera_names)
+    for cam in made.camera_names:
+        for n in (1, 2, 3):
+            assert (tiled / rgb_relpath(cam, n)).read_bytes() == (made.path / rgb_relpath(cam, 1)).read_bytes()
+            assert (tiled / depth_relpath(cam, n)).read_bytes() == (made.path / depth_relpath(cam, 1)).read_bytes()
