@@ -404,3 +404,63 @@ def test_bad_calibration_is_one_line_exit_2_and_touches_nothing(tmp_path, make_s
     assert rc == 2 and err.count("\n") == 1 and str(bad) in err and says in err, err
     assert "Traceback" not in err
     assert {p: p.read_bytes() for p in made.path.rglob("*") if p.is_file()} == before
+
+
+def _sim_true_calibration(src) -> tuple[dict, dict]:
+    """A calibration.json holding the simulator's true lenses, depth→colour and poses."""
+    gt = json.loads((src / "ground_truth" / "cameras.json").read_text())
+    cams = []
+    for c in gt["cameras"]:
+        col, dep = c["color"], c["depth"]
+        cams.append({"name": c["name"], "serial": c["serial"], "image_size": [col["width_px"], col["height_px"]],
+                     "K": col["K"], "dist": col["dist"], "K_optimal": c["K_optimal"],
+                     "world_to_camera": c["world_to_color"],
+                     "depth": {"image_size": [dep["width_px"], dep["height_px"]], "K": dep["K"], "dist": dep["dist"]},
+                     "depth_to_color": c["depth_to_color"], "depth_source": "calibrated"})
+    return {"cameras": cams}, gt
+
+
+def sim_registration_errors_mm(session, src, gt) -> dict[str, np.ndarray]:
+    """Registered depth minus the true depth (mm), per camera over both frames, compared where
+    the file says each pixel looks: the true z map (raw colour geometry, true lens) is resampled
+    to the K the rgbd/ images claim. The unit's true depth bias is taken out of the measured
+    depth first, so what is left is registration and noise."""
+    s = open_session(session)
+    Ks = s.rgbd_intrinsics()
+    unit_mm = json.loads((src / "ground_truth" / "sim.json").read_text())["depth_unit_m"] * 1e3
+    out = {}
+    for c in gt["cameras"]:
+        cam, col, dm = c["name"], c["color"], c["depth_model"]
+        m1, m2 = cv2.initUndistortRectifyMap(np.array(col["K"]), np.array(col["dist"]), None, Ks[cam],
+                                             (col["width_px"], col["height_px"]), cv2.CV_32FC1)
+        errs = []
+        for n in s.camera_frames(cam):
+            z_true = cv2.imread(str(src / "ground_truth" / "depth" / cam / f"{n}_color.png"), cv2.IMREAD_UNCHANGED)
+            z_true = cv2.remap(z_true.astype(np.float64) * unit_mm, m1, m2, cv2.INTER_NEAREST)
+            z = s.read_depth(cam, n).astype(np.float64)
+            ok = (z > 0) & (z_true > 0)
+            errs.append((z[ok] - dm["offset_mm"]) / dm["scale"] - z_true[ok])
+        out[cam] = np.concatenate(errs)
+    return out
+
+
+def test_sim_true_calibration_registers_closer_than_the_factory(sim_capture, tmp_path):
+    """On a simulated capture whose units report an imperfect factory calibration, finalizing
+    with the true calibration puts the registered depth on the true surface (median signed
+    error ≈ 0 once the depth bias is out; what is left is sensor noise) and closer to it than
+    the factory registration, camera by camera."""
+    cal, gt = _sim_true_calibration(sim_capture)
+    assert json.loads((sim_capture / "ground_truth" / "sim.json").read_text())["factory_error"] == "typical"
+    cal_path = _write_cal(tmp_path / "true_calibration.json", cal)
+    runs = {}
+    for name, kw in (("factory", {}), ("true", {"calibration": cal_path})):
+        session = tmp_path / name
+        shutil.copytree(sim_capture, session, ignore=shutil.ignore_patterns("ground_truth", "photogrammetry"))
+        assert finalize(session, workers=1, progress=False, **kw).finalized
+        runs[name] = sim_registration_errors_mm(session, sim_capture, gt)
+    medians = {name: {cam: float(np.median(np.abs(e))) for cam, e in errs.items()} for name, errs in runs.items()}
+    print("median |registered − true depth| mm (bias removed):", json.dumps(medians))
+    for cam in runs["true"]:
+        assert abs(np.median(runs["true"][cam])) < 0.5, cam
+        assert medians["true"][cam] < medians["factory"][cam], cam
+    assert sum(medians["true"].values()) < 0.6 * sum(medians["factory"].values())
