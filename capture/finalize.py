@@ -7,14 +7,29 @@ camera) and the raw depth is registered to that undistorted colour camera with t
 depth intrinsics and depth→colour transform from session.json (:mod:`capture.register`). Both
 PNGs are written under a temporary name and renamed.
 
+With a calibration (``calibration=`` / ``--calibration``, a calibration.json from
+``station-calibrate rig``) the colour is undistorted with its colour lens to its
+``K_optimal`` and the depth registered with its depth lens and depth→colour; where it has no
+``depth`` or ``depth_to_color`` the unit's factory values are used and ``notes`` says so (see
+:mod:`capture.finalize_calibration`, also for calibrations made from the undistorted images).
+Then session.json gets ``"calibration": {"path", "digest", "camera_pose": {relpath: sha256}}``
+(path relative to the session when inside it; digest of the numbers used), later plain runs
+keep using that calibration, ``factory=True`` goes back; and the session's
+``camera_pose/<scene>`` files are written from it (lens, the K_optimal of the images, poses),
+the ones they replace kept as ``…before_calibration`` until ``factory=True`` puts them back.
+
 State and record: ``finalize.json`` beside session.json::
 
     {"format": "station-finalize", "format_version": 1,
      "state": "running" | "complete" | "incomplete",
      "params_digest": sha256 of the canonical JSON of "params",
+     "camera_digests": {cam: sha256 of "png", "register" and that camera's "params"},
      "params": {"png": {...}, "register": {...}, "cameras": {cam: {"lens", "K_optimal",
-                "factory"}}},
-     "calibration_source": {cam: "calibration.json" | "camera_pose/…" | "factory"},
+                "factory", and with a calibration where they differ from the factory's:
+                "depth", "depth_to_color", "undistort_to"}}},
+     "calibration_source": {cam: "calibration.json" | "camera_pose/…" | "factory" | the calibration},
+     "calibration": {"path", "digest", "camera_pose", "cameras": {cam: where its colour lens,
+                     depth lens and depth→colour came from}, "notes"}   (with a calibration only),
      "software": {"station", "opencv", "numpy"},
      "framesets": int, "camera_frames": int (journaled as delivered), "written": int,
      "missing": [{"camera", "n", "why"}, …]   (delivered, not written, with why),
@@ -22,13 +37,14 @@ State and record: ``finalize.json`` beside session.json::
      "spool_dropped": bool}
 
 It holds no clock times, so finalizing two copies of a session gives identical bytes
-(PNGs and finalize.json). A re-run with the same parameters skips each camera-frame whose two
-PNGs exist and are complete (header for the expected size and type, IEND chunk at the end) and
-re-makes only the absent or incomplete PNGs of the rest; a re-run with different parameters (a new calibration, another PNG level)
-first removes the PNGs of every frame it can re-make and re-does them all, so an interrupted
-run never leaves a tree mixing two calibrations (PNGs of frames whose spool is gone are left in
-place, and those frames are reported missing). PNGs are not fsynced: a file cut short by a power cut fails the completeness
-check and is re-made on the next run.
+(PNGs and finalize.json). A re-run skips each camera-frame of a camera whose digest is
+unchanged and whose two PNGs exist and are complete (header for the expected size and type,
+IEND chunk at the end), re-making only absent or incomplete PNGs; a camera whose digest
+changed (a recalibration of that camera, another PNG level for all) first has the PNGs of
+every frame it can re-make removed and re-done, so an interrupted run never leaves a camera
+mixing two calibrations (PNGs of frames whose spool is gone are left in place, and those
+frames are reported missing). PNGs are not fsynced: a file cut short by a power cut fails the
+completeness check and is re-made on the next run.
 
 The manifest state becomes "finalized" only when every journaled camera-frame was written.
 Frames the journal already marks unusable (a truncated JPEG, no depth image) and frames whose

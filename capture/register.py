@@ -1,7 +1,9 @@
 """From a Kinect's raw images to the dataset layout: undistort colour, register depth.
 
-Pure functions on arrays, driven by the factory calibration alone (no SDK), so a session can
-be finalized offline and again after a recalibration. Maps are cached per calibration because
+Pure functions on arrays, driven by a lens model and depth→colour transform alone (no SDK):
+the unit's factory calibration, or a calibration's (a ``FactoryCalibration`` built from
+calibration.json by :mod:`capture.finalize_calibration`), so a session can be finalized offline
+and again after a recalibration. Maps are cached per calibration because
 computing them costs more than applying them.
 """
 from __future__ import annotations
@@ -67,7 +69,8 @@ def register_depth(depth_mm: np.ndarray, factory: FactoryCalibration, K_color_ne
     depth_mm : ndarray of shape (H_d, W_d), uint16
         Raw depth in millimetres, 0 = no measurement.
     factory : FactoryCalibration
-        Depth intrinsics and the depth→colour transform (metres).
+        Depth intrinsics and the depth→colour transform (metres): the unit's factory values or
+        a calibration's (only ``depth`` and ``depth_to_color`` are read).
     K_color_new : ndarray of shape (3, 3)
         Intrinsics of the undistorted colour image.
     size_px : (width, height)

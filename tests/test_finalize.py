@@ -460,6 +460,8 @@ def test_sim_true_calibration_registers_closer_than_the_factory(sim_capture, tmp
         runs[name] = sim_registration_errors_mm(session, sim_capture, gt)
     medians = {name: {cam: float(np.median(np.abs(e))) for cam, e in errs.items()} for name, errs in runs.items()}
     print("median |registered − true depth| mm (bias removed):", json.dumps(medians))
+    print("signed median mm:", json.dumps({name: {cam: float(np.median(e)) for cam, e in errs.items()}
+                                           for name, errs in runs.items()}))
     for cam in runs["true"]:
         assert abs(np.median(runs["true"][cam])) < 0.5, cam
         assert medians["true"][cam] < medians["factory"][cam], cam
