@@ -193,9 +193,10 @@ def calibration_geometry(path: str | Path, session, rgbd_now: dict[str, CameraGe
         K_opt = _pinhole(c["K_optimal"], path, f"{where}.K_optimal")
         pose = c.get("world_to_camera")
         pose = None if pose is None else _rigid(pose, path, f"{where}.world_to_camera")
+        # "factory" (the unit's own values, copied) or what measured them: "ir", "planes", …
         source = c.get("depth_source", "factory")
-        if source not in ("calibrated", "factory"):
-            raise SessionError(f"{path}: {where}.depth_source must be 'calibrated' or 'factory', got {source!r}")
+        if not isinstance(source, str) or not source:
+            raise SessionError(f"{path}: {where}.depth_source must be a non-empty string, got {source!r}")
         sources = {"colour": str(path), "depth_source": source}
         if "depth" in c:
             if not isinstance(c["depth"], dict):

@@ -331,14 +331,22 @@ def test_recalibration_remakes_exactly_the_cameras_that_changed(tmp_path, make_s
     assert not list(made.path.rglob("*.before_calibration"))
 
 
-def test_calibration_without_depth_keys_keeps_the_factory_registration(tmp_path, make_session):
+def test_calibration_without_depth_keys_keeps_the_factory_registration(tmp_path, make_session, capsys):
+    from capture.cli import main
     made = _smooth_spool_depth(make_session(tmp_path, dataset=False))
     cal = _true_calibration(made)
     for c in cal["cameras"]:
         del c["depth"], c["depth_to_color"], c["depth_source"]
-    r = finalize(made.path, workers=1, progress=False, calibration=_write_cal(tmp_path / "c.json", cal))
-    assert r.sources["cam0"]["depth"] == r.sources["cam0"]["depth_to_color"] == "factory"
-    assert len(r.notes) == 2 and all("factory" in note and "c.json" in note for note in r.notes)
+    cal_path = _write_cal(tmp_path / "c.json", cal)
+    capsys.readouterr()
+    assert main(["finalize", str(made.path), "--calibration", str(cal_path), "--workers", "1", "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    r = json.loads(out)
+    assert r["calibration"] == str(cal_path.resolve()) and r["written"] == 6
+    assert r["sources"]["cam0"]["depth"] == r["sources"]["cam0"]["depth_to_color"] == "factory"
+    assert r["sources"]["cam0"]["colour"] == str(cal_path.resolve())
+    assert len(r["notes"]) == 2 and all("factory" in note and "c.json" in note for note in r["notes"])
+    assert err.count("factory depth and depth_to_color") == 2
     s = open_session(made.path)
     _, depth = s.read_spool("cam1", 2)
     np.testing.assert_array_equal(s.read_depth("cam1", 2), register_depth(
