@@ -610,6 +610,10 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
     notes: list[str] = []
     if cal_path is None:
         if factory and isinstance(session.manifest.get("calibration"), dict):
+            if previous is not None and previous.get("spool_dropped"):
+                raise SessionError(f"{state_path}: the spool was dropped after finalizing with "
+                                   f"{session.manifest['calibration'].get('path')}; the dataset frames cannot "
+                                   "be re-made with the factory calibration")
             notes += _forget_calibration(session)
             session = open_session(root)          # camera_pose/ may be gone: the colour lens with it
         geometry = factory_geometry(session)

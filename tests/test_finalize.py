@@ -179,6 +179,22 @@ def test_drop_spool_after_verifying_every_png(tmp_path, make_session):
         finalize(made.path, workers=1, progress=False, png_compression=6)
 
 
+def test_after_the_spool_is_dropped_only_the_same_calibration_runs(tmp_path, make_session):
+    made = make_session(tmp_path, dataset=False)
+    cal = _true_calibration(made)
+    cal_path = _write_cal(tmp_path / "cal.json", cal)
+    assert finalize(made.path, workers=1, progress=False, calibration=cal_path, drop_spool=True).spool_dropped
+    kept = {p: p.read_bytes() for p in made.path.rglob("*") if p.is_file()}
+    assert finalize(made.path, workers=1, progress=False).skipped == 6        # the recorded one: nothing to do
+    cal["cameras"][0]["depth_to_color"][0][3] += 0.001
+    _write_cal(cal_path, cal)
+    with pytest.raises(SessionError, match=r"spool was dropped.*\['cam0'\]"):
+        finalize(made.path, workers=1, progress=False, calibration=cal_path)
+    with pytest.raises(SessionError, match="spool was dropped.*factory"):
+        finalize(made.path, workers=1, progress=False, factory=True)
+    assert {p: p.read_bytes() for p in made.path.rglob("*") if p.is_file()} == kept
+
+
 def test_refuses_a_session_still_recording(tmp_path, make_session):
     made = make_session(tmp_path, dataset=False)
     manifest = json.loads((made.path / "session.json").read_text())
@@ -247,7 +263,12 @@ def test_calibration_registers_with_its_depth_lens_and_depth_to_color(tmp_path, 
     made = _smooth_spool_depth(make_session(tmp_path, dataset=False))
     cal = _true_calibration(made)
     cal_path = _write_cal(tmp_path / "calibration.json", cal)
+    pooled = tmp_path / "pooled"
+    shutil.copytree(made.path, pooled)
     r = finalize(made.path, workers=1, progress=False, calibration=cal_path)
+    assert finalize(pooled, workers=2, progress=False, calibration=cal_path).workers == 2   # the spawn pool path
+    for p in _pngs(made.path):
+        assert (pooled / p.relative_to(made.path)).read_bytes() == p.read_bytes(), p
 
     assert (r.written, r.skipped, r.finalized) == (6, 0, True)
     assert r.calibration == str(cal_path.resolve()) and len(r.calibration_digest) == 64
