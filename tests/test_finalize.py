@@ -341,7 +341,8 @@ def test_recalibration_remakes_exactly_the_cameras_that_changed(tmp_path, make_s
             assert after[p][2] == old[2], p            # cam1's colour did not change: same bytes
     s = open_session(made.path)
     for n in (1, 2, 3):
-        np.testing.assert_array_equal(s.read_depth("cam1", n), _expected_with(made.path, cal["cameras"][1], "cam1", n)[1])
+        _, reg = _expected_with(made.path, cal["cameras"][1], "cam1", n)
+        np.testing.assert_array_equal(s.read_depth("cam1", n), reg)
 
     # Back to the factory: the session is again exactly what a plain finalize makes of it.
     r = finalize(made.path, workers=1, progress=False, factory=True)
