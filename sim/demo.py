@@ -83,6 +83,10 @@ def record_and_finalize(world: Path, out: Path, frames: int) -> Path:
     # The simulator wrote its own dataset layout with the same factory calibration: the
     # recorded-then-finalized images must be the same pixels.
     a, b = open_session(session), open_session(world)
+    if b.manifest.get("calibration"):
+        print("[capture] (the simulator's capture is registered with the calibration now; the factory-finalized "
+              "images were compared on the first run)")
+        return session
     same = all(np.array_equal(a.read_rgb(c, n), b.read_rgb(c, n)) and
                np.array_equal(a.read_depth(c, n), b.read_depth(c, n))
                for c in a.camera_names for n in a.frame_numbers)
@@ -91,23 +95,60 @@ def record_and_finalize(world: Path, out: Path, frames: int) -> Path:
 
 
 def calibrate_rig(out: Path, frames: int, seed: int) -> Path:
-    """Calibrate the rig from a ChArUco board carried through the volume, and compare the
-    result with the simulator's true poses."""
+    """Calibrate the rig from a ChArUco take (colour and IR) and show what the calibration fixed:
+    per camera, the units' factory error beside what is left after calibrating."""
     from calibrate.cli import main as calibrate_main
-    from .scene import CHARUCO_SPEC
-    from .truth import calibration_errors
+    from .truth import calibration_errors, lens_errors
 
     sequence = synthesize(out, "charuco", frames, seed)
     calib_dir = out / "calibration"
-    if not (calib_dir / "calibration.json").exists():
-        if calibrate_main(["rig", "--images", str(sequence), "--board", CHARUCO_SPEC, "--out", str(calib_dir)]) != 0:
+    done = calib_dir / "calibration.json"
+    if not (done.exists() and done.stat().st_mtime > (sequence / "session.json").stat().st_mtime):
+        if calibrate_main(["rig", str(sequence), "--out", str(calib_dir)]) != 0:   # the board is the session's
             raise SystemExit("rig calibration failed")
-    print("[calibrate] against ground truth (poses relative to cam0; lenses from the session's factory "
-          "calibration, which the simulator makes exact):")
-    for cam, e in calibration_errors(calib_dir / "calibration.json", sequence).items():
-        print(f"  {cam}: rotation {e['rotation_deg']:.3f}°, camera centre {e['translation_mm']:.1f} mm, "
-              f"fx {e['fx_pct']:+.3f} %, cx {e['cx_px']:+.2f} px")
+    lens = lens_errors(sequence, done)
+    pose = calibration_errors(done, sequence)
+    print(f"[calibrate] against ground truth, factory → calibrated ({frames} framesets; poses relative to cam0):")
+    print(f"  {'camera':6} {'colour fx %':>17} {'colour cx px':>15} {'depth fx %':>17} {'depth cx px':>15} "
+          f"{'depth→colour ° / mm':>28} {'pose ° / mm':>13}")
+    for cam, e in lens.items():
+        f, c = e["factory"], e.get("calibrated", {})
+
+        def pair(what, key, fmt):
+            a = f[what][key]
+            b = c.get(what, {}).get(key)
+            return f"{a:{fmt}} → " + (f"{b:{fmt}}" if b is not None else "—".rjust(len(f'{a:{fmt}}')))
+        d2c_f, d2c_c = f["depth_to_color"], c.get("depth_to_color")
+        d2c = f"{d2c_f['deg']:.3f}/{d2c_f['mm']:.2f} → " + (f"{d2c_c['deg']:.3f}/{d2c_c['mm']:.2f}" if d2c_c else "—")
+        print(f"  {cam:6} {pair('color', 'fx_pct', '+.3f'):>17} {pair('color', 'cx_px', '+.2f'):>15} "
+              f"{pair('depth', 'fx_pct', '+.3f'):>17} {pair('depth', 'cx_px', '+.2f'):>15} {d2c:>28} "
+              f"{pose[cam]['rotation_deg']:.3f}/{pose[cam]['translation_mm']:.2f}")
     return calib_dir
+
+
+def reregister(capture: Path, calibration: Path) -> None:
+    """Finalize the capture again with the calibrated depth lenses and depth→colour, and show
+    how far each registration puts depth from the true surface."""
+    from capture.device import Intrinsics
+    from capture.finalize import finalize
+    from .truth import registration_surface_error_mm
+
+    cal_path = calibration / "calibration.json"
+    fin = finalize(capture, calibration=cal_path, progress=False)
+    print(f"[register] {capture} finalized again with {cal_path}: {fin.written} camera-frames re-made")
+    truth = {c["name"]: c for c in json.loads((capture / "ground_truth" / "cameras.json").read_text())["cameras"]}
+    cal = {c["name"]: c for c in json.loads(cal_path.read_text())["cameras"]}
+    print("[register] registered depth against the true surface (median mm; the frame's noise-free depth "
+          "through each registration — a perfect one gives 0):")
+    for cam, t in truth.items():
+        c = cal[cam]
+        err = {what: registration_surface_error_mm(capture, cam, Intrinsics.from_dict(src["depth"])
+                                                   if "width_px" in src["depth"] else
+                                                   Intrinsics(*src["depth"]["image_size"], np.asarray(src["depth"]["K"]),
+                                                              np.asarray(src["depth"]["dist"])),
+                                                   src["depth_to_color"])
+               for what, src in (("factory", t["factory"]), ("calibrated", c), ("perfect", t)) if "depth" in src}
+        print(f"  {cam}: " + ", ".join(f"{k} {v:.2f} mm" for k, v in err.items()))
 
 
 def align_rig(out: Path, capture: Path, calibration: Path) -> Path:
@@ -200,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     report = replay(capture)
     recorded = record_and_finalize(capture, out, args.frames)
     calibration = calibrate_rig(out, args.calib_frames, args.seed)
+    reregister(capture, calibration)
     aligned = align_rig(out, capture, calibration)
     processed = process_capture(out, capture, aligned, args.process_frames)
     description = describe(out, capture, aligned, processed, args.process_frames)

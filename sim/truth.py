@@ -8,7 +8,8 @@ import numpy as np
 
 from calibrate.camera import invert_pose, rotation_angle_deg
 
-__all__ = ["calibration_errors", "truth_calibration", "alignment_errors", "truth_mesh"]
+__all__ = ["calibration_errors", "truth_calibration", "alignment_errors", "truth_mesh", "lens_errors",
+           "registration_surface_error_mm"]
 
 
 def calibration_errors(calibration_json: Path, sim_session: Path) -> dict[str, dict[str, float]]:
@@ -34,13 +35,19 @@ def calibration_errors(calibration_json: Path, sim_session: Path) -> dict[str, d
 
 
 def truth_calibration(sim_session: Path) -> dict:
-    """A calibration.json of the simulator's true lenses and poses (world = the room)."""
+    """A calibration.json of the simulator's true lenses, depth→colour and poses (world = the
+    room). It describes a session's ``rgbd/`` only once finalize has registered it with this
+    calibration (``finalize(…, calibration=…)``): the simulator finalizes with the units'
+    factory calibration, as a capture is."""
     cams = json.loads((Path(sim_session) / "ground_truth" / "cameras.json").read_text())["cameras"]
     return {"format": "station-calibration", "world": "simulator room (ground truth)", "source": "ground truth",
             "cameras": [{"name": c["name"], "serial": c["serial"],
                          "image_size": [c["color"]["width_px"], c["color"]["height_px"]],
                          "K": c["color"]["K"], "dist": c["color"]["dist"], "K_optimal": c["K_optimal"],
-                         "world_to_camera": c["world_to_color"]} for c in cams],
+                         "world_to_camera": c["world_to_color"],
+                         "depth": {"image_size": [c["depth"]["width_px"], c["depth"]["height_px"]],
+                                   "K": c["depth"]["K"], "dist": c["depth"]["dist"]},
+                         "depth_to_color": c["depth_to_color"], "depth_source": "ground truth"} for c in cams],
             "depth_bias": {c["name"]: {"scale": c["depth_model"]["scale"], "offset_mm": c["depth_model"]["offset_mm"]}
                            for c in cams}}
 
@@ -83,3 +90,63 @@ def truth_mesh(sim_session: Path, n: int, *, frame: str = "room") -> tuple[np.nd
     elif frame != "room":
         raise ValueError(f"frame must be 'room' or 'mesh', got {frame!r}")
     return V, F
+
+
+def _lens_error(est: dict, true: dict) -> dict[str, float]:
+    K, Kt = np.asarray(est["K"]), np.asarray(true["K"])
+    return {"fx_pct": float((K[0, 0] / Kt[0, 0] - 1) * 100), "fy_pct": float((K[1, 1] / Kt[1, 1] - 1) * 100),
+            "cx_px": float(K[0, 2] - Kt[0, 2]), "cy_px": float(K[1, 2] - Kt[1, 2])}
+
+
+def _transform_error(est, true) -> dict[str, float]:
+    D = invert_pose(np.asarray(true)) @ np.asarray(est)
+    return {"deg": rotation_angle_deg(D[:3, :3]), "mm": float(np.linalg.norm(D[:3, 3]) * 1e3)}
+
+
+def lens_errors(sim_session: Path, calibration_json: Path | None = None) -> dict[str, dict]:
+    """Per camera, what the unit's factory calibration gets wrong and, with a calibration, what
+    is left after it: colour and depth lens (``color``/``depth``: fx, fy %, cx, cy px) and
+    depth→colour (``depth_to_color``: deg, mm), under ``factory`` and ``calibrated``."""
+    truth = json.loads((Path(sim_session) / "ground_truth" / "cameras.json").read_text())["cameras"]
+    cal = {}
+    if calibration_json is not None:
+        cal = {c["name"]: c for c in json.loads(Path(calibration_json).read_text())["cameras"]}
+    out = {}
+    for t in truth:
+        f = t["factory"]
+        row = {"factory": {"color": _lens_error(f["color"], t["color"]), "depth": _lens_error(f["depth"], t["depth"]),
+                           "depth_to_color": _transform_error(f["depth_to_color"], t["depth_to_color"])}}
+        c = cal.get(t["name"])
+        if c is not None:
+            row["calibrated"] = {"color": _lens_error(c, t["color"])}
+            if "depth" in c:
+                row["calibrated"]["depth"] = _lens_error(c["depth"], t["depth"])
+            if "depth_to_color" in c:
+                row["calibrated"]["depth_to_color"] = _transform_error(c["depth_to_color"], t["depth_to_color"])
+        out[t["name"]] = row
+    return out
+
+
+def registration_surface_error_mm(sim_session: Path, cam: str, depth, depth_to_color, n: int = 1,
+                                  *, step: int = 2) -> float:
+    """How far a registration puts depth from the true surface: the frame's noise-free true depth
+    (ground truth), back-projected through the depth lens ``depth`` (Intrinsics) and moved by
+    ``depth_to_color`` as the registration does, then placed in the room by the true colour
+    pose; the median distance to the true mesh, mm. A perfect registration gives 0, so
+    sensor noise and the depth bias, which every registration shares, are left out."""
+    import open3d as o3d
+    from .kinect import camera_rays
+    from .validate import gt_depth, smooth_mask
+
+    t = {c["name"]: c for c in json.loads((Path(sim_session) / "ground_truth" / "cameras.json").read_text())["cameras"]}[cam]
+    z = gt_depth(sim_session, cam, n, "depth")
+    rays, ok = camera_rays(depth)
+    sel = np.flatnonzero(ok & smooth_mask(z, 0.03).ravel())[::step]
+    P = rays[sel].astype(np.float64) * z.ravel()[sel, None]
+    T = invert_pose(np.asarray(t["world_to_color"])) @ np.asarray(depth_to_color)
+    P = P @ T[:3, :3].T + T[:3, 3]
+    V, F = truth_mesh(sim_session, n)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(P.astype(np.float32))).numpy()
+    return float(np.median(d) * 1e3)

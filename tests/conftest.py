@@ -177,8 +177,17 @@ def make_session():
 
 @pytest.fixture(scope="session")
 def sim_capture(tmp_path_factory):
-    """A two-frame synthetic capture session of the lab (seed 0), made once per test run."""
+    """A two-frame synthetic capture session of the lab (seed 0), made once per test run, and
+    finalized again with its true calibration: the dataset images a perfect calibration gives,
+    on which a later stage (alignment, processing, metrics) is judged alone. The units' factory
+    calibration is off by the simulator's typical error, as a real rig's is."""
+    import json
+    from capture.finalize import finalize
     from sim.make import make_session as make_sim
+    from sim.truth import truth_calibration
     out = tmp_path_factory.mktemp("sim") / "lab_capture"
     make_sim(out, sequence="capture", frames=2, seed=0, progress=False)
+    cal = out.parent / "truth_calibration.json"
+    cal.write_text(json.dumps(truth_calibration(out)))
+    finalize(out, calibration=cal, progress=False)
     return out
