@@ -31,6 +31,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="--rig sim: inject a fault (station-sim replay --help lists them)")
     r.add_argument("--config", help="--rig kinect: station config JSON (master serial, exposure, …)")
+    r.add_argument("--ir", action="store_true",
+                   help="also keep the depth camera's IR image of every frame (spool <n>_ir.npy; "
+                        "calibration takes need it); --rig sim: the source must have IR frames")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     v = sub.add_parser("recover", help="make a crashed recording consistent and finalizable",
@@ -70,8 +73,11 @@ def _rig(args):
             raise ValueError("--rig sim needs --source SESSION (a session to replay, e.g. from station-sim make)")
         from sim.replay import ReplayRig, parse_fault
         from .session import open_session
-        fps = (open_session(args.source).rig or None)
-        fps = fps.fps if fps is not None else 30.0
+        source = open_session(args.source)
+        if args.ir and not any(source.spool_ir_frames(c) for c in source.camera_names):
+            raise ValueError(f"{args.source}: --ir, but this session has no IR frames to replay "
+                             "(make one with `station-sim make … --ir`)")
+        fps = source.rig.fps if source.rig is not None else 30.0
         return ReplayRig(args.source, realtime=True, length=max(1, round(args.seconds * fps)),
                          faults=[parse_fault(f) for f in args.fault])
     if args.fault:
@@ -86,7 +92,7 @@ def _record(args) -> int:
     config = getattr(rig, "config", None)
     res = record(rig, args.session, seconds=args.seconds, name=args.name, scene=args.scene,
                  capture_settings=config.capture_settings() if config is not None else None,
-                 progress=not args.quiet)
+                 progress=not args.quiet, ir=args.ir)
     print(json.dumps({"session": str(res.session), "framesets": res.framesets, "complete": res.complete,
                       "dropped_by_host": res.dropped_by_host, "missing_per_camera": res.missing,
                       "seconds": round(res.seconds, 2), "spool_mb_per_s": round(res.spool_mb_per_s, 1),
@@ -139,6 +145,7 @@ def _info(args) -> int:
     for cam in s.camera_names:
         c = s.cameras[cam]
         summary["cameras"][cam] = {"serial": c.serial, "frames": len(s.camera_frames(cam)),
+                                   "ir_frames": len(s.spool_ir_frames(cam)),
                                    "calibration": str(c.source), "posed": c.world_to_camera is not None,
                                    "fx_px": round(float(c.optimal.K[0, 0]), 3)}
     json.dump(summary, sys.stdout, indent=1)

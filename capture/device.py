@@ -179,7 +179,9 @@ class CameraFrame:
     ``color`` is either the sensor's MJPEG bytes or a decoded H×W×3 uint8 BGR array;
     ``depth`` is uint16 millimetres on the grid named by ``depth_geometry`` (0 = no
     measurement). Either may be ``None`` when the device delivered only one image;
-    ``error`` says why when the frame is unusable (a corrupt image, say).
+    ``error`` says why when the frame is unusable (a corrupt image, say). ``ir`` is the depth
+    camera's infrared image (uint16, the depth camera's raw geometry, e.g. 576×640 for NFOV
+    unbinned; what pyk4a's ``capture.ir`` gives), or ``None`` when IR is not recorded.
     """
     camera: str
     color: bytes | np.ndarray | None
@@ -191,6 +193,7 @@ class CameraFrame:
     exposure_usec: int = 0
     temperature_c: float = float("nan")
     error: str | None = None
+    ir: np.ndarray | None = None
 
     @property
     def color_is_encoded(self) -> bool:
@@ -215,6 +218,9 @@ class Rig(Protocol):
 
     ``open()`` connects and returns what the rig is; iterating yields framesets until the
     source ends or ``close()`` is called. Rigs are context managers.
+
+    A rig that can deliver the depth camera's IR image has a boolean attribute ``ir``, set
+    before ``open()`` (:func:`capture.record.record` sets it from its own ``ir``).
     """
 
     def open(self) -> RigInfo: ...

@@ -33,7 +33,9 @@ pyk4a facts this relies on (pyk4a 1.5, checked against its source):
   consumer: the rig passes ``thread_safe=False`` (each thread uses its own device).
 - ``sync_jack_status`` is ``(sync_in_connected, sync_out_connected)``.
 - The power-line control takes the SDK's codes: 1 = 50 Hz, 2 = 60 Hz.
-- ``capture.color`` in MJPG is the compressed frame as a 1-D uint8 array.
+- ``capture.color`` in MJPG is the compressed frame as a 1-D uint8 array; ``capture.ir`` is the
+  depth camera's active-IR image, (H, W) uint16 in the depth mode's geometry (576×640 for
+  NFOV unbinned), delivered with every depth image.
 - ``color_system_timestamp_nsec`` is on the clock of ``time.perf_counter_ns()``, not
   ``time.time_ns()``; the rig maps it onto the station's host clock (``time.time_ns()``).
 - ``Calibration.get_extrinsic_parameters`` returns the translation in metres (pyk4a divides
@@ -110,6 +112,9 @@ class KinectConfig:
         How long auto exposure runs after start before the manual values are locked, s.
     capture_timeout_s : float
         A device that delivers nothing for this long is reported gone, s.
+    ir : bool
+        Keep the depth camera's IR image of every capture (``CameraFrame.ir``); calibration
+        takes need it to find the board in the depth camera. Costs 0.74 MB per camera-frame.
     """
     master_serial: str | None = None
     serials: tuple[str, ...] | None = None
@@ -121,6 +126,7 @@ class KinectConfig:
     powerline_hz: int = 50
     auto_exposure_settle_s: float = 1.0
     capture_timeout_s: float = 2.0
+    ir: bool = False
 
     def __post_init__(self):
         if self.master_serial is not None:
@@ -158,6 +164,8 @@ class KinectConfig:
             raise ValueError(f"auto_exposure_settle_s must be ≥ 0, got {self.auto_exposure_settle_s}")
         if not self.capture_timeout_s > 0:
             raise ValueError(f"capture_timeout_s must be > 0, got {self.capture_timeout_s}")
+        if not isinstance(self.ir, bool):
+            raise ValueError(f"ir must be true or false, got {self.ir!r}")
 
     @property
     def frame_period_usec(self) -> float:
@@ -167,7 +175,8 @@ class KinectConfig:
         """The settings a session manifest records (``SessionWriter(capture_settings=…)``)."""
         return {"exposure_usec": int(self.exposure_usec), "white_balance_k": int(self.white_balance_k),
                 "gain": int(self.gain), "powerline_hz": int(self.powerline_hz),
-                "depth_delay_step_usec": int(self.depth_delay_step_usec), "fps": int(self.fps)}
+                "depth_delay_step_usec": int(self.depth_delay_step_usec), "fps": int(self.fps),
+                "ir": bool(self.ir)}
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -267,6 +276,9 @@ class KinectRig:
         Captures that may wait for the consumer before new ones are dropped (and counted in
         ``host_dropped``); default two seconds of every camera's frames.
 
+    ``ir`` (default ``config.ir``) may be set before iterating: whether frames carry the IR
+    image (:func:`capture.record.record` sets it).
+
     Attributes (after :meth:`open`)
     -------------------------------
     info : RigInfo
@@ -286,6 +298,7 @@ class KinectRig:
         if not isinstance(config, KinectConfig):
             raise TypeError(f"config must be a KinectConfig, got {type(config).__name__}")
         self.config = config
+        self.ir = bool(config.ir)
         self._sleep = sleep
         self.info: RigInfo | None = None
         self.temperatures_c: dict[str, float] = {}
@@ -644,6 +657,15 @@ class KinectRig:
         if depth is None:
             errors.append("no depth image in the capture")
         color_bytes = None if color is None else np.asarray(color, dtype=np.uint8).tobytes()
+        ir = None
+        if self.ir and depth is not None:
+            raw_ir = capture.ir
+            if raw_ir is None:
+                # Still a usable colour + depth frame; the journal shows it lacks IR.
+                log.warning("%s: capture at %d µs has no IR image", d.label(), int(capture.depth_timestamp_usec))
+            else:
+                # Own the pixels: the SDK's buffer goes back to its pool with the capture.
+                ir = np.array(raw_ir, dtype=np.uint16, copy=True)
         host_nsec = self._host_nsec(getattr(capture, "color_system_timestamp_nsec", 0) if color is not None
                                     else getattr(capture, "depth_system_timestamp_nsec", 0))
         try:
@@ -658,7 +680,7 @@ class KinectRig:
             camera=d.name, color=color_bytes, depth=depth, depth_geometry=DepthGeometry.DEPTH_CAMERA,
             color_timestamp_usec=color_ts, depth_timestamp_usec=depth_ts, host_timestamp_nsec=host_nsec,
             exposure_usec=exposure_usec, temperature_c=d.temperature_c,
-            error="; ".join(errors) or None)
+            error="; ".join(errors) or None, ir=ir)
 
     def _host_nsec(self, system_nsec: int) -> int:
         """The SDK's system timestamp (perf_counter clock) on the host clock (time.time_ns)."""

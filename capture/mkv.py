@@ -7,6 +7,9 @@ src/record/internal/matroska_read.cpp):
   colour (other colour formats are decoded by FFmpeg to BGR);
 - the depth track (``K4A_DEPTH_TRACK``): 16-bit samples stored big-endian (``b16g``), which
   ``convert_block_to_image`` byte-swaps; here decoded to native uint16 millimetres;
+- the IR track (``K4A_IR_TRACK``), when the recording has one: the same big-endian 16-bit
+  format and the same block timestamps as depth (both come off one sensor read); kept as the
+  spool's IR image (``CameraFrame.ir``) of the capture whose depth has its timestamp;
 - timestamps: the SDK's device timestamp is ``block_timestamp / 1000 + start_timestamp_offset``
   with the offset from the ``K4A_START_OFFSET_NS`` tag, i.e. device µs = packet pts (µs) +
   K4A_START_OFFSET_NS / 1000. That offset is what lets two recordings be lined up;
@@ -14,7 +17,7 @@ src/record/internal/matroska_read.cpp):
   timestamps (depth shifted back by ``K4A_DEPTH_DELAY_NS``) are within half a frame period;
 - the factory calibration from the ``calibration.json`` attachment (the SDK's JSON), converted
   to OpenCV form for the recorded modes by :func:`kinect_calibration` (see there);
-- IR and IMU tracks are not imported (the station format has no place for them).
+- the IMU track is not imported (the station format has no place for it).
 
 Several files (a synchronised rig) are grouped into framesets by device timestamp: captures of
 different devices within half a frame period of each other form one frameset; a device without
@@ -171,6 +174,7 @@ class MkvCapture:
     color_timestamp_usec: int | None
     depth_timestamp_usec: int | None
     error: str | None = None
+    ir: np.ndarray | None = None
 
 
 @dataclass
@@ -221,6 +225,7 @@ def read_mkv(path: str | os.PathLike) -> MkvRecording:
             raise ValueError(f"{path}: not an Azure Kinect recording (no K4A_* tags)")
         color_s = _track(container, "K4A_COLOR_TRACK", "COLOR")
         depth_s = _track(container, "K4A_DEPTH_TRACK", "DEPTH")
+        ir_s = _track(container, "K4A_IR_TRACK", "IR")
         if color_s is None or depth_s is None:
             raise ValueError(f"{path}: needs both a colour and a depth track "
                              f"(colour {'found' if color_s else 'absent'}, depth {'found' if depth_s else 'absent'})")
@@ -248,8 +253,8 @@ def read_mkv(path: str | os.PathLike) -> MkvRecording:
         if role is None:
             raise ValueError(f"{path}: unknown K4A_WIRED_SYNC_MODE {tags.get('K4A_WIRED_SYNC_MODE')!r}")
         dw, dh = factory.depth.size
-        color_pk, depth_pk = [], []
-        for pkt in container.demux(color_s, depth_s):
+        color_pk, depth_pk, ir_pk = [], [], {}
+        for pkt in container.demux(*(s for s in (color_s, depth_s, ir_s) if s is not None)):
             if pkt.size == 0 or pkt.pts is None:
                 continue                        # the demuxer's end-of-stream flush packets
             usec = int(Fraction(pkt.pts) * pkt.time_base * 1_000_000) + start_usec
@@ -260,14 +265,23 @@ def read_mkv(path: str | os.PathLike) -> MkvRecording:
                     frames = color_s.codec_context.decode(pkt)
                     img = frames[0].to_ndarray(format="bgr24") if frames else None
                     color_pk.append((usec, img, None if img is not None else f"{fmt} colour did not decode"))
-            else:
+            elif pkt.stream.index == depth_s.index:
                 data = bytes(pkt)
                 if len(data) != dw * dh * 2:
                     depth_pk.append((usec, None, f"depth block is {len(data)} bytes, expected {dw}×{dh}×2"))
                 else:
                     depth_pk.append((usec, np.frombuffer(data, ">u2").reshape(dh, dw).astype(np.uint16), None))
+            else:
+                data = bytes(pkt)
+                # An IR block of another size has no pixel grid we know: the capture goes
+                # without IR rather than failing the import of its colour and depth.
+                if len(data) == dw * dh * 2:
+                    ir_pk[usec] = np.frombuffer(data, ">u2").reshape(dh, dw).astype(np.uint16)
     period = 1e6 / fps
     captures = _pair(color_pk, depth_pk, depth_delay, period)
+    for cap in captures:
+        if cap.depth_timestamp_usec is not None:
+            cap.ir = ir_pk.get(cap.depth_timestamp_usec)
     return MkvRecording(path, str(tags.get("K4A_DEVICE_SERIAL_NUMBER", "")), role, depth_delay, sub_delay,
                         start_usec, fps, fmt, res, depth_mode, factory,
                         hashlib.sha256(raw_cal).hexdigest(), captures,
@@ -338,7 +352,7 @@ def _framesets(recs: list[MkvRecording], names: list[str], period_usec: float) -
                 name, cap.color, cap.depth, DepthGeometry.DEPTH_CAMERA,
                 cap.color_timestamp_usec if cap.color_timestamp_usec is not None else 0,
                 cap.depth_timestamp_usec if cap.depth_timestamp_usec is not None else 0,
-                0, error=cap.error)
+                0, error=cap.error, ir=cap.ir)
         out.append(FrameSet(len(out), frames, missing))
         i += 1
     return out
@@ -400,6 +414,7 @@ def import_mkv(files: Sequence[str | os.PathLike], session_dir: str | os.PathLik
         "fps": first.fps,
         "host_timestamps": "unknown: an MKV records device timestamps only; host_timestamp_nsec is 0",
         "exposure": "not recorded in the MKV; exposure_usec is 0",
+        "ir": any(c.ir is not None for r in recs for c in r.captures),
     }
     nm = name or out.name
     with SessionWriter(out, rig, name=nm, scene=scene or nm, capture_settings=settings, fsync=False) as w:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from .device import FrameSet, Rig, RigInfo
 from .health import check_sync
-from .session import SessionWriter, _read_journal, _read_manifest, _rig_from_manifest, open_session
+from .session import SessionError, SessionWriter, _read_journal, _read_manifest, _rig_from_manifest, open_session
 
 __all__ = ["record", "recover", "RecordResult", "RecoverResult", "planned_bytes", "DiskFull",
            "BYTES_PER_CAMERA_FRAME"]
@@ -26,6 +26,8 @@ __all__ = ["record", "recover", "RecordResult", "RecoverResult", "planned_bytes"
 #: What one camera-frame costs in the spool: MJPEG 1080p (~0.4 MB at the Kinect's quality)
 #: plus raw NFOV depth (640×576×2 = 0.74 MB), with a margin.
 BYTES_PER_CAMERA_FRAME = 1_400_000
+#: And the raw NFOV IR image when it is kept (640×576×2).
+IR_BYTES_PER_CAMERA_FRAME = 737_280
 
 
 class DiskFull(OSError):
@@ -49,8 +51,9 @@ class RecordResult:
         return self.spool_bytes / 1e6 / self.seconds if self.seconds > 0 else 0.0
 
 
-def planned_bytes(info: RigInfo, seconds: float) -> int:
-    return int(seconds * info.fps * len(info.cameras) * BYTES_PER_CAMERA_FRAME)
+def planned_bytes(info: RigInfo, seconds: float, *, ir: bool = False) -> int:
+    per_frame = BYTES_PER_CAMERA_FRAME + (IR_BYTES_PER_CAMERA_FRAME if ir else 0)
+    return int(seconds * info.fps * len(info.cameras) * per_frame)
 
 
 def _check_disk(root: Path, need: int) -> None:
@@ -65,7 +68,7 @@ def _check_disk(root: Path, need: int) -> None:
 
 def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, scene: str = "session",
            capture_settings: dict | None = None, queue_seconds: float = 2.0, progress: bool = True,
-           check_disk: bool = True, stop_event: threading.Event | None = None) -> RecordResult:
+           check_disk: bool = True, stop_event: threading.Event | None = None, ir: bool = False) -> RecordResult:
     """Record ``seconds`` of framesets from ``rig`` into a new session at ``session_dir``.
 
     Raises :class:`DiskFull` (after closing the session cleanly) when the disk fills, and
@@ -74,15 +77,24 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
     ``stop_event``, when given and set from another thread (the GUI's Stop button), ends the
     recording early as Ctrl-C does: the rig is read no further, every frameset already read is
     written, and ``stop_reason`` says the operator stopped it.
+
+    ``ir`` keeps the depth camera's IR image of every frame (spool ``<n>_ir.npy``, journal
+    ``files.ir``); a rig with an ``ir`` attribute is told before it opens. Without it, IR a rig
+    delivers anyway is not written, so the session holds exactly what was asked for.
+    ``capture_settings["ir"]`` records the choice.
     """
     from tqdm import tqdm
 
     root = Path(session_dir)
+    ir = bool(ir)
+    if hasattr(rig, "ir"):
+        rig.ir = ir
     info = rig.open()
     target = max(1, int(round(seconds * info.fps)))
     if check_disk:
-        _check_disk(root, planned_bytes(info, seconds))
+        _check_disk(root, planned_bytes(info, seconds, ir=ir))
     settings = dict(capture_settings or {})
+    settings["ir"] = ir
     settings.setdefault("fps", info.fps)
     settings.setdefault("depth_delays_usec", {c.name: c.depth_delay_off_color_usec for c in info.cameras})
     q: queue.Queue = queue.Queue(maxsize=max(2, int(queue_seconds * info.fps)))
@@ -127,6 +139,9 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
 
     def journal(fs: FrameSet) -> None:
         nonlocal written, complete, spool_bytes
+        if not ir:
+            for f in fs.frames.values():
+                f.ir = None
         sync = check_sync(fs, info) if len(fs.frames) > 1 else None
         entry = writer.append(fs, notes={"sync_problems": list(sync.problems)} if sync is not None and not sync else None)
         written += 1
@@ -135,7 +150,7 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
             missing[cam] = missing.get(cam, 0) + 1
         for cam, f in fs.frames.items():
             spool_bytes += (len(f.color) if f.color_is_encoded else getattr(f.color, "nbytes", 0)) + \
-                getattr(f.depth, "nbytes", 0)
+                getattr(f.depth, "nbytes", 0) + getattr(f.ir, "nbytes", 0)
         bar.update()
 
     try:
@@ -224,6 +239,8 @@ def recover(session_dir) -> RecoverResult:
         for cam, entry in r.get("cameras", {}).items():
             try:
                 color, depth = session.read_spool(cam, r["index"])
+                if (entry.get("files") or {}).get("ir") and session.read_spool_ir(cam, r["index"]) is None:
+                    raise SessionError(f"{root / entry['files']['ir']}: journaled IR file is missing")
             except (OSError, ValueError) as e:
                 unreadable.append(f"frameset {r['index']} {cam}: {e}")
                 continue

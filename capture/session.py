@@ -11,6 +11,7 @@ station's own files::
     ├── session.json        manifest (format "station-session", version 1)
     ├── frames.jsonl        journal, one JSON line per frameset, fsynced as written
     ├── spool/cam<k>/<n>_color.jpg|png, <n>_depth.npy   what the sensor delivered, verbatim
+    │                   <n>_ir.npy    the depth camera's IR image (uint16), when recorded
     └── calibration.json    written by the calibration stage; only read here
 
 ``session.json``::
@@ -27,7 +28,8 @@ station's own files::
      "cameras": {"cam0": {"color_timestamp_usec", "depth_timestamp_usec",
                           "host_timestamp_nsec", "exposure_usec", "temperature_c" (null if
                           unknown), "depth_geometry", "files": {"color": relpath | null,
-                          "depth": relpath | null}, "error": why (only if unusable)}, …},
+                          "depth": relpath | null, "ir": relpath (only when IR was
+                          recorded)}, "error": why (only if unusable)}, …},
      "missing": {"cam2": why}}
 
 Frame numbers ``n`` start at 1, are not zero-padded and are sorted numerically. A published
@@ -85,6 +87,7 @@ _RGB_RE = re.compile(r"^(\d+)\.png$")
 _DEPTH_RE = re.compile(r"^(\d+)_depth\.png$")
 _SPOOL_COLOR_RE = re.compile(r"^(\d+)_color\.(jpg|png)$")
 _SPOOL_DEPTH_RE = re.compile(r"^(\d+)_depth\.npy$")
+_SPOOL_IR_RE = re.compile(r"^(\d+)_ir\.npy$")
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -108,6 +111,10 @@ def _spool_color_relpath(cam: str, n: int, ext: str) -> str:
 
 def _spool_depth_relpath(cam: str, n: int) -> str:
     return f"spool/{cam}/{int(n)}_depth.npy"
+
+
+def _spool_ir_relpath(cam: str, n: int) -> str:
+    return f"spool/{cam}/{int(n)}_ir.npy"
 
 
 def _numbered(directory: Path, pattern: re.Pattern) -> dict[int, Path]:
@@ -444,6 +451,10 @@ class Session:
         d = self.root / "spool" / self._check_cam(cam)
         return sorted(set(_numbered(d, _SPOOL_COLOR_RE)) | set(_numbered(d, _SPOOL_DEPTH_RE)))
 
+    def spool_ir_frames(self, cam: str) -> list[int]:
+        """Frame numbers with a spooled IR image for ``cam``, sorted numerically."""
+        return sorted(_numbered(self.root / "spool" / self._check_cam(cam), _SPOOL_IR_RE))
+
     @property
     def has_spool(self) -> bool:
         """Whether any camera has spooled frames (the raw record of a station capture)."""
@@ -480,6 +491,25 @@ class Session:
         if color is None and depth is None:
             raise SessionError(f"{d}: no spooled colour or depth for frame {n}")
         return color, depth
+
+    def read_spool_ir(self, cam: str, n: int) -> np.ndarray | None:
+        """Frame ``n``'s IR image of ``cam``: (H, W) uint16 in the depth camera's raw geometry
+        (the rig's factory depth lens size), or None when that frame has no IR recorded."""
+        path = self.root / _spool_ir_relpath(self._check_cam(cam), n)
+        if not path.exists():
+            return None
+        try:
+            ir = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:
+            raise SessionError(f"{path}: not a readable .npy file ({e})") from None
+        if ir.dtype != np.uint16 or ir.ndim != 2:
+            raise SessionError(f"{path}: {ir.dtype} {ir.shape}, expected a 2-D uint16 IR image")
+        if self.rig is not None:
+            w, h = self.rig.camera(cam).factory.depth.size
+            if ir.shape != (h, w):
+                raise SessionError(f"{path}: IR image is {ir.shape[1]}×{ir.shape[0]} px but {cam}'s "
+                                   f"depth camera is {w}×{h} px")
+        return ir
 
 
 def _imread(path: Path) -> np.ndarray:
@@ -791,6 +821,19 @@ class SessionWriter:
                                    f"{depth.dtype} {depth.shape}, expected (H, W) uint16 mm")
             files["depth"] = _spool_depth_relpath(cam, n)
             _atomic_write_bytes(self.root / files["depth"], _npy_bytes(depth), fsync=self.fsync)
+        if frame.ir is not None:
+            ir = np.asarray(frame.ir)
+            if ir.dtype != np.uint16 or ir.ndim != 2:
+                raise SessionError(f"{self.root / 'spool' / cam}: frame {n} IR is "
+                                   f"{ir.dtype} {ir.shape}, expected (H, W) uint16")
+            # IR and depth come off the same sensor: other sizes mean a backend bug, and a
+            # reader could not tell which image is wrong.
+            if (frame.depth is not None and frame.depth_geometry == DepthGeometry.DEPTH_CAMERA
+                    and ir.shape != np.shape(frame.depth)):
+                raise SessionError(f"{self.root / 'spool' / cam}: frame {n} IR is {ir.shape[1]}×{ir.shape[0]} px "
+                                   f"but its depth is {np.shape(frame.depth)[1]}×{np.shape(frame.depth)[0]} px")
+            files["ir"] = _spool_ir_relpath(cam, n)
+            _atomic_write_bytes(self.root / files["ir"], _npy_bytes(ir), fsync=self.fsync)
         entry = {
             "color_timestamp_usec": int(frame.color_timestamp_usec),
             "depth_timestamp_usec": int(frame.depth_timestamp_usec),

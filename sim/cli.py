@@ -26,6 +26,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="how far each unit's reported factory calibration is from its true lenses and "
                         "depth→colour: typical ≈ σ 0.2 %% focal, 1.5 px principal point, 0.1° / 2 mm "
                         "depth→colour; bad: one unit 0.6 %% focal and 0.5° / 1 cm (default typical)")
+    m.add_argument("--ir", action=argparse.BooleanOptionalAction, default=None,
+                   help="spool the depth camera's IR image of every frame (default: on for charuco/checker, "
+                        "which are calibration takes; off for capture)")
     m.add_argument("--workers", type=int, default=None, help="parallel render processes (default: all cores)")
     m.add_argument("--quiet", action="store_true", help="no progress bar")
     r = sub.add_parser("replay", help="play a session through the rig interface and report what the rig saw",
@@ -49,7 +52,7 @@ def _make(args) -> int:
         raise ValueError(f"--actors must be 0–4, got {args.actors}")
     res = make_session(args.out, scene=args.scene, sequence=args.sequence, frames=args.frames, seed=args.seed,
                        n_actors=args.actors, workers=args.workers, progress=not args.quiet,
-                       factory_error=args.factory_error)
+                       factory_error=args.factory_error, ir=args.ir)
     print(f"wrote {res.n_frames} framesets ({res.sequence}) to {res.root} in {res.seconds:.1f} s")
     return 0
 

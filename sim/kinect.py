@@ -19,7 +19,8 @@ from capture.device import CameraInfo, FactoryCalibration, Intrinsics, Role, dep
 
 from .scene import CAPTURE_CENTER_M
 
-__all__ = ["SimCamera", "DepthModel", "make_rig", "color_sensor", "depth_sensor", "factory_report",
+__all__ = ["SimCamera", "DepthModel", "IRModel", "make_rig", "color_sensor", "depth_sensor", "ir_sensor",
+           "ir_to_gray8", "factory_report",
            "FACTORY_ERRORS", "NOMINAL_COLOR", "NOMINAL_DEPTH", "NOMINAL_DEPTH_TO_COLOR", "DEPTH_RANGE_M"]
 
 NOMINAL_COLOR = Intrinsics(1920, 1080, np.array([[917.7, 0, 959.2], [0, 917.9, 549.5], [0, 0, 1]]),
@@ -52,6 +53,25 @@ class DepthModel:
         return dict(self.__dict__)
 
 
+@dataclass(frozen=True)
+class IRModel:
+    """The depth camera's active-IR image: the illuminator sits beside the lens, so a surface
+    of IR albedo a at range r, lit at incidence θ, gives ``gain·a·|cos θ|/r² + ambient·a``
+    counts, plus shot noise (``dn_per_electron``) and read noise, rounded, saturating at 65535.
+
+    The gain is set from the real NFOV recording in ../shared/data/real/azure_kinect: its IR
+    counts × z² are 450–800 (median per 0.5 m depth band, mixed room surfaces at 0.5–2.5 m),
+    i.e. ~1500 for a white surface head-on at 1 m.
+    """
+    gain_dn_m2: float = 1500.0
+    ambient_dn: float = 6.0
+    dn_per_electron: float = 1.0
+    read_noise_dn: float = 3.0
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
 @dataclass
 class SimCamera:
     """One simulated unit. ``truth`` is its real lenses and depth→colour (what the images are
@@ -60,6 +80,7 @@ class SimCamera:
     world_to_color: np.ndarray
     depth_model: DepthModel = field(default_factory=DepthModel)
     truth: FactoryCalibration | None = None
+    ir_model: IRModel = field(default_factory=IRModel)
 
     def __post_init__(self):
         if self.truth is None:
@@ -274,3 +295,41 @@ def depth_sensor(z_true_m: np.ndarray, cos_incidence: np.ndarray, albedo: np.nda
     valid &= albedo >= model.min_albedo
     out = np.where(valid, np.round(meas * 1e3), 0)
     return np.clip(out, 0, 65535).astype(np.uint16)
+
+
+def ir_sensor(range_m: np.ndarray, cos_incidence: np.ndarray, albedo: np.ndarray, model: IRModel,
+              rng: np.random.Generator, lit: np.ndarray | None = None) -> np.ndarray:
+    """Range along each pixel's ray (H, W) in metres, incidence cosine and IR albedo → the depth
+    camera's IR image, uint16 counts (see :class:`IRModel`).
+
+    ``lit`` (H, W) bool marks pixels that see a surface; the others (no hit, or outside the
+    lens's valid field) read 0, as the real sensor's corners outside its illumination do.
+    Noise is drawn after the signal, so it is the only use of ``rng``.
+    """
+    r = np.asarray(range_m, np.float64)
+    ok = np.isfinite(r) & (r > 0) if lit is None else (np.asarray(lit, bool) & np.isfinite(r) & (r > 0))
+    a = np.clip(np.asarray(albedo, np.float64), 0, 1)
+    r2 = np.where(ok, r, 1.0) ** 2
+    signal = np.where(ok, model.gain_dn_m2 * a * np.abs(cos_incidence) / r2 + model.ambient_dn * a, 0.0)
+    sigma = np.sqrt(signal * model.dn_per_electron + model.read_noise_dn ** 2)
+    counts = np.round(signal + sigma * rng.standard_normal(signal.shape))
+    return np.where(ok, np.clip(counts, 0, 65535), 0).astype(np.uint16)
+
+
+def ir_to_gray8(ir: np.ndarray, *, low_pct: float = 1.0, high_pct: float = 99.0) -> np.ndarray:
+    """A 16-bit IR image → 8-bit grey for detectors: a linear stretch between the
+    ``low_pct`` and ``high_pct`` percentiles of the pixels that read anything (> 0).
+
+    Percentiles, not the range: IR counts span 0–65535 with a few saturated glints, and a
+    near board may read 3000 while the room reads 100, so a fixed shift would leave the
+    pattern in a handful of grey levels. Pure; an image with no signal gives all zeros.
+    """
+    ir = np.asarray(ir)
+    if ir.ndim != 2:
+        raise ValueError(f"ir_to_gray8: expected an (H, W) IR image, got shape {ir.shape}")
+    signal = ir[ir > 0]
+    if signal.size == 0:
+        return np.zeros(ir.shape, np.uint8)
+    lo, hi = np.percentile(signal, [low_pct, high_pct])
+    scale = 255.0 / max(float(hi - lo), 1.0)
+    return np.clip((ir.astype(np.float32) - lo) * scale, 0, 255).astype(np.uint8)

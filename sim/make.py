@@ -3,7 +3,8 @@ ground truth.
 
 Layout of OUT:
 - the session: ``session.json``, ``frames.jsonl``, ``spool/`` (MJPEG colour + raw depth, as
-  recorded), ``rgbd/`` (the dataset layout, finalized with the factory calibration);
+  recorded, and the depth camera's IR image ``<n>_ir.npy`` when ``ir``), ``rgbd/`` (the dataset
+  layout, finalized with the factory calibration);
 - ``photogrammetry/<scene>/<scene>.obj|.mtl|.png``: the static room in its own frame;
 - ``ground_truth/``: ``sim.json`` (what was made, units), ``cameras.json`` (true colour and
   depth lenses, depth→colour, world→colour and world→depth poses, depth bias, and under
@@ -36,7 +37,7 @@ from capture.session import SessionWriter, write_camera_pose
 from .export import write_ply, write_textured_obj
 from .world import SimWorld
 
-__all__ = ["make_session", "GT_DEPTH_UNIT_M", "SIM_EPOCH_USEC", "MakeResult"]
+__all__ = ["make_session", "default_ir", "GT_DEPTH_UNIT_M", "SIM_EPOCH_USEC", "MakeResult"]
 
 #: Ground-truth depth PNGs store z in units of 0.2 mm (range 13.1 m, the room's diagonal fits).
 GT_DEPTH_UNIT_M = 0.0002
@@ -62,21 +63,27 @@ def _gt_depth_png(z_m: np.ndarray) -> np.ndarray:
 
 _WORLD: SimWorld | None = None
 _OUT: Path | None = None
+_IR = False
 
 
-def _init_worker(world: SimWorld, out: Path) -> None:
-    global _WORLD, _OUT
-    _WORLD, _OUT = world, out
+def _init_worker(world: SimWorld, out: Path, ir: bool = False) -> None:
+    global _WORLD, _OUT, _IR
+    _WORLD, _OUT, _IR = world, out, ir
     cv2.setNumThreads(1)     # the workers already fill the cores
 
 
 def _frame_job(n: int):
-    return render_frame(_WORLD, _OUT, n)
+    return render_frame(_WORLD, _OUT, n, ir=_IR)
 
 
-def render_frame(world: SimWorld, out: Path, n: int):
+def default_ir(sequence: str) -> bool:
+    """Board sequences are calibration takes, which keep IR; a capture does not."""
+    return sequence != "capture"
+
+
+def render_frame(world: SimWorld, out: Path, n: int, *, ir: bool = False):
     """Render frame n, write its ground truth, return the frameset and dataset images."""
-    rendered = world.render(n)
+    rendered = world.render(n, ir=ir)
     period_usec = 1e6 / world.fps
     colour_ts = SIM_EPOCH_USEC + int(round((n - 1) * period_usec))
     frames, dataset = {}, {}
@@ -96,7 +103,7 @@ def render_frame(world: SimWorld, out: Path, n: int):
             camera=cam.info.name, color=r.color_jpeg, depth=r.depth_mm,
             depth_geometry=DepthGeometry.DEPTH_CAMERA, color_timestamp_usec=colour_ts,
             depth_timestamp_usec=colour_ts + cam.info.depth_delay_off_color_usec,
-            host_timestamp_nsec=host, exposure_usec=8000, temperature_c=31.5 + 0.1 * k)
+            host_timestamp_nsec=host, exposure_usec=8000, temperature_c=31.5 + 0.1 * k, ir=r.ir)
     mesh = world.mesh_at(n)
     write_ply(out / "ground_truth" / "mesh" / f"{n}.ply", mesh.vertices, mesh.triangles)
     return FrameSet(n, frames), dataset
@@ -108,16 +115,20 @@ def rig_info(world: SimWorld) -> RigInfo:
 
 def make_session(out: str | os.PathLike, *, scene: str = "lab", sequence: str = "capture", frames: int = 10,
                  seed: int = 0, n_actors: int | None = None, workers: int | None = None,
-                 progress: bool = True, factory_error: str = "typical") -> MakeResult:
+                 progress: bool = True, factory_error: str = "typical", ir: bool | None = None) -> MakeResult:
     """Write a synthetic session and its ground truth to ``out`` (must not exist or be empty).
 
     ``factory_error`` ('none', 'typical', 'bad'; :func:`sim.kinect.factory_report`) is how far
     the calibration the units report is from their true one; the images are rendered through
     the true lenses and finalized with the reported calibration, as a real capture is.
+    ``ir`` spools the depth camera's IR image of every frame (default: on for the board
+    sequences, which are calibration takes, off for a capture); session.json's
+    ``capture.ir`` says which.
     """
 
     t0 = time.perf_counter()
     out = Path(out)
+    ir = default_ir(sequence) if ir is None else bool(ir)
     world = SimWorld.create(scene=scene, sequence=sequence, n_frames=frames, seed=seed, n_actors=n_actors,
                             factory_error=factory_error)
     for cam in world.cameras:          # computed once here, pickled to each worker
@@ -125,7 +136,8 @@ def make_session(out: str | os.PathLike, *, scene: str = "lab", sequence: str = 
     rig = rig_info(world)
     name = f"{scene}_{sequence}_seed{seed}"
     settings = {"exposure_usec": 8000, "white_balance_k": 4500, "gain": 128, "powerline_hz": 50,
-                "depth_delay_step_usec": 160, "fps": world.fps, "sim": {"seed": seed, "sequence": sequence}}
+                "depth_delay_step_usec": 160, "fps": world.fps, "ir": ir,
+                "sim": {"seed": seed, "sequence": sequence}}
     with SessionWriter(out, rig, name=name, scene=scene, capture_settings=settings,
                        clock=lambda: SIM_CREATED_UTC) as writer:
         _write_static_truth(out, world, scene)
@@ -133,10 +145,10 @@ def make_session(out: str | os.PathLike, *, scene: str = "lab", sequence: str = 
         jobs = range(1, frames + 1)
         bar = tqdm(total=frames, desc=f"sim {sequence}", unit="frameset", disable=not progress)
         if workers == 1:
-            results = (render_frame(world, out, n) for n in jobs)
+            results = (render_frame(world, out, n, ir=ir) for n in jobs)
             pool = None
         else:
-            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(world, out))
+            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(world, out, ir))
             results = pool.imap(_frame_job, jobs)
         try:
             for frameset, dataset in results:

@@ -5,7 +5,8 @@
 
 - a station session with a spool: colour is the sensor's MJPEG bytes (or the decoded array the
   recording rig delivered) and depth the raw uint16 image in ``DepthGeometry.DEPTH_CAMERA``
-  (or whatever geometry the journal records);
+  (or whatever geometry the journal records); the IR image too, for frames that have one
+  (``CameraFrame.ir``; unless ``ir=False``);
 - a published SceneHub4D scene, or a session without a spool: colour is the decoded BGR array
   of ``rgbd/…/rgb`` and depth ``trans_depth``, already registered and undistorted
   (``DepthGeometry.COLOR_UNDISTORTED``).
@@ -150,6 +151,9 @@ class ReplayRig:
     length : int, optional
         Play this many framesets, numbered 1…length, cycling through the source frames (a
         long recording from a short session); faults and timestamps follow the output numbers.
+    ir : bool
+        Deliver the spooled IR image of frames that have one (default); False leaves
+        ``CameraFrame.ir`` None and does not read the files. May be changed before :meth:`open`.
 
     Notes
     -----
@@ -169,7 +173,7 @@ class ReplayRig:
                  fps: float | None = None, color_jitter_usec: int = 2,
                  host_latency_usec: float = 3000.0, host_jitter_usec: float = 500.0,
                  start_timestamp_usec: int = 1_000_000, host_start_nsec: int | None = None,
-                 length: int | None = None):
+                 length: int | None = None, ir: bool = True):
         if not speed > 0:
             raise ValueError(f"speed must be > 0, got {speed}")
         if fps is not None and not fps > 0:
@@ -194,6 +198,7 @@ class ReplayRig:
         if length is not None and length < 1:
             raise ValueError(f"length must be ≥ 1, got {length}")
         self.length = length
+        self.ir = bool(ir)
         self.info: RigInfo | None = None
         self._open = False
 
@@ -376,8 +381,11 @@ class ReplayRig:
     def _camera_frame(self, cam: str, k: int, n: int, color_ts: int) -> CameraFrame:
         info = self.info.camera(cam)
         src = self._source_frame(n)
+        ir = None
         if self._from_spool:
             color, depth = self._session.read_spool(cam, src)
+            if self.ir:
+                ir = self._session.read_spool_ir(cam, src)
             entry = self._journal.get((src, cam), {})
             geometry = DepthGeometry(entry.get("depth_geometry", DepthGeometry.DEPTH_CAMERA.value))
             exposure_usec = int(entry.get("exposure_usec") or self._default_exposure_usec())
@@ -397,7 +405,7 @@ class ReplayRig:
             color_timestamp_usec=color_ts,
             depth_timestamp_usec=color_ts + int(info.depth_delay_off_color_usec),
             host_timestamp_nsec=self._host_timestamp_nsec(cam, k, n),
-            exposure_usec=exposure_usec, temperature_c=temperature_c)
+            exposure_usec=exposure_usec, temperature_c=temperature_c, ir=ir)
 
     def _default_exposure_usec(self) -> int:
         manifest = self._session.manifest or {}

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .kinect import SimCamera, camera_rays, color_sensor, depth_sensor, make_rig
+from .kinect import SimCamera, camera_rays, color_sensor, depth_sensor, ir_sensor, make_rig
 from .render import RaycastRenderer, shade
 from .scene import CAPTURE_CENTER_M, LabScene, build_lab
 
@@ -23,6 +23,7 @@ class RenderedCamera:
     depth_mm: np.ndarray                 # (576, 640) uint16, depth-camera geometry
     true_depth_color_m: np.ndarray       # (1080, 1920) float32 z, raw (distorted) colour geometry, inf = none
     true_depth_depthcam_m: np.ndarray    # (576, 640) float32 z, depth-camera geometry, inf = none
+    ir: np.ndarray | None = None         # (576, 640) uint16 active-IR counts, depth-camera geometry
 
 
 @dataclass
@@ -70,9 +71,10 @@ class SimWorld:
             self._rays[key] = camera_rays(intr)
         return self._rays[key]
 
-    def render(self, n: int, cameras: list[str] | None = None) -> dict[str, RenderedCamera]:
+    def render(self, n: int, cameras: list[str] | None = None, *, ir: bool = True) -> dict[str, RenderedCamera]:
         """Render frame ``n`` (from 1) for every camera (or those named); deterministic for
-        (seed, n, camera)."""
+        (seed, n, camera). ``ir=False`` skips the IR image (colour and depth are the same
+        either way: the IR noise is drawn last)."""
         if not 1 <= n <= self.n_frames:
             raise ValueError(f"frame {n} is outside this sequence's 1…{self.n_frames}")
         renderer = RaycastRenderer(self.mesh_at(n))
@@ -80,10 +82,11 @@ class SimWorld:
         for k, cam in enumerate(self.cameras):
             if cameras is None or cam.info.name in cameras:
                 rng = np.random.default_rng([self.seed, n, k])
-                out[cam.info.name] = self._render_camera(renderer, cam, rng)
+                out[cam.info.name] = self._render_camera(renderer, cam, rng, ir=ir)
         return out
 
-    def _render_camera(self, renderer: RaycastRenderer, cam: SimCamera, rng, lap=None) -> RenderedCamera:
+    def _render_camera(self, renderer: RaycastRenderer, cam: SimCamera, rng, lap=None, *,
+                       ir: bool = True) -> RenderedCamera:
         """One camera's images; ``lap(stage_name)``, if given, is called after each stage
         (the benchmark's per-stage timing)."""
         lap = lap or (lambda name: None)
@@ -127,7 +130,14 @@ class SimWorld:
         true_depth = dh.depth_z.reshape(H, W).astype(np.float32)
         depth_mm = depth_sensor(true_depth, dcos.reshape(H, W), dalb.reshape(H, W), cam.depth_model, rng)
         lap("depth: sensor model (noise, flying pixels)")
-        return RenderedCamera(jpeg, depth_mm, true_color, true_depth)
+        ir_counts = None
+        if ir:
+            # Same rays, hits and albedo lookup as depth: the IR image is the depth camera's.
+            range_m = np.where(dh.hit, dh.depth_z * dlen, np.inf).reshape(H, W)
+            ir_counts = ir_sensor(range_m, dcos.reshape(H, W), dalb.reshape(H, W), cam.ir_model, rng,
+                                  lit=(dh.hit & dvalid).reshape(H, W))
+            lap("ir: sensor model (falloff, noise)")
+        return RenderedCamera(jpeg, depth_mm, true_color, true_depth, ir_counts)
 
 
 def board_poses(cameras: list[SimCamera], pattern_size_m, n: int, rng) -> list[np.ndarray]:

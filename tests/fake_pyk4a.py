@@ -17,7 +17,8 @@ the SDK instead of ``k4a_module``:
   the oldest queued capture, dropping the oldest beyond ``queue_size``, or raises
   ``K4ATimeoutException``. Colour device timestamps are equal across the chain; depth = colour
   + the device's ``depth_delay_off_color_usec``; system timestamps are on the
-  ``time.perf_counter_ns()`` clock; colour in MJPG is a 1-D uint8 JPEG buffer.
+  ``time.perf_counter_ns()`` clock; colour in MJPG is a 1-D uint8 JPEG buffer; ``ir`` is the
+  depth camera's (H, W) uint16 active-IR image (:func:`fake_ir_image`), made when first read.
 - Faults per serial (:class:`Fault`): after some captures, time out forever or fail.
 
 Every call that matters is appended to :attr:`FakeK4A.log` as a tuple, e.g.
@@ -32,6 +33,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from enum import IntEnum
+from functools import lru_cache
 from typing import Optional, Tuple
 
 import cv2
@@ -42,7 +44,7 @@ __all__ = [
     "ColorControlMode", "Config", "CalibrationType", "Calibration", "PyK4A", "PyK4ACapture",
     "K4AException", "K4ATimeoutException", "connected_device_count",
     # fake-only
-    "FakeK4A", "FakeDevice", "Fault", "install", "STATE",
+    "FakeK4A", "FakeDevice", "Fault", "install", "STATE", "fake_ir_image", "FAKE_IR_DN_AT_1M",
 ]
 
 
@@ -194,6 +196,7 @@ class FakeDevice:
     depth_to_color_t_mm: tuple = (-32.0834, -2.2054, 3.8837)
     fault: Fault | None = None
     depth_mm: int = 1500
+    ir: bool = True               # False: captures without an IR image (capture.ir is None)
     # runtime
     holder: object = field(default=None, repr=False)
     config: Config | None = field(default=None, repr=False)
@@ -361,6 +364,49 @@ class _CalibrationWithoutExtrinsics(Calibration):
 
 # ---- pyk4a/capture.py -----------------------------------------------------------------------------
 
+#: A white wall head-on at 1 m gives about this many IR counts (the real NFOV recording in
+#: ../shared gives counts·z² ≈ 450–800 over its mixed room surfaces).
+FAKE_IR_DN_AT_1M = 1000.0
+
+
+def fake_ir_image(w: int, h: int, depth_mm: int, seed: tuple) -> np.ndarray:
+    """An active-IR image of a flat wall at ``depth_mm`` as the Kinect delivers it: brightest
+    in the middle of the illuminator's cone, falling off as 1/r² and towards the edges, shot
+    and read noise, a saturated (65535) retro-reflective spot, and 0 outside the illuminated
+    region (the NFOV image's cut corners). ``seed`` = (device, capture number) picks the
+    noise, so every capture of every device has its own image, reproducibly.
+
+    The reader threads call this at the frame rate of four devices, so the image and a noise
+    field are made once per device and each capture takes its own window of the noise
+    (about 1 ms instead of 20).
+    """
+    device, k = seed
+    clean, sigma, noise, dark = _fake_ir_parts(w, h, depth_mm, device)
+    dy, dx = divmod(int(k) % 97 * 7, _NOISE_PAD)
+    noisy = clean + sigma * noise[dy:dy + h, dx:dx + w]
+    out = np.clip(np.rint(noisy), 0, 65535).astype(np.uint16)
+    out[dark] = 0
+    cy, cx = h // 3, w // 3
+    out[cy:cy + max(2, h // 60), cx:cx + max(2, w // 60)] = 65535
+    return out
+
+
+_NOISE_PAD = 32
+
+
+@lru_cache(maxsize=16)
+def _fake_ir_parts(w: int, h: int, depth_mm: int, device: int):
+    v, u = np.mgrid[0:h, 0:w]
+    x, y = (u - (w - 1) / 2) / (w / 2), (v - (h - 1) / 2) / (h / 2)
+    clean = (FAKE_IR_DN_AT_1M * 0.6 / (depth_mm / 1000.0) ** 2 * np.exp(-(x ** 2 + y ** 2) / 1.5)).astype(np.float32)
+    sigma = np.sqrt(clean + 16.0)                        # shot noise (1 count per electron) + read noise 4
+    noise = np.random.default_rng(device).standard_normal((h + _NOISE_PAD, w + _NOISE_PAD), dtype=np.float32)
+    dark = (np.abs(x) + np.abs(y)) > 1.6
+    for a in (clean, sigma, noise, dark):
+        a.flags.writeable = False
+    return clean, sigma, noise, dark
+
+
 class PyK4ACapture:
     def __init__(self, calibration: Calibration, capture_handle: object, color_format: ImageFormat,
                  thread_safe: bool = True):
@@ -403,7 +449,12 @@ class PyK4ACapture:
 
     @property
     def ir(self) -> Optional[np.ndarray]:
-        return None
+        spec = self._capture_handle.get("ir")
+        if spec is None:
+            return None
+        if isinstance(spec, tuple):       # made on first read: most tests never look at IR
+            spec = self._capture_handle["ir"] = fake_ir_image(*spec)
+        return spec
 
     @property
     def transformed_depth(self) -> Optional[np.ndarray]:
@@ -567,6 +618,7 @@ class PyK4A:
             "depth": np.full((h, w), d.depth_mm, dtype=np.uint16),
             "depth_timestamp_usec": color_ts + int(c.depth_delay_off_color_usec),
             "depth_system_timestamp_nsec": color_sys + int(c.depth_delay_off_color_usec) * 1000,
+            "ir": (w, h, d.depth_mm, (int(d.serial) if d.serial.isdigit() else len(d.serial), k)) if d.ir else None,
         }
         return PyK4ACapture(self.calibration, handle, c.color_format, self.thread_safe)
 

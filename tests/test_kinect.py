@@ -334,3 +334,68 @@ def test_station_capture_record_drives_the_kinect_chain_end_to_end(k4a, tmp_path
     assert cv2.imdecode(np.frombuffer(color, np.uint8), cv2.IMREAD_COLOR) is not None and depth.dtype == np.uint16
     assert s.manifest["capture"]["exposure_usec"] == KinectConfig().exposure_usec
     assert "assembly" in s.manifest
+
+
+# ---- IR --------------------------------------------------------------------------------------------
+
+def test_with_ir_every_frame_carries_its_captures_ir_image(k4a):
+    with make_rig(k4a, ir=True) as rig:
+        serial = {c.name: c.serial for c in rig.info.cameras}
+        # completeness is another test's; a busy machine may leave a frameset incomplete
+        got = [fs for fs, _ in zip(rig, range(12)) if fs.complete][:3]
+    assert len(got) == 3
+    for fs in got:
+        for name, f in fs.frames.items():
+            assert f.ir.dtype == np.uint16 and f.ir.shape == f.depth.shape == (576, 640)
+            assert f.ir.flags.owndata             # a copy: the SDK reuses its buffers
+            # The fake's image for this device's capture: a wall at depth_mm, counts ∝ 1/z².
+            dev = k4a.device(serial[name])
+            centre = f.ir[250:326, 280:360].astype(float)
+            expected = fk.FAKE_IR_DN_AT_1M * 0.6 / (dev.depth_mm / 1000) ** 2
+            assert abs(np.median(centre) - expected) < 0.05 * expected
+            assert (f.ir == 65535).any() and (f.ir == 0).any()
+        # each camera's image is its own capture's, not a shared buffer
+        assert len({f.ir.tobytes() for f in fs.frames.values()}) == 4
+
+
+def test_without_ir_frames_carry_none_and_ir_can_be_asked_before_iterating(k4a):
+    rig = make_rig(k4a)
+    assert rig.ir is False and KinectConfig().capture_settings()["ir"] is False
+    with rig:
+        assert all(f.ir is None for f in next(iter(rig)).frames.values())
+        rig.ir = True
+        fs = next(iter(rig))
+        assert fs.frames and all(f.ir is not None for f in fs.frames.values())
+
+
+def test_a_capture_without_ir_is_still_a_usable_frame(monkeypatch):
+    devices = chain()
+    devices[0].ir = False
+    k4a = fk.install(monkeypatch, devices)
+    with make_rig(k4a, ir=True) as rig:
+        name = next(c.name for c in rig.info.cameras if c.serial == devices[0].serial)
+        # a busy machine may start the chain with an incomplete frameset
+        fs = next(fs for fs, _ in zip(rig, range(10)) if fs.complete)
+    assert fs.frames[name].ir is None and fs.frames[name].error is None
+    assert all(f.ir is not None for cam, f in fs.frames.items() if cam != name)
+
+
+def test_station_capture_record_ir_keeps_the_kinects_ir(k4a, tmp_path):
+    import json as _json
+    from capture.cli import main
+    from capture.session import open_session
+    config = tmp_path / "station.json"
+    config.write_text(_json.dumps({"kinect": {"master_serial": MASTER, "auto_exposure_settle_s": 0.0}}))
+    out = tmp_path / "rec"
+    assert main(["record", "--rig", "kinect", "--config", str(config), "--session", str(out),
+                 "--seconds", "0.2", "--ir", "--quiet"]) == 0
+    s = open_session(out)
+    assert s.manifest["capture"]["ir"] is True
+    j = s.journal()
+    assert len(j) == 6
+    for r in j:
+        for cam, entry in r["cameras"].items():
+            ir = s.read_spool_ir(cam, r["index"])
+            _, depth = s.read_spool(cam, r["index"])
+            assert entry["files"]["ir"] and ir.shape == depth.shape and ir.dtype == np.uint16
+            assert np.median(ir[250:326, 280:360]) > 100

@@ -171,3 +171,46 @@ def test_several_captures_and_devices_are_grouped_by_device_time(tmp_path, monke
     assert j[2]["cameras"]["cam1"]["error"] == "no depth image"
     assert j[0]["cameras"]["cam1"]["color_timestamp_usec"] - j[0]["cameras"]["cam0"]["color_timestamp_usec"] == 150
     assert s.manifest["capture"]["files"][1]["captures"] == 2
+
+
+# ---- IR -------------------------------------------------------------------------------------
+
+def _ir_track_by_ffmpeg(path: Path) -> np.ndarray:
+    """The recording's first IR image as FFmpeg's rawvideo decoder reads it (gray16be →
+    native), a path independent of the importer's byte handling."""
+    import av
+    with av.open(str(path)) as c:
+        (ir_s,) = [s for s in c.streams.video if "K4A_IR_TRACK" in s.metadata]
+        return next(iter(c.decode(ir_s))).to_ndarray()
+
+
+@needs_real
+def test_the_real_recordings_ir_track_is_kept(tmp_path):
+    out = import_mkv([REAL / "recording.mkv"], tmp_path / "kinect", finalize=False, progress=False)
+    s = open_session(out)
+    (rec,) = s.journal()
+    assert rec["cameras"]["cam0"]["files"]["ir"] == "spool/cam0/1_ir.npy"
+    assert s.manifest["capture"]["ir"] is True
+    ir = s.read_spool_ir("cam0", 1)
+    _, depth = s.read_spool("cam0", 1)
+    assert ir.dtype == np.uint16 and ir.shape == depth.shape == (576, 640)
+    np.testing.assert_array_equal(ir, _ir_track_by_ffmpeg(REAL / "recording.mkv"))
+    # What an Azure Kinect's IR and depth say of each other: a saturated IR pixel has no depth,
+    # and every pixel with depth saw some IR.
+    saturated = ir == 65535
+    assert saturated.sum() > 1000 and not depth[saturated].any()
+    assert (ir[depth > 0] > 0).all()
+
+
+@needs_real
+def test_a_recording_without_an_ir_track_imports_without_ir(tmp_path, monkeypatch):
+    from capture import mkv
+    base = read_mkv(REAL / "recording.mkv")
+    assert base.captures[0].ir is not None
+    no_ir = mkv.MkvRecording(**{**base.__dict__, "captures": [
+        MkvCapture(c.color, c.depth, c.color_timestamp_usec, c.depth_timestamp_usec, c.error) for c in base.captures]})
+    monkeypatch.setattr(mkv, "read_mkv", lambda p: no_ir)
+    out = import_mkv([tmp_path / "x.mkv"], tmp_path / "s", finalize=False, progress=False)
+    s = open_session(out)
+    assert set(s.journal()[0]["cameras"]["cam0"]["files"]) == {"color", "depth"}
+    assert s.manifest["capture"]["ir"] is False and s.read_spool_ir("cam0", 1) is None

@@ -140,3 +140,104 @@ def test_every_replay_fault_is_journaled(source, tmp_path, fault, check):
     assert all(r["status"] == "complete" and "sync_problems" not in r for r in j[:6])
     assert j[6]["status"] == "incomplete" or "sync_problems" in j[6]
     assert check(j[6])
+
+
+# ---- IR frames ------------------------------------------------------------------------------
+
+@pytest.fixture
+def ir_source(make_session, tmp_path):
+    """A 3-frameset, 4-camera session whose frames carry IR images (each camera-frame its own),
+    and the IR written, by (camera, frame)."""
+    from capture.device import CameraFrame, FrameSet
+    from capture.session import SessionWriter
+    made = make_session(tmp_path, name="plain", n_cameras=4, frame_numbers=(1, 2, 3))
+    src = open_session(made.path)
+    rng = np.random.default_rng(11)
+    irs = {}
+    root = tmp_path / "ir_src"
+    with SessionWriter(root, made.rig, name="ir_src", scene="s", capture_settings={"ir": True}) as w:
+        for fs in made.framesets:
+            n = fs.index + 1
+            frames = {}
+            for cam, f in fs.frames.items():
+                irs[cam, n] = rng.integers(0, 65536, f.depth.shape, dtype=np.uint16)
+                frames[cam] = CameraFrame(cam, f.color, f.depth, f.depth_geometry, f.color_timestamp_usec,
+                                          f.depth_timestamp_usec, f.host_timestamp_nsec, f.exposure_usec,
+                                          f.temperature_c, ir=irs[cam, n])
+            w.append(FrameSet(fs.index, frames))
+    assert src.has_spool
+    return root, irs
+
+
+def _tree(root: Path, under: str) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted((root / under).rglob("*")) if p.is_file()}
+
+
+def test_record_ir_through_the_sim_rig_keeps_every_ir_frame(ir_source, tmp_path, capsys):
+    from capture.cli import main
+    src, irs = ir_source
+    out = tmp_path / "rec_ir"
+    assert main(["record", "--rig", "sim", "--source", str(src), "--session", str(out),
+                 "--seconds", "0.2", "--ir", "--quiet"]) == 0
+    s = open_session(out)
+    assert s.manifest["capture"]["ir"] is True
+    j = s.journal()
+    assert len(j) == 6
+    for r in j:
+        for cam, entry in r["cameras"].items():
+            assert entry["files"]["ir"] == f"spool/{cam}/{r['index']}_ir.npy"
+            np.testing.assert_array_equal(s.read_spool_ir(cam, r["index"]), irs[cam, (r["index"] - 1) % 3 + 1])
+    capsys.readouterr()
+    assert main(["info", str(out)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert {c: v["ir_frames"] for c, v in info["cameras"].items()} == {f"cam{k}": 6 for k in range(4)}
+
+
+def test_record_without_ir_writes_none_even_from_a_source_that_has_it(ir_source, tmp_path):
+    src, _ = ir_source
+    out = tmp_path / "rec"
+    record(ReplayRig(src, length=4), out, seconds=4 / 30, progress=False)
+    s = open_session(out)
+    assert s.manifest["capture"]["ir"] is False
+    assert all(set(e["files"]) == {"color", "depth"} for r in s.journal() for e in r["cameras"].values())
+    assert not list(out.glob("spool/*/*_ir.npy"))
+
+
+def test_record_ir_from_a_source_without_ir_is_refused_in_one_line(source, tmp_path, capsys):
+    from capture.cli import main
+    assert main(["record", "--rig", "sim", "--source", str(source), "--session", str(tmp_path / "r"),
+                 "--seconds", "0.1", "--ir", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and str(source) in err and "IR" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_finalize_ignores_ir_and_drop_spool_removes_it(ir_source, tmp_path):
+    from capture.finalize import finalize
+    src, _ = ir_source
+    results = {}
+    for ir in (True, False):
+        out = tmp_path / f"rec_{ir}"
+        record(ReplayRig(src, length=3), out, seconds=3 / 30, progress=False, ir=ir)
+        res = finalize(out, workers=1, progress=False)
+        results[ir] = (res.framesets, res.written, res.finalized, [m.to_dict() for m in res.missing],
+                       _tree(out, "rgbd"))
+    assert results[True][2] and results[True][1] == 12
+    assert results[True] == results[False]            # the same dataset, byte for byte
+    out = tmp_path / "rec_True"
+    assert len(list(out.glob("spool/*/*_ir.npy"))) == 12
+    res = finalize(out, workers=1, progress=False, drop_spool=True)
+    assert res.spool_dropped and not (out / "spool").exists()
+
+
+def test_recover_verifies_journaled_ir_files(ir_source, tmp_path):
+    src, _ = ir_source
+    out = tmp_path / "rec"
+    record(ReplayRig(src, length=3), out, seconds=3 / 30, progress=False, ir=True)
+    assert not recover(out).unreadable
+    (out / "spool" / "cam2" / "2_ir.npy").write_bytes(b"\x93NUMPY garbage")
+    (out / "spool" / "cam3" / "3_ir.npy").unlink()
+    bad = recover(out).unreadable
+    assert len(bad) == 2
+    assert "frameset 2 cam2" in bad[0] and "2_ir.npy" in bad[0]
+    assert "frameset 3 cam3" in bad[1] and "3_ir.npy" in bad[1]

@@ -288,3 +288,33 @@ def test_faults_recorded_through_the_writer_are_journaled(published, tmp_path):
     assert sets[1].missing == {"cam0": "not in the source session"}
     np.testing.assert_array_equal(sets[0].frames["cam2"].color, published.rgb["cam2", 1])
     assert sets[0].frames["cam2"].depth_geometry is DepthGeometry.COLOR_UNDISTORTED
+
+
+# ---- IR --------------------------------------------------------------------------------------
+
+def test_spooled_ir_is_delivered_where_the_frame_has_it(tmp_path, make_session):
+    made = make_session(tmp_path, name="plain", n_cameras=2, frame_numbers=(1, 2))
+    rng = np.random.default_rng(5)
+    irs = {}
+    root = tmp_path / "ir"
+    with SessionWriter(root, made.rig, name="ir", scene="s", capture_settings={"ir": True}) as w:
+        for fs in made.framesets:
+            n = fs.index + 1
+            for cam, f in fs.frames.items():
+                if (cam, n) != ("cam1", 2):
+                    f.ir = irs[cam, n] = rng.integers(0, 65536, f.depth.shape, dtype=np.uint16)
+            w.append(fs)
+    _, sets = _play(root)
+    for fs in sets:
+        for cam, f in fs.frames.items():
+            if (cam, fs.index) in irs:
+                np.testing.assert_array_equal(f.ir, irs[cam, fs.index])
+            else:
+                assert f.ir is None
+    _, sets = _play(root, ir=False)
+    assert all(f.ir is None for fs in sets for f in fs.frames.values())
+
+
+def test_published_scene_has_no_ir(published):
+    _, sets = _play(published.path, frames=[1])
+    assert all(f.ir is None for f in sets[0].frames.values())

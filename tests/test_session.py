@@ -541,3 +541,105 @@ def test_write_dataset_frame_validates(tmp_path, make_session):
             w.write_dataset_frame("cam0", 0, made.rgb["cam0", 1], made.depth["cam0", 1])
         with pytest.raises(SessionError):
             w.write_dataset_frame("cam9", 1, made.rgb["cam0", 1], made.depth["cam0", 1])
+
+
+# ---- IR frames ------------------------------------------------------------------------------
+
+def _ir_image(shape, rng) -> np.ndarray:
+    """IR counts like the depth camera's: most of the range used, some saturated glints."""
+    ir = rng.integers(0, 4000, shape, dtype=np.uint16)
+    ir[rng.random(shape) < 0.01] = 65535
+    return ir
+
+
+def _write_with_ir(root, rig, ir_for, rng, n_frames=2):
+    """Spool ``n_frames`` framesets of every rig camera; ``ir_for(cam, n)`` says which carry IR.
+    Returns {(cam, n): (jpeg, depth, ir or None)} as written."""
+    written = {}
+    with SessionWriter(root, rig, name="ir", scene="s", capture_settings={"ir": True}) as w:
+        for n in range(1, n_frames + 1):
+            frames = {}
+            for k, c in enumerate(rig.cameras):
+                dw, dh = c.factory.depth.size
+                ok, jpg = cv2.imencode(".jpg", rng.integers(0, 256, (8, 8, 3), dtype=np.uint8))
+                depth = rng.integers(0, 5000, (dh, dw), dtype=np.uint16)
+                ir = _ir_image((dh, dw), rng) if ir_for(c.name, n) else None
+                written[c.name, n] = (jpg.tobytes(), depth, ir)
+                frames[c.name] = CameraFrame(c.name, jpg.tobytes(), depth, DepthGeometry.DEPTH_CAMERA,
+                                             1000 * n, 1000 * n + c.depth_delay_off_color_usec, 10**18 + n,
+                                             ir=ir)
+            w.append(FrameSet(n, frames))
+    return written
+
+
+def test_ir_spool_round_trip_and_the_journal_key_only_where_recorded(tmp_path, make_session):
+    made = make_session(tmp_path, spool=False, dataset=False, camera_pose=False)
+    rng = np.random.default_rng(3)
+    written = _write_with_ir(tmp_path / "ir", made.rig, lambda cam, n: (cam, n) != ("cam1", 2), rng)
+    s = open_session(tmp_path / "ir")
+    journal = {r["index"]: r for r in s.journal()}
+    for (cam, n), (jpg, depth, ir) in written.items():
+        files = journal[n]["cameras"][cam]["files"]
+        got = s.read_spool_ir(cam, n)
+        color, got_depth = s.read_spool(cam, n)
+        assert color == jpg and np.array_equal(got_depth, depth)
+        if ir is None:
+            assert got is None and set(files) == {"color", "depth"}
+        else:
+            assert got.dtype == np.uint16 and np.array_equal(got, ir)
+            assert list(files) == ["color", "depth", "ir"] and files["ir"] == f"spool/{cam}/{n}_ir.npy"
+    assert s.spool_ir_frames("cam0") == [1, 2] and s.spool_ir_frames("cam1") == [1]
+    # IR files are not colour/depth frames of their own
+    assert s.spool_frames("cam1") == [1, 2]
+
+
+def test_a_session_without_ir_writes_the_journal_it_always_did(tmp_path, make_session):
+    """Without IR, the journal lines are byte-identical to the format before IR existed: the
+    same keys, in the same order, and no IR files."""
+    made = make_session(tmp_path, n_cameras=2, frame_numbers=(1, 2))
+    for line in (made.path / "frames.jsonl").read_bytes().splitlines():
+        rec = json.loads(line)
+        for cam, entry in rec["cameras"].items():
+            assert list(entry) == ["color_timestamp_usec", "depth_timestamp_usec", "host_timestamp_nsec",
+                                   "exposure_usec", "temperature_c", "depth_geometry", "files"]
+            n = rec["index"]
+            assert entry["files"] == {"color": f"spool/{cam}/{n}_color.jpg", "depth": f"spool/{cam}/{n}_depth.npy"}
+        assert json.dumps(rec, allow_nan=False, separators=(",", ":")).encode() == line
+    s = open_session(made.path)
+    assert not list(made.path.glob("spool/*/*_ir.npy"))
+    assert all(s.read_spool_ir(c, 1) is None for c in s.camera_names)
+
+
+def test_corrupt_or_wrong_size_ir_file_is_a_session_error_naming_it(tmp_path, make_session):
+    made = make_session(tmp_path, spool=False, dataset=False, camera_pose=False)
+    _write_with_ir(tmp_path / "ir", made.rig, lambda cam, n: True, np.random.default_rng(4))
+    s = open_session(tmp_path / "ir")
+    path = tmp_path / "ir" / "spool" / "cam0" / "1_ir.npy"
+    path.write_bytes(path.read_bytes()[:100])                      # cut short, as a crash leaves it
+    with pytest.raises(SessionError) as e:
+        s.read_spool_ir("cam0", 1)
+    _assert_one_line_naming(e, str(path))
+    dw, dh = made.rig.cameras[1].factory.depth.size
+    other = tmp_path / "ir" / "spool" / "cam1" / "2_ir.npy"
+    np.save(other, np.zeros((dh + 1, dw), np.uint16))
+    with pytest.raises(SessionError) as e:
+        s.read_spool_ir("cam1", 2)
+    _assert_one_line_naming(e, str(other))
+    assert f"{dw}×{dh}" in str(e.value)
+    np.save(other, np.zeros((dh, dw), np.float32))
+    with pytest.raises(SessionError) as e:
+        s.read_spool_ir("cam1", 2)
+    _assert_one_line_naming(e, "uint16")
+
+
+def test_writer_refuses_ir_that_is_not_the_depth_cameras_image(tmp_path, make_session):
+    made = make_session(tmp_path, spool=False, dataset=False, camera_pose=False)
+    dw, dh = made.rig.cameras[0].factory.depth.size
+    depth = np.ones((dh, dw), np.uint16)
+    ok, jpg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))
+    for bad, why in ((np.ones((dh, dw), np.float32), "uint16"), (np.ones((dh, dw + 2), np.uint16), "its depth")):
+        with SessionWriter(tmp_path / f"w{why[:3]}", made.rig, name="x", scene="s", capture_settings={}) as w:
+            frame = CameraFrame("cam0", jpg.tobytes(), depth, DepthGeometry.DEPTH_CAMERA, 0, 0, 0, ir=bad)
+            with pytest.raises(SessionError) as e:
+                w.append(FrameSet(1, {"cam0": frame}))
+            _assert_one_line_naming(e, why)

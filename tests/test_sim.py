@@ -75,10 +75,18 @@ def test_tags_in_the_dataset_images_are_where_the_truth_says(sim_capture):
     assert max(errors) < 0.6 and np.median(errors) < 0.3
 
 
-def test_charuco_corners_are_where_the_board_pose_says():
+@pytest.fixture(scope="module")
+def charuco_cam0():
+    """Frame 1 of a charuco sequence (seed 0) holds the board close to cam0: the world and
+    cam0's render."""
     world = SimWorld.create(sequence="charuco", n_frames=1, seed=0)
-    cam = world.cameras[0]                   # frame 1 holds the board close to cam0
-    jpeg = world.render(1, cameras=["cam0"])["cam0"].color_jpeg
+    return world, world.render(1, cameras=["cam0"])["cam0"]
+
+
+def test_charuco_corners_are_where_the_board_pose_says(charuco_cam0):
+    world, rendered = charuco_cam0
+    cam = world.cameras[0]
+    jpeg = rendered.color_jpeg
     img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
     from calibrate.targets import parse_board
     from sim.scene import CHARUCO_SPEC
@@ -112,10 +120,11 @@ def _tree_digest(root: Path) -> dict[str, str]:
 
 
 def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
-    a = make_session(tmp_path / "a", frames=1, seed=5, n_actors=1, workers=1, progress=False).root
-    b = make_session(tmp_path / "b", frames=1, seed=5, n_actors=1, workers=1, progress=False).root
+    a = make_session(tmp_path / "a", frames=1, seed=5, n_actors=1, workers=1, progress=False, ir=True).root
+    b = make_session(tmp_path / "b", frames=1, seed=5, n_actors=1, workers=1, progress=False, ir=True).root
     da, db = _tree_digest(a), _tree_digest(b)
     assert da == db and len(da) > 30
+    assert sorted(p for p in da if p.endswith("_ir.npy")) == [f"spool/cam{k}/1_ir.npy" for k in range(4)]
     w5, w6 = SimWorld.create(seed=5), SimWorld.create(seed=6)
     assert not np.allclose(w5.cameras[0].world_to_color, w6.cameras[0].world_to_color)
 
@@ -151,3 +160,93 @@ def test_chessboard_corners_are_where_the_board_pose_says():
     # read from either end; take the order that matches.
     err = min((np.linalg.norm(corners - t, axis=1) for t in (truth, truth[::-1])), key=np.median)
     assert np.median(err) < 0.15 and err.max() < 0.5
+
+
+# ---- IR ---------------------------------------------------------------------------------------
+
+def test_charuco_corners_in_the_ir_image_are_where_the_true_depth_lens_says(charuco_cam0):
+    from calibrate.camera import invert_pose
+    from calibrate.targets import detect, parse_board
+    from sim.kinect import ir_to_gray8
+    from sim.scene import CHARUCO_SPEC
+    world, rendered = charuco_cam0
+    cam = world.cameras[0]
+    ir = rendered.ir
+    assert ir.dtype == np.uint16 and ir.shape == (576, 640)
+    board = parse_board(CHARUCO_SPEC)
+    det = detect(board, ir_to_gray8(ir))
+    assert det is not None and len(det) >= 12
+    obj = board.object_points(det.ids)
+    to_board = world.board_world_from[0]
+    fd = cam.truth.depth
+    truth = project(transform_points(cam.world_to_depth @ to_board, obj), fd.K, fd.dist)
+    err = np.linalg.norm(det.corners - truth, axis=1)
+    assert np.median(err) < 0.3 and err.max() < 1.0
+    # Power: the lens and depth→colour the unit reports put them elsewhere.
+    rep = cam.info.factory
+    reported = project(transform_points(invert_pose(rep.depth_to_color) @ cam.world_to_color @ to_board, obj),
+                       rep.depth.K, rep.depth.dist)
+    assert np.median(np.linalg.norm(det.corners - reported, axis=1)) > 1.0
+
+
+def test_ir_off_leaves_colour_and_depth_as_they_were(charuco_cam0):
+    world, with_ir = charuco_cam0
+    without = world.render(1, cameras=["cam0"], ir=False)["cam0"]
+    assert without.ir is None
+    assert without.color_jpeg == with_ir.color_jpeg
+    np.testing.assert_array_equal(without.depth_mm, with_ir.depth_mm)
+
+
+def test_ir_sensor_follows_its_model():
+    from sim.kinect import IRModel, ir_sensor
+    model = IRModel()
+    h, w = 200, 300
+    r = np.full((h, w), 1.6)
+    cos = np.full((h, w), 0.8)
+    albedo = np.full((h, w), 0.7)
+    lit = np.ones((h, w), bool)
+    lit[:, :10] = False                                   # outside the lens's field
+    ir = ir_sensor(r, cos, albedo, model, np.random.default_rng(1), lit=lit)
+    signal = model.gain_dn_m2 * 0.7 * 0.8 / 1.6 ** 2 + model.ambient_dn * 0.7
+    v = ir[:, 10:].astype(float)
+    assert ir.dtype == np.uint16 and not ir[:, :10].any()
+    assert v.mean() == pytest.approx(signal, rel=0.005)
+    assert v.std() == pytest.approx(np.sqrt(signal * model.dn_per_electron + model.read_noise_dn ** 2), rel=0.03)
+    # 1/r² and |cos|: a quarter at twice the range, a back-lit face like a front-lit one
+    far = ir_sensor(2 * r, -cos, albedo, model, np.random.default_rng(1), lit=lit)[:, 10:].astype(float)
+    assert far.mean() - model.ambient_dn * 0.7 == pytest.approx((signal - model.ambient_dn * 0.7) / 4, rel=0.01)
+    # saturation, and nothing hit
+    near = ir_sensor(np.full((4, 4), 0.01), cos[:4, :4], albedo[:4, :4], model, np.random.default_rng(2))
+    assert (near == 65535).all()
+    none = ir_sensor(np.full((4, 4), np.inf), cos[:4, :4], albedo[:4, :4], model, np.random.default_rng(2))
+    assert not none.any()
+    again = ir_sensor(r, cos, albedo, model, np.random.default_rng(1), lit=lit)
+    assert np.array_equal(again, ir)
+
+
+def test_ir_to_gray8_stretches_the_signal_between_its_percentiles():
+    from sim.kinect import ir_to_gray8
+    ir = np.zeros((10, 100), np.uint16)
+    ir[:, 1:] = np.arange(1, 100, dtype=np.uint16) * 100          # 100 … 9900, and 0 = no signal
+    ir[0, 1] = 65535                                             # one glint
+    g = ir_to_gray8(ir, low_pct=0, high_pct=100)
+    assert g.dtype == np.uint8 and g[5, 0] == 0 and g[0, 1] == 255
+    lo, hi = np.percentile(ir[ir > 0], [1, 99])
+    g = ir_to_gray8(ir)
+    expected = np.clip((ir.astype(np.float32) - lo) * (255 / (hi - lo)), 0, 255).astype(np.uint8)
+    np.testing.assert_array_equal(g, expected)
+    assert g[5, 50] == pytest.approx(255 * (5000 - lo) / (hi - lo), abs=1)
+    assert not ir_to_gray8(np.zeros((4, 4), np.uint16)).any()
+
+
+def test_ir_is_on_for_calibration_takes_and_off_for_a_capture(sim_capture):
+    from sim.cli import _parser
+    from sim.make import default_ir
+    assert default_ir("charuco") and default_ir("checker") and not default_ir("capture")
+    assert _parser().parse_args(["make", "x", "--sequence", "charuco"]).ir is None     # the default
+    assert _parser().parse_args(["make", "x", "--no-ir"]).ir is False
+    assert _parser().parse_args(["make", "x", "--ir"]).ir is True
+    s = open_session(sim_capture)
+    assert s.manifest["capture"]["ir"] is False
+    assert not list(sim_capture.glob("spool/*/*_ir.npy"))
+    assert all(set(e["files"]) == {"color", "depth"} for r in s.journal() for e in r["cameras"].values())
