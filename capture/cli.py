@@ -33,7 +33,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--config", help="--rig kinect: station config JSON (master serial, exposure, …)")
     r.add_argument("--ir", action="store_true",
                    help="also keep the depth camera's IR image of every frame (spool <n>_ir.npy; "
-                        "calibration takes need it); --rig sim: the source must have IR frames")
+                        "calibration takes need it; --rig kinect: also on when the config says "
+                        "\"ir\": true); --rig sim: the source must have IR frames")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     v = sub.add_parser("recover", help="make a crashed recording consistent and finalizable",
@@ -92,7 +93,7 @@ def _record(args) -> int:
     config = getattr(rig, "config", None)
     res = record(rig, args.session, seconds=args.seconds, name=args.name, scene=args.scene,
                  capture_settings=config.capture_settings() if config is not None else None,
-                 progress=not args.quiet, ir=args.ir)
+                 progress=not args.quiet, ir=args.ir or bool(getattr(config, "ir", False)))
     print(json.dumps({"session": str(res.session), "framesets": res.framesets, "complete": res.complete,
                       "dropped_by_host": res.dropped_by_host, "missing_per_camera": res.missing,
                       "seconds": round(res.seconds, 2), "spool_mb_per_s": round(res.spool_mb_per_s, 1),

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from .device import FrameSet, Rig, RigInfo
 from .health import check_sync
-from .session import SessionError, SessionWriter, _read_journal, _read_manifest, _rig_from_manifest, open_session
+from .session import SessionWriter, _read_journal, _read_manifest, _rig_from_manifest, open_session
 
 __all__ = ["record", "recover", "RecordResult", "RecoverResult", "planned_bytes", "DiskFull",
            "BYTES_PER_CAMERA_FRAME"]
@@ -239,8 +239,7 @@ def recover(session_dir) -> RecoverResult:
         for cam, entry in r.get("cameras", {}).items():
             try:
                 color, depth = session.read_spool(cam, r["index"])
-                if (entry.get("files") or {}).get("ir") and session.read_spool_ir(cam, r["index"]) is None:
-                    raise SessionError(f"{root / entry['files']['ir']}: journaled IR file is missing")
+                session.read_spool_ir(cam, r["index"])
             except (OSError, ValueError) as e:
                 unreadable.append(f"frameset {r['index']} {cam}: {e}")
                 continue

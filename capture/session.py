@@ -300,6 +300,8 @@ class Session:
         self.frame_numbers: list[int] = sorted(set().union(*self._rgb.values()))
         self.scene: str | None = None
         self.cameras: dict[str, SessionCamera] = self._find_calibration(camera_pose_dir, scene)
+        self._journaled_ir: dict[tuple[str, int], str] = {}
+        self._journaled_ir_upto = 0
 
     # ---- structure ---------------------------------------------------------------------------
 
@@ -451,6 +453,16 @@ class Session:
         d = self.root / "spool" / self._check_cam(cam)
         return sorted(set(_numbered(d, _SPOOL_COLOR_RE)) | set(_numbered(d, _SPOOL_DEPTH_RE)))
 
+    def _ir_journaled(self, cam: str, n: int) -> bool:
+        # Read once, and again only for frames past what was read (a session still recording).
+        if n > self._journaled_ir_upto:
+            records = self.journal()
+            self._journaled_ir = {(c, r["index"]): (e.get("files") or {})["ir"] for r in records
+                                  for c, e in (r.get("cameras") or {}).items()
+                                  if isinstance(e, dict) and (e.get("files") or {}).get("ir")}
+            self._journaled_ir_upto = max((r["index"] for r in records), default=0)
+        return (cam, n) in self._journaled_ir
+
     def spool_ir_frames(self, cam: str) -> list[int]:
         """Frame numbers with a spooled IR image for ``cam``, sorted numerically."""
         return sorted(_numbered(self.root / "spool" / self._check_cam(cam), _SPOOL_IR_RE))
@@ -494,9 +506,14 @@ class Session:
 
     def read_spool_ir(self, cam: str, n: int) -> np.ndarray | None:
         """Frame ``n``'s IR image of ``cam``: (H, W) uint16 in the depth camera's raw geometry
-        (the rig's factory depth lens size), or None when that frame has no IR recorded."""
+        (the rig's factory depth lens size), or None when that frame has no IR recorded.
+
+        A frame whose journal line names an IR file that is not there is a
+        :class:`SessionError` (lost data, not a frame without IR)."""
         path = self.root / _spool_ir_relpath(self._check_cam(cam), n)
         if not path.exists():
+            if self._ir_journaled(cam, int(n)):
+                raise SessionError(f"{path}: the journal lists this IR file but it is missing")
             return None
         try:
             ir = np.load(path, allow_pickle=False)

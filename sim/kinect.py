@@ -306,14 +306,20 @@ def ir_sensor(range_m: np.ndarray, cos_incidence: np.ndarray, albedo: np.ndarray
     lens's valid field) read 0, as the real sensor's corners outside its illumination do.
     Noise is drawn after the signal, so it is the only use of ``rng``.
     """
-    r = np.asarray(range_m, np.float64)
-    ok = np.isfinite(r) & (r > 0) if lit is None else (np.asarray(lit, bool) & np.isfinite(r) & (r > 0))
-    a = np.clip(np.asarray(albedo, np.float64), 0, 1)
-    r2 = np.where(ok, r, 1.0) ** 2
-    signal = np.where(ok, model.gain_dn_m2 * a * np.abs(cos_incidence) / r2 + model.ambient_dn * a, 0.0)
-    sigma = np.sqrt(signal * model.dn_per_electron + model.read_noise_dn ** 2)
-    counts = np.round(signal + sigma * rng.standard_normal(signal.shape))
-    return np.where(ok, np.clip(counts, 0, 65535), 0).astype(np.uint16)
+    # float32 throughout: counts need 1 part in 65536, and the image is made for every frame.
+    r = np.asarray(range_m, np.float32)
+    ok = np.isfinite(r) & (r > 0)
+    if lit is not None:
+        ok &= np.asarray(lit, bool)
+    a = np.clip(np.asarray(albedo, np.float32), 0, 1)
+    r2 = np.square(np.where(ok, r, np.float32(1)))
+    signal = a * (np.float32(model.gain_dn_m2) * np.abs(np.asarray(cos_incidence, np.float32)) / r2
+                  + np.float32(model.ambient_dn))
+    signal[~ok] = 0
+    sigma = np.sqrt(signal * np.float32(model.dn_per_electron) + np.float32(model.read_noise_dn ** 2))
+    counts = signal + sigma * rng.standard_normal(signal.shape, dtype=np.float32)
+    counts[~ok] = 0
+    return np.clip(np.rint(counts), 0, 65535).astype(np.uint16)
 
 
 def ir_to_gray8(ir: np.ndarray, *, low_pct: float = 1.0, high_pct: float = 99.0) -> np.ndarray:

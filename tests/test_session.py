@@ -643,3 +643,15 @@ def test_writer_refuses_ir_that_is_not_the_depth_cameras_image(tmp_path, make_se
             with pytest.raises(SessionError) as e:
                 w.append(FrameSet(1, {"cam0": frame}))
             _assert_one_line_naming(e, why)
+
+
+def test_a_journaled_ir_file_that_is_gone_is_an_error_not_a_frame_without_ir(tmp_path, make_session):
+    made = make_session(tmp_path, spool=False, dataset=False, camera_pose=False)
+    _write_with_ir(tmp_path / "ir", made.rig, lambda cam, n: cam == "cam0", np.random.default_rng(5))
+    path = tmp_path / "ir" / "spool" / "cam0" / "2_ir.npy"
+    path.unlink()
+    s = open_session(tmp_path / "ir")
+    assert s.read_spool_ir("cam0", 1) is not None and s.read_spool_ir("cam1", 2) is None
+    with pytest.raises(SessionError) as e:
+        s.read_spool_ir("cam0", 2)
+    _assert_one_line_naming(e, str(path))
