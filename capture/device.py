@@ -219,8 +219,11 @@ class Rig(Protocol):
     ``open()`` connects and returns what the rig is; iterating yields framesets until the
     source ends or ``close()`` is called. Rigs are context managers.
 
-    A rig that can deliver the depth camera's IR image has a boolean attribute ``ir``, set
-    before ``open()`` (:func:`capture.record.record` sets it from its own ``ir``).
+    A rig that can deliver the depth camera's IR image (``CameraFrame.ir``) has a method
+    ``set_ir(enabled)``, which takes effect from the next capture, even on an open rig, and
+    reads back as the attribute ``ir``. :func:`capture.record.record` calls it with its own
+    ``ir``; a method, not an attribute to assign, so that wrappers forwarding attribute
+    look-ups (the GUI's ``TapRig``) pass it on.
     """
 
     def open(self) -> RigInfo: ...

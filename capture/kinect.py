@@ -276,8 +276,8 @@ class KinectRig:
         Captures that may wait for the consumer before new ones are dropped (and counted in
         ``host_dropped``); default two seconds of every camera's frames.
 
-    ``ir`` (default ``config.ir``) may be set before iterating: whether frames carry the IR
-    image (:func:`capture.record.record` sets it).
+    ``ir`` (default ``config.ir``): whether frames carry the IR image; :meth:`set_ir` changes
+    it from the next capture on, open or not (:func:`capture.record.record` calls it).
 
     Attributes (after :meth:`open`)
     -------------------------------
@@ -344,6 +344,10 @@ class KinectRig:
             depth_mode="NFOV_UNBINNED")
         self._open = True
         return self.info
+
+    def set_ir(self, enabled: bool) -> None:
+        """Keep (or stop keeping) each capture's IR image, from the next capture on."""
+        self.ir = bool(enabled)
 
     def __iter__(self) -> Iterator[FrameSet]:
         if not self._open:

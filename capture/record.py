@@ -79,16 +79,17 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
     written, and ``stop_reason`` says the operator stopped it.
 
     ``ir`` keeps the depth camera's IR image of every frame (spool ``<n>_ir.npy``, journal
-    ``files.ir``); a rig with an ``ir`` attribute is told before it opens. Without it, IR a rig
-    delivers anyway is not written, so the session holds exactly what was asked for.
+    ``files.ir``); a rig with ``set_ir`` (see :class:`capture.device.Rig`) is told. Without it,
+    IR a rig delivers anyway is not written, so the session holds exactly what was asked for.
     ``capture_settings["ir"]`` records the choice.
     """
     from tqdm import tqdm
 
     root = Path(session_dir)
     ir = bool(ir)
-    if hasattr(rig, "ir"):
-        rig.ir = ir
+    set_ir = getattr(rig, "set_ir", None)
+    if set_ir is not None:
+        set_ir(ir)
     info = rig.open()
     target = max(1, int(round(seconds * info.fps)))
     if check_disk:

@@ -153,7 +153,7 @@ class ReplayRig:
         long recording from a short session); faults and timestamps follow the output numbers.
     ir : bool
         Deliver the spooled IR image of frames that have one (default); False leaves
-        ``CameraFrame.ir`` None and does not read the files. May be changed before :meth:`open`.
+        ``CameraFrame.ir`` None and does not read the files. :meth:`set_ir` changes it.
 
     Notes
     -----
@@ -237,6 +237,10 @@ class ReplayRig:
                                  else int(self._host_start_arg))
         self._open = True
         return self.info
+
+    def set_ir(self, enabled: bool) -> None:
+        """Deliver (or not) the spooled IR images, from the next frameset on."""
+        self.ir = bool(enabled)
 
     def __iter__(self) -> Iterator[FrameSet]:
         if not self._open:
@@ -453,14 +457,16 @@ def parse_fault(spec: str) -> Fault:
 
 
 def replay_report(session_path, *, faults: Sequence[Fault] = (), **rig_options) -> dict:
-    """Replay a whole session and summarise what the rig delivered: per camera frames,
-    missing frames and why, undecodable colour, and the sync checks (spread, stagger)."""
+    """Replay a whole session and summarise what the rig delivered: per camera frames (and
+    how many carried IR), missing frames and why, undecodable colour, and the sync checks
+    (spread, stagger)."""
     from capture.health import check_sync
 
     t0 = time.perf_counter()
     with ReplayRig(session_path, faults=faults, **rig_options) as rig:
         info = rig.info
-        per_cam = {c.name: {"delivered": 0, "missing": {}, "undecodable_color": []} for c in info.cameras}
+        per_cam = {c.name: {"delivered": 0, "with_ir": 0, "missing": {}, "undecodable_color": []}
+                   for c in info.cameras}
         n_sets = n_complete = 0
         spreads, sync_problems = [], []
         for fs in rig:
@@ -471,6 +477,7 @@ def replay_report(session_path, *, faults: Sequence[Fault] = (), **rig_options) 
                 per_cam[cam]["missing"][key] = per_cam[cam]["missing"].get(key, 0) + 1
             for cam, f in fs.frames.items():
                 per_cam[cam]["delivered"] += 1
+                per_cam[cam]["with_ir"] += f.ir is not None
                 if f.color_is_encoded and cv2.imdecode(np.frombuffer(f.color, np.uint8), cv2.IMREAD_REDUCED_COLOR_8) is None:
                     per_cam[cam]["undecodable_color"].append(fs.index)
             rep = check_sync(fs, info)

@@ -363,7 +363,7 @@ def test_without_ir_frames_carry_none_and_ir_can_be_asked_before_iterating(k4a):
     assert rig.ir is False and KinectConfig().capture_settings()["ir"] is False
     with rig:
         assert all(f.ir is None for f in next(iter(rig)).frames.values())
-        rig.ir = True
+        rig.set_ir(True)                  # an open rig: from the next capture on
         fs = next(iter(rig))
         assert fs.frames and all(f.ir is not None for f in fs.frames.values())
 

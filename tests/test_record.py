@@ -241,3 +241,26 @@ def test_recover_verifies_journaled_ir_files(ir_source, tmp_path):
     assert len(bad) == 2
     assert "frameset 2 cam2" in bad[0] and "2_ir.npy" in bad[0]
     assert "frameset 3 cam3" in bad[1] and "3_ir.npy" in bad[1]
+
+
+class _Wrapper:
+    """A rig wrapper like the GUI's TapRig: attribute look-ups go to the wrapped rig."""
+
+    def __init__(self, rig):
+        self._rig = rig
+
+    def __iter__(self):
+        return iter(self._rig)
+
+    def __getattr__(self, name):
+        return getattr(self._rig, name)
+
+
+@pytest.mark.parametrize("ir", [True, False])
+def test_record_tells_a_wrapped_rig_whether_to_deliver_ir(ir_source, tmp_path, ir):
+    src, irs = ir_source
+    inner = ReplayRig(src, length=3, ir=not ir)
+    record(_Wrapper(inner), tmp_path / "rec", seconds=3 / 30, progress=False, ir=ir)
+    assert inner.ir is ir
+    s = open_session(tmp_path / "rec")
+    assert len(s.spool_ir_frames("cam0")) == (3 if ir else 0)

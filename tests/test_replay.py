@@ -313,6 +313,9 @@ def test_spooled_ir_is_delivered_where_the_frame_has_it(tmp_path, make_session):
                 assert f.ir is None
     _, sets = _play(root, ir=False)
     assert all(f.ir is None for fs in sets for f in fs.frames.values())
+    from sim.replay import replay_report
+    report = replay_report(root)
+    assert {c: v["with_ir"] for c, v in report["cameras"].items()} == {"cam0": 2, "cam1": 1}
 
 
 def test_published_scene_has_no_ir(published):
