@@ -299,6 +299,7 @@ class KinectRig:
             raise TypeError(f"config must be a KinectConfig, got {type(config).__name__}")
         self.config = config
         self.ir = bool(config.ir)
+        self._warned_no_ir: set[str] = set()
         self._sleep = sleep
         self.info: RigInfo | None = None
         self.temperatures_c: dict[str, float] = {}
@@ -665,8 +666,12 @@ class KinectRig:
         if self.ir and depth is not None:
             raw_ir = capture.ir
             if raw_ir is None:
-                # Still a usable colour + depth frame; the journal shows it lacks IR.
-                log.warning("%s: capture at %d µs has no IR image", d.label(), int(capture.depth_timestamp_usec))
+                # Still a usable colour + depth frame; the journal shows it lacks IR. Said once
+                # per device: at 30 fps a line per capture would bury everything else.
+                if d.name not in self._warned_no_ir:
+                    self._warned_no_ir.add(d.name)
+                    log.warning("%s: captures without an IR image (first at %d µs); those frames are "
+                                "recorded without IR", d.label(), int(capture.depth_timestamp_usec))
             else:
                 # Own the pixels: the SDK's buffer goes back to its pool with the capture.
                 ir = np.array(raw_ir, dtype=np.uint16, copy=True)

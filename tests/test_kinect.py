@@ -368,16 +368,20 @@ def test_without_ir_frames_carry_none_and_ir_can_be_asked_before_iterating(k4a):
         assert fs.frames and all(f.ir is not None for f in fs.frames.values())
 
 
-def test_a_capture_without_ir_is_still_a_usable_frame(monkeypatch):
+def test_a_capture_without_ir_is_still_a_usable_frame(monkeypatch, caplog):
     devices = chain()
     devices[0].ir = False
     k4a = fk.install(monkeypatch, devices)
     with make_rig(k4a, ir=True) as rig:
         name = next(c.name for c in rig.info.cameras if c.serial == devices[0].serial)
         # a busy machine may start the chain with an incomplete frameset
-        fs = next(fs for fs, _ in zip(rig, range(10)) if fs.complete)
-    assert fs.frames[name].ir is None and fs.frames[name].error is None
-    assert all(f.ir is not None for cam, f in fs.frames.items() if cam != name)
+        sets = [fs for fs, _ in zip(rig, range(10)) if fs.complete][:3]
+    assert len(sets) >= 2
+    for fs in sets:
+        assert fs.frames[name].ir is None and fs.frames[name].error is None
+        assert all(f.ir is not None for cam, f in fs.frames.items() if cam != name)
+    said = [r for r in caplog.records if "without an IR image" in r.getMessage()]
+    assert len(said) == 1 and devices[0].serial in said[0].getMessage()      # once, not per capture
 
 
 def test_station_capture_record_ir_keeps_the_kinects_ir(k4a, tmp_path):
