@@ -73,3 +73,51 @@ def emit(result: dict, tables: list[tuple[str, list[dict], list[str]]], json_pat
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         Path(json_path).write_text(text + "\n")
+
+
+def registered_copy(session: Path, work: Path, calibration_doc: dict, *, workers: int | None = None,
+                    progress: bool = False) -> tuple[Path, Path]:
+    """A copy of the station session ``session`` under ``work``, finalized with
+    ``calibration_doc``; returns (the copy, its calibration.json). The spool is hard-linked,
+    session.json and the journal copied, ``ground_truth/`` and ``photogrammetry/`` linked, so
+    the source is only read.
+
+    Why: the simulator finalizes with the units' factory calibration, which is off by the
+    factory error (issue 13), so a bench that judges a later stage alone against the truth
+    must first register the depth with the true calibration, as ``tests/conftest.py``'s
+    ``sim_capture`` does."""
+    import json
+    from capture.finalize import finalize
+    session, work = Path(session), Path(work)
+    dest = work / session.name
+    dest.mkdir(parents=True)
+    (dest / "session.json").write_bytes((session / "session.json").read_bytes())
+    journal = (session / "frames.jsonl").read_bytes()
+    (dest / "frames.jsonl").write_bytes(journal)
+    cams = set()
+    for line in journal.decode().splitlines():
+        if not line.strip():
+            continue
+        for cam, c in json.loads(line).get("cameras", {}).items():
+            cams.add(cam)
+            for rel in (c.get("files") or {}).values():
+                (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+                os.link(session / rel, dest / rel)
+    for cam in cams:
+        for sub in ("rgb", "trans_depth"):
+            (dest / "rgbd" / cam / sub).mkdir(parents=True, exist_ok=True)
+    for name in ("ground_truth", "photogrammetry"):
+        if (session / name).exists():
+            (dest / name).symlink_to((session / name).resolve(), target_is_directory=True)
+    cal = work / "calibration.json"
+    cal.write_text(json.dumps(calibration_doc))
+    r = finalize(dest, calibration=cal, workers=workers, progress=progress)
+    if not r.finalized:
+        raise RuntimeError(f"{dest}: finalizing with {cal} left {len(r.missing)} camera-frames missing: {r.missing[:3]}")
+    return dest, cal
+
+
+def truth_registered(session: Path, work: Path, *, workers: int | None = None) -> tuple[Path, Path]:
+    """:func:`registered_copy` of a ``station-sim make`` session with its true calibration."""
+    from sim.truth import truth_calibration
+    return registered_copy(session, work, truth_calibration(session), workers=workers)

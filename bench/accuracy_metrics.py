@@ -2,7 +2,7 @@
 (docs/accuracy.md, "Metrics (issue 7)").
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_metrics.py SIM_SESSION [--mesh MESH.ply] \
-        [--parts gcs,siti,geometry,vti,render,threshold,perturb] [--depth-bias raw|removed] [--out DIR]
+        [--parts gcs,siti,geometry,vti,render,threshold,perturb] [--depth-bias raw|removed] [--as-finalized] [--out DIR]
 
 SIM_SESSION is a ``station-sim make`` output (its ground_truth/ is read). MESH is a TSDF mesh
 of its first frame; without ``--mesh`` the bench makes it (``process.tsdf.tsdf_mesh`` of the
@@ -13,6 +13,10 @@ calibration's bias itself. ``--depth-bias raw`` (the default: the depth as the s
 it, what docs/accuracy.md's metrics table measures) opens the scene without it; ``removed``
 lets ``open_scene`` remove it, once. A ``--mesh`` made by ``station-process run`` has it
 removed unless that ran with ``--no-depth-bias``.
+
+The depth is registered with the true calibration first (a copy of the session finalized with
+it: the simulator finalizes with the units' imperfect factory calibration), unless
+``--as-finalized``; a ``--mesh`` should come from such a registration too.
 """
 from __future__ import annotations
 
@@ -22,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import _common  # noqa: F401 — puts the repository on sys.path
+from _common import truth_registered  # also puts the repository on sys.path
 
 from process.metrics._io import load_mesh
 from process.metrics.cli import jsonable
@@ -49,17 +53,24 @@ def main() -> None:
     ap.add_argument("--mesh", type=Path, default=None)
     ap.add_argument("--tsdf-voxel", type=float, default=0.02, help="voxel (m) of the mesh made without --mesh")
     ap.add_argument("--depth-bias", choices=("raw", "removed"), default="raw")
+    ap.add_argument("--as-finalized", action="store_true",
+                    help="the session's rgbd/ as finalized (factory registration), not a copy registered with the truth")
     ap.add_argument("--parts", default="gcs,siti,geometry,vti,render,threshold,perturb")
     ap.add_argument("--out", type=Path, default=Path("bench_out/metrics"))
     ap.add_argument("--scale", type=float, default=0.25)
     a = ap.parse_args()
     parts = set(a.parts.split(","))
     a.out.mkdir(parents=True, exist_ok=True)
-    cal = Path(tempfile.mkdtemp()) / "calibration.json"
-    cal.write_text(json.dumps(truth_calibration(a.session)))
-    scene = open_bench_scene(a.session, cal, a.depth_bias)
+    work = Path(tempfile.mkdtemp())
+    if a.as_finalized:
+        src, cal = a.session, work / "calibration.json"
+        cal.write_text(json.dumps(truth_calibration(a.session)))
+    else:
+        src, cal = truth_registered(a.session, work)
+    scene = open_bench_scene(src, cal, a.depth_bias)
     views = {n: scene.views(n)[0] for n in scene.frames}
     out: dict = {"session": str(a.session), "depth_bias": a.depth_bias,
+                 "registration": "as finalized" if a.as_finalized else "true calibration",
                  "depth_bias_removed": {c: list(b) for c, b in scene.depth_bias.items()}}
     if a.mesh is not None:
         mesh = load_mesh(a.mesh)

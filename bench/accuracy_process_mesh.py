@@ -3,10 +3,12 @@ rendered back at the views (SSIM), and the fused point cloud for comparison (fig
 docs/accuracy.md and docs/benchmarks.md, "Processing (issue 6)" → "Mesh").
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_process_mesh.py SIM_SESSION [--frame 1]
-        [--voxels 0.02,0.01,0.005] [--repeat 1] [--out DIR] [--json FILE] [--isolation]
+        [--voxels 0.02,0.01,0.005] [--repeat 1] [--out DIR] [--json FILE] [--isolation] [--as-finalized]
 
 SIM_SESSION is a ``station-sim make`` capture session (it has ground_truth/); its true
-calibration (world = the room) is used, so only the meshing is measured.
+calibration (world = the room) is used, so only the meshing is measured: a copy of the session
+is first finalized with it (the simulator finalizes with the units' factory calibration, which
+is off by the factory error), unless ``--as-finalized``.
 
 Metrics (common SLAM evaluation, 200 k area-uniform samples of each surface, seed 0):
 accuracy = mean distance reconstruction → ground-truth mesh; completeness = mean distance
@@ -32,7 +34,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, machine, median  # noqa: E402
+from _common import emit, machine, median, truth_registered  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -204,18 +206,23 @@ def main() -> None:
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--out", type=Path, default=None, help="where the OBJ/PLY go while measured (default: a temp dir)")
     p.add_argument("--json", default=None)
+    p.add_argument("--as-finalized", action="store_true",
+                   help="use the session's rgbd/ as finalized (the units' factory registration) instead of "
+                        "registering a copy with the true calibration first")
     p.add_argument("--isolation", action="store_true",
                    help="only time tsdf_mesh at the first voxel in the child and in-process, --repeat each, alternating")
     a = p.parse_args()
     import open3d as o3d
     from sim.truth import truth_calibration
-    cal_doc = truth_calibration(a.session)
     with tempfile.TemporaryDirectory() as tmp:
         out = a.out or Path(tmp)
         out.mkdir(parents=True, exist_ok=True)
-        cal = out / "calibration.json"
-        cal.write_text(json.dumps(cal_doc))
-        views, unbiased, missing = bench_views(a.session, cal, a.frame)
+        if a.as_finalized:
+            src, cal = a.session, out / "calibration.json"
+            cal.write_text(json.dumps(truth_calibration(a.session)))
+        else:
+            src, cal = truth_registered(a.session, Path(tmp) / "registered")
+        views, unbiased, missing = bench_views(src, cal, a.frame)
         if a.isolation:
             emit_isolation(views, float(a.voxels.split(",")[0]), a.repeat, a.json)
             return
@@ -232,6 +239,7 @@ def main() -> None:
         rows.append(mesh_row(unbiased, 0.01, gt_V, gt_T, gt_samples, visible, out, 1, 0, "mesh 10 mm, depth bias removed"))
         print({k: v for k, v in rows[-1].items() if not k.endswith("runs_s")}, flush=True)
     result = {"machine": machine(), "session": str(a.session), "frame": a.frame, "missing": missing,
+              "registration": "as finalized" if a.as_finalized else "true calibration",
               "repeat": a.repeat, "visible_share": float(visible.mean()), "rows": rows}
     acc_cols = ["what", "triangles_M", "accuracy_mm", "accuracy_median_mm", "completeness_mm", "completion_ratio",
                 "completeness_visible_mm", "completion_ratio_visible", "ssim_mean"]

@@ -2,7 +2,7 @@
 ``create_from_rgbd_image`` on the same views, in the same run, plus the voxel filter and the
 PLY write (figures for docs/benchmarks.md).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_process_ptcl.py SIM_SESSION [--repeat 5]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_process_ptcl.py SIM_SESSION [--repeat 5] [--as-finalized]
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import median, now
+from _common import median, now, truth_registered
 
 from process.ply import point_fields, write_ply
 from process.ptcl import PtclConfig, fuse, voxel_downsample
@@ -38,14 +38,18 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("session", type=Path)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--as-finalized", action="store_true", help="the session's rgbd/ as finalized, not re-registered")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        cal = Path(tmp) / "calibration.json"
-        cal.write_text(json.dumps(truth_calibration(a.session)))
+        if a.as_finalized:
+            src, cal = a.session, Path(tmp) / "calibration.json"
+            cal.write_text(json.dumps(truth_calibration(a.session)))
+        else:       # the simulator finalizes with the units' factory calibration: register with the truth
+            src, cal = truth_registered(a.session, Path(tmp) / "registered")
         # The depth as the sensor reports it, as the docs' figures were measured: open_scene would
         # otherwise remove the truth calibration's depth bias (the fusion's cost is the same, the
         # voxel filter's point counts are not).
-        views, _ = open_scene(a.session, calibration=cal, depth_bias=False).views(1)
+        views, _ = open_scene(src, calibration=cal, depth_bias=False).views(1)
         ours, theirs, vox, ply, ply_vox = [], [], {}, [], []
         for _ in range(a.repeat):
             t = now(); cloud = fuse(views, PtclConfig()); ours.append(now() - t)

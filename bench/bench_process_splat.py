@@ -4,10 +4,11 @@ flatness limit swept, and what each output of ``make_splat`` / ``make_views`` co
 "Processing (issue 6)" → "Splats and views (one frameset)").
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_process_splat.py SIM_SESSION [--frames 1,2,3]
-        [--repeat 2] [--depth-bias raw|removed] [--json FILE]
+        [--repeat 2] [--depth-bias raw|removed] [--as-finalized] [--json FILE]
 
 SIM_SESSION is a ``station-sim make`` session; its true calibration (world = the room) is
-used, so only the splat step is measured. ``--depth-bias raw`` (default) keeps the depth as the
+used, so only the splat step is measured: a copy is first finalized with it (the simulator
+finalizes with the units' factory calibration), unless ``--as-finalized``. ``--depth-bias raw`` (default) keeps the depth as the
 sensor reported it; ``removed`` lets ``open_scene`` take the true bias out, once.
 
 - View-dependence: ``process.splat.view_dependence`` of each frame's views on the 2 cm
@@ -32,7 +33,7 @@ from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, machine, median  # noqa: E402
+from _common import emit, machine, median, truth_registered  # noqa: E402
 
 FLAT_LIMITS = (0.25, 0.5, 1.0, 2.0, float("inf"))
 
@@ -47,6 +48,8 @@ def main() -> None:
     ap.add_argument("--frames", default=None, help="comma list (default: every frame)")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--depth-bias", choices=("raw", "removed"), default="raw")
+    ap.add_argument("--as-finalized", action="store_true",
+                    help="the session's rgbd/ as finalized (factory registration), not a copy registered with the truth")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     from capture.session import rgb_relpath
@@ -58,9 +61,12 @@ def main() -> None:
     cfg = SplatConfig()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        cal = tmp / "calibration.json"
-        cal.write_text(json.dumps(truth_calibration(a.session)))
-        scene = open_scene(a.session, calibration=cal, depth_bias=a.depth_bias == "removed")
+        if a.as_finalized:
+            src, cal = a.session, tmp / "calibration.json"
+            cal.write_text(json.dumps(truth_calibration(a.session)))
+        else:
+            src, cal = truth_registered(a.session, tmp / "registered")
+        scene = open_scene(src, calibration=cal, depth_bias=a.depth_bias == "removed")
         frames = [int(x) for x in a.frames.split(",")] if a.frames else scene.frames
         vd_rows, clouds = [], {}
         for n in frames:
@@ -117,6 +123,7 @@ def main() -> None:
                     shutil.rmtree(d)
         time_rows = [{"step": k, "s": spread(v), "runs_s": [round(x, 3) for x in v]} for k, v in runs.items()]
     result = {"machine": machine(), "session": str(a.session), "depth_bias": a.depth_bias, "frames": frames,
+              "registration": "as finalized" if a.as_finalized else "true calibration",
               "repeat": a.repeat, "sizes": sizes, "view_dependence": vd_rows, "flat_sweep": sweep, "time": time_rows}
     emit(result, [("view-dependence per frame", vd_rows, ["frame", "view_dependence_p90_dn", "spread_p90_dn", "noise_dn",
                                                           "measured_points", "sh_degree"]),

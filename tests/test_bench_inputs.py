@@ -105,3 +105,46 @@ def test_finalize_bench_times_what_finalize_writes(make_session, tmp_path):
         for n in (1, 2, 3):
             assert (tiled / rgb_relpath(cam, n)).read_bytes() == (made.path / rgb_relpath(cam, 1)).read_bytes()
             assert (tiled / depth_relpath(cam, n)).read_bytes() == (made.path / depth_relpath(cam, 1)).read_bytes()
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_registered_copy_is_finalize_with_the_calibration_and_leaves_the_source(make_session, tmp_path):
+    """The benches judge a stage on depth registered with the true calibration: the copy they
+    make is what ``finalize(…, calibration=…)`` makes of the session itself, and the session
+    they were given is not touched."""
+    import shutil
+    from capture.finalize import finalize
+    from capture.session import depth_relpath, rgb_relpath
+    made = make_session(tmp_path, n_cameras=2, frame_numbers=(1, 2), dataset=False)
+    h, w = made.spool_depth["cam0", 1].shape
+    y, x = np.mgrid[0:h, 0:w]
+    for cam, n in made.spool_depth:
+        np.save(made.path / "spool" / cam / f"{n}_depth.npy", (1500 + 10 * x + 5 * y + 37 * n).astype(np.uint16))
+    # a calibration that differs from what the session has: cx moved by 3 px, another pose
+    doc = {"cameras": [{"name": cam, "serial": made.serials[k], "image_size": list(made.intrinsics[k].size),
+                        "K": (made.intrinsics[k].K + np.array([[0, 0, 3.0], [0, 0, 0], [0, 0, 0]])).tolist(),
+                        "dist": np.asarray(made.intrinsics[k].dist).ravel().tolist(),
+                        "K_optimal": (made.optimal[k].K + np.array([[0, 0, 3.0], [0, 0, 0], [0, 0, 0]])).tolist(),
+                        "world_to_camera": made.world_to_camera[k].tolist()}
+                       for k, cam in enumerate(made.camera_names)]}
+    before = _tree(made.path)
+    reference = tmp_path / "reference"
+    shutil.copytree(made.path, reference)
+    (tmp_path / "cal.json").write_text(json.dumps(doc))
+    assert finalize(reference, calibration=tmp_path / "cal.json", workers=1, progress=False).finalized
+
+    copy, cal = _bench("_common").registered_copy(made.path, tmp_path / "work", doc, workers=1)
+    assert _tree(made.path) == before
+    assert json.loads(cal.read_text()) == doc
+    plain = tmp_path / "plain"
+    shutil.copytree(made.path, plain)
+    assert finalize(plain, workers=1, progress=False).finalized
+    for cam in made.camera_names:
+        for n in (1, 2):
+            for rel in (rgb_relpath(cam, n), depth_relpath(cam, n)):
+                assert (copy / rel).read_bytes() == (reference / rel).read_bytes()
+            # power: the calibration changed the images, so a copy that ignored it would fail above
+            assert (copy / rgb_relpath(cam, n)).read_bytes() != (plain / rgb_relpath(cam, n)).read_bytes()
