@@ -6,10 +6,16 @@ Pipeline of :func:`calibrate_intrinsics`, each step reported in the result:
 2. outlier views are rejected one at a time (per-view RMS above
    ``max(outlier_factor × median, outlier_floor_px)`` under the richest candidate model), refitting
    after each;
-3. degenerate input is refused (``ValueError``): fewer than ``min_views`` views, all boards at
-   nearly the same orientation (fronto-parallel, or all parallel: Zhang cannot separate focal
-   length from distance), or a focal length whose standard deviation exceeds
-   ``max_focal_std_rel``; a merely weak set gives a result with ``warnings``;
+3. only a truly singular problem is refused (``ValueError``): fewer than ``min_views`` (2) usable
+   views, fewer observations than unknowns, OpenCV failing under every camera-matrix model, or a
+   focal length whose σ exceeds ``max_focal_std_rel`` (100 %: the normal equations are singular to
+   within the corner noise, e.g. every board fronto-parallel). Weak data — few views, boards at
+   nearly one orientation, a focal σ above ``warn_focal_std_rel`` — get an answer with its σ and
+   warnings that say what to capture; the camera matrix is then fitted with fewer unknowns where
+   that gives the smaller total σ of the focal length (:data:`K_MODELS`: fx = fy, then also the
+   principal point at the image centre), and the σ carries what fixing costs: the assumed spread
+   of the fixed values (``aspect_prior_std_rel``, ``centre_prior_std_rel``) propagated through the
+   fit's Jacobian;
 4. every candidate model is fitted on all views (cold, and warm-started from the other models:
    OpenCV initialises without distortion and can end in a wrong minimum on a strong lens) and
    scored by its held-out reprojection RMS: k-fold by view, fit on the other views, pose each
@@ -41,7 +47,7 @@ import numpy as np
 
 from .camera import project
 
-__all__ = ["MODELS", "View", "Candidate", "IntrinsicsConfig", "IntrinsicsResult", "calibrate_intrinsics",
+__all__ = ["MODELS", "K_MODELS", "View", "Candidate", "IntrinsicsConfig", "IntrinsicsResult", "calibrate_intrinsics",
            "views_from_images", "intrinsics_command", "add_intrinsics_parser"]
 
 #: Candidate distortion models, simplest first: name → calibrateCamera flags.
@@ -54,6 +60,14 @@ MODELS: dict[str, int] = {
 _DIST_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
 _MODEL_DIST = {"k1k2": ("k1", "k2"), "k1k2p1p2": ("k1", "k2", "p1", "p2"),
                "k1k2p1p2k3": ("k1", "k2", "p1", "p2", "k3"), "rational": _DIST_NAMES}
+#: Camera-matrix models, least constrained first: name → (calibrateCamera flags, description). Weak
+#: views are fitted with a constrained one (see the module docstring).
+K_MODELS: dict[str, tuple[int, str]] = {
+    "free": (0, "fx, fy, cx, cy free"),
+    "square": (cv2.CALIB_FIX_ASPECT_RATIO, "fx = fy"),
+    "centred": (cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_FIX_PRINCIPAL_POINT,
+                "fx = fy and the principal point at the image centre"),
+}
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 1000, 1e-12)
 
 
@@ -83,18 +97,28 @@ class IntrinsicsConfig:
     agree_sigma: float = 2.0                    # ... whose fx, fy, cx, cy are within 2 σ of the best's
     outlier_factor: float = 3.0                 # reject a view above max(3 × median per-view RMS,
     outlier_floor_px: float = 1.0               #   1 px)
-    min_views: int = 3
+    min_views: int = 2                          # one view of a plane leaves nothing to check a lens against
     min_corners: int = 6                        # per view
-    min_orientation_spread_deg: float = 5.0     # largest angle between two board normals, below: refuse
-    warn_focal_std_rel: float = 0.005           # relative std of fx or fy above which a warning is given
-    max_focal_std_rel: float = 0.5              # ... and above which it is undetermined: refused
+    min_orientation_spread_deg: float = 5.0     # largest angle between two board normals, below: warn
+    warn_focal_std_rel: float = 0.005           # relative σ of fx or fy above which a warning is given
+    max_focal_std_rel: float = 1.0              # ... and above which it is singular (σ ≥ f): refused
     warn_coverage: float = 0.3                  # share of the image (10×10 cells) holding corners
+    k_models: tuple[str, ...] = tuple(K_MODELS)  # camera-matrix models tried on weak views
+    # Assumed spread of what a constrained camera-matrix model fixes (1 σ): square pixels are the
+    # rule in today's sensors (the Kinect's fx/fy differ by 0.02 %), principal points lie within a
+    # few per cent of the centre (the Kinect's colour camera: 0.9 % of the height).
+    aspect_prior_std_rel: float = 0.003
+    centre_prior_std_rel: float = 0.02          # of the image width (cx) and height (cy)
 
     def __post_init__(self):
         unknown = [m for m in self.models if m not in MODELS]
         if unknown or not self.models:
             raise ValueError(f"unknown distortion models {unknown}; choose from {list(MODELS)}")
         self.models = tuple(sorted(self.models, key=list(MODELS).index))
+        bad = [m for m in self.k_models if m not in K_MODELS]
+        if bad or not self.k_models:
+            raise ValueError(f"unknown camera-matrix models {bad}; choose from {list(K_MODELS)}")
+        self.k_models = tuple(sorted(self.k_models, key=list(K_MODELS).index))
 
 
 @dataclass
@@ -118,9 +142,11 @@ class IntrinsicsResult:
     """A calibrated camera and how it was obtained.
 
     ``K`` (3, 3) and ``dist`` (5,) or (8,) in OpenCV order are for images of ``image_size``
-    (width, height) px. ``std`` holds one standard deviation per estimated parameter (fx, fy,
-    cx, cy px, distortion terms unitless) from ``calibrateCameraExtended`` (linearised at the
-    solution); ``std_kfold`` the jackknife standard deviation of fx, fy, cx, cy over the k-fold
+    (width, height) px. ``k_model`` is the camera-matrix model (:data:`K_MODELS`) and
+    ``k_models`` how each one tried scored (focal σ, the reason for the choice). ``std`` holds
+    one standard deviation per parameter (fx, fy, cx, cy px, distortion terms unitless),
+    linearised at the solution from the fit's Jacobian, including the assumed spread of what
+    ``k_model`` fixes (a fixed principal point reports its assumed σ); ``std_kfold`` the jackknife standard deviation of fx, fy, cx, cy over the k-fold
     fits, which stays honest where the linearisation does not (weak, nearly degenerate views).
     Warnings and refusals use the larger of the two; :meth:`sigma` gives it.
     ``camera_from_board`` holds the fitted board pose (4, 4) per accepted view.
@@ -142,6 +168,8 @@ class IntrinsicsResult:
     board: str | None = None
     config: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
     camera_from_board: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    k_model: str = "free"
+    k_models: dict[str, dict] = field(default_factory=dict)
 
     def sigma(self, name: str) -> float:
         """The larger of the linearised and the k-fold standard deviation of a parameter."""
@@ -160,7 +188,7 @@ class IntrinsicsResult:
             "candidates": [c.to_dict() for c in self.candidates],
             "rejected_views": self.rejected_views, "selection": self.selection,
             "coverage": self.coverage, "warnings": list(self.warnings), "board": self.board,
-            "config": asdict(self.config),
+            "config": asdict(self.config), "k_model": self.k_model, "k_models": self.k_models,
             "camera_from_board": {k: np.asarray(v).tolist() for k, v in self.camera_from_board.items()},
             "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
@@ -174,7 +202,8 @@ class IntrinsicsResult:
     def from_dict(cls, d: dict) -> IntrinsicsResult:
         try:
             cfg = d.get("config") or {}
-            cfg = IntrinsicsConfig(**{**cfg, "models": tuple(cfg.get("models", MODELS))})
+            cfg = IntrinsicsConfig(**{**cfg, "models": tuple(cfg.get("models", MODELS)),
+                                      "k_models": tuple(cfg.get("k_models", K_MODELS))})
             return cls(
                 image_size=tuple(int(v) for v in d["image_size"]), K=np.array(d["K"], np.float64),
                 dist=np.array(d["dist"], np.float64), model=d["model"], rms_px=float(d["rms_px"]),
@@ -185,7 +214,8 @@ class IntrinsicsResult:
                                       c["params"], c["std"], c.get("std_kfold", {})) for c in d["candidates"]],
                 rejected_views=dict(d["rejected_views"]), selection=d.get("selection", ""),
                 coverage=float(d.get("coverage", float("nan"))), warnings=list(d.get("warnings", [])),
-                board=d.get("board"), config=cfg,
+                board=d.get("board"), config=cfg, k_model=d.get("k_model", "free"),
+                k_models=dict(d.get("k_models", {})),
                 camera_from_board={k: np.array(v) for k, v in d.get("camera_from_board", {}).items()})
         except (KeyError, TypeError) as e:
             raise ValueError(f"not an intrinsics result (missing or bad field {e})") from None
@@ -218,10 +248,11 @@ class _Fit:
     rms_px: float
     K: np.ndarray
     dist: np.ndarray
-    std_intrinsics: np.ndarray          # (18,) OpenCV order
     per_view_rms_px: np.ndarray
     rvecs: list
     tvecs: list
+    kmodel: str = "free"
+    std_lin: dict = field(default_factory=dict)     # see _linear_std
 
     def params(self) -> dict[str, float]:
         p = {"fx": self.K[0, 0], "fy": self.K[1, 1], "cx": self.K[0, 2], "cy": self.K[1, 2]}
@@ -231,10 +262,11 @@ class _Fit:
         return {k: float(v) for k, v in p.items()}
 
     def std(self) -> dict[str, float]:
-        s = self.std_intrinsics
-        out = {"fx": s[0], "fy": s[1], "cx": s[2], "cy": s[3]}
-        out.update({n: s[4 + _DIST_NAMES.index(n)] for n in _MODEL_DIST[self.model]})
-        return {k: float(v) for k, v in out.items()}
+        return dict(self.std_lin)
+
+    def focal_std_rel(self) -> float:
+        """The larger relative σ of fx and fy (linearised)."""
+        return max(self.std_lin["fx"] / self.K[0, 0], self.std_lin["fy"] / self.K[1, 1])
 
     def pose(self, i: int) -> np.ndarray:
         T = np.eye(4)
@@ -243,16 +275,43 @@ class _Fit:
         return T
 
 
-def _fit(views: Sequence[View], image_size: tuple[int, int], model: str, start: _Fit | None = None) -> _Fit:
+@dataclass(frozen=True)
+class _Priors:
+    """Assumed 1 σ of what a constrained camera-matrix model fixes."""
+    aspect_rel: float
+    cx_px: float
+    cy_px: float
+
+    @classmethod
+    def of(cls, cfg: IntrinsicsConfig, image_size) -> _Priors:
+        w, h = image_size
+        return cls(cfg.aspect_prior_std_rel, cfg.centre_prior_std_rel * w, cfg.centre_prior_std_rel * h)
+
+
+def _centre(image_size) -> tuple[float, float]:
+    """The image centre with pixel centres at integers (where OpenCV puts a fixed principal point)."""
+    return (image_size[0] - 1) / 2, (image_size[1] - 1) / 2
+
+
+def _fit(views: Sequence[View], image_size: tuple[int, int], model: str, start: _Fit | None = None,
+         kmodel: str = "free", priors: _Priors | None = None) -> _Fit:
     """One ``calibrateCameraExtended`` run: from OpenCV's own (distortion-free) initialisation,
-    or warm-started from another fit's camera matrix and the distortion terms ``model`` has."""
+    or warm-started from another fit's camera matrix and the distortion terms ``model`` has;
+    ``kmodel`` constrains the camera matrix (:data:`K_MODELS`)."""
     obj = [v.object_points for v in views]
     img = [v.image_points for v in views]
-    flags = MODELS[model]
-    K0, d0 = None, None
+    flags = MODELS[model] | K_MODELS[kmodel][0]
+    cx0, cy0 = _centre(image_size)
+    # Without a guess OpenCV takes only fx/fy from K0 (1 for square pixels) and centres a fixed
+    # principal point itself.
+    K0, d0 = np.array([[1.0, 0, cx0], [0, 1.0, cy0], [0, 0, 1]]), None
     if start is not None:
         flags |= cv2.CALIB_USE_INTRINSIC_GUESS
         K0 = start.K.copy()
+        if kmodel != "free":
+            K0[0, 0] = K0[1, 1] = math.sqrt(K0[0, 0] * K0[1, 1])
+        if kmodel == "centred":
+            K0[:2, 2] = cx0, cy0
         d0 = np.zeros(8)
         # Terms the model fixes must start at zero; a rational fit's radial terms mean something
         # else in a polynomial model (and start it far off), so only its tangential terms carry over.
@@ -261,28 +320,103 @@ def _fit(views: Sequence[View], image_size: tuple[int, int], model: str, start: 
             i = _DIST_NAMES.index(name)
             if i < start.dist.size:
                 d0[i] = start.dist[i]
-    _, K, dist, rvecs, tvecs, std_i, _, _ = cv2.calibrateCameraExtended(
+    _, K, dist, rvecs, tvecs, _, _, _ = cv2.calibrateCameraExtended(
         obj, img, tuple(int(s) for s in image_size), K0, d0, flags=flags, criteria=_CRITERIA)
     n = 8 if model == "rational" else 5
     dist = np.asarray(dist, np.float64).ravel()[:n]
-    std_i = np.asarray(std_i, np.float64).ravel()
-    std_i = np.r_[std_i, np.zeros(max(0, 18 - std_i.size))]
     # OpenCV's own error is over float32 points; recompute in float64 against the inputs.
     per_view = np.array([_view_rms(v, K, dist, rvecs[i], tvecs[i]) for i, v in enumerate(views)])
     total = math.sqrt(sum(e * e * len(v.image_points) for e, v in zip(per_view, views))
                       / sum(len(v.image_points) for v in views))
     if not (np.all(np.isfinite(K)) and np.all(np.isfinite(dist)) and math.isfinite(total)):
         raise cv2.error("calibration diverged (non-finite parameters)")
-    return _Fit(model, total, np.asarray(K, np.float64), dist, std_i, per_view, list(rvecs), list(tvecs))
+    f = _Fit(model, total, np.asarray(K, np.float64), dist, per_view, list(rvecs), list(tvecs), kmodel)
+    if priors is not None:
+        f.std_lin = _linear_std(views, f, priors)
+    return f
 
 
-def _fit_best(views: Sequence[View], image_size, model: str, warm: Sequence[_Fit] = ()) -> _Fit:
+def _unknowns(model: str, kmodel: str, n_views: int) -> int:
+    """Parameters a fit estimates: camera matrix, distortion, 6 per board pose."""
+    k = {"free": 4, "square": 3, "centred": 1}[kmodel]
+    return k + len(_MODEL_DIST[model]) + 6 * n_views
+
+
+def _linear_std(views: Sequence[View], fit: _Fit, priors: _Priors) -> dict[str, float]:
+    """1 σ of fx, fy, cx, cy and the model's distortion terms, linearised at the solution.
+
+    The Jacobian is OpenCV's own (``projectPoints``); board poses are eliminated per view
+    (Schur complement), the corner noise is estimated from the residuals (per axis, over the
+    degrees of freedom). A constrained camera-matrix model does not know its fixed values
+    better than their assumed spread, so that spread (``priors``) is propagated into the free
+    parameters through the fit's sensitivity to them, and reported as the fixed values' own σ.
+    A singular problem gives inf.
+    """
+    nd = fit.dist.size
+    n_int = 4 + nd
+    fx, fy = fit.K[0, 0], fit.K[1, 1]
+    cols_f = []                      # free directions in (fx, fy, cx, cy, dist…)
+    if fit.kmodel == "free":
+        cols_f += [np.eye(n_int)[0], np.eye(n_int)[1]]
+    else:
+        cols_f.append(np.r_[fx / fy, 1.0, np.zeros(n_int - 2)])
+    if fit.kmodel != "centred":
+        cols_f += [np.eye(n_int)[2], np.eye(n_int)[3]]
+    cols_f += [np.eye(n_int)[4 + _DIST_NAMES.index(n)] for n in _MODEL_DIST[fit.model]]
+    cols_b, sig_b = [], []           # fixed directions and their assumed σ
+    if fit.kmodel != "free":
+        cols_b.append(np.r_[fy, np.zeros(n_int - 1)])        # fx = fy · (1 + δ)
+        sig_b.append(priors.aspect_rel)
+    if fit.kmodel == "centred":
+        cols_b += [np.eye(n_int)[2], np.eye(n_int)[3]]
+        sig_b += [priors.cx_px, priors.cy_px]
+    E_f = np.array(cols_f).T
+    E_b = np.array(cols_b).T if cols_b else np.zeros((n_int, 0))
+    q, nb = E_f.shape[1], E_b.shape[1]
+    U = np.zeros((q, q))
+    Y = np.zeros((q, nb))
+    ssr, n_res = 0.0, 0
+    for v, rvec, tvec in zip(views, fit.rvecs, fit.tvecs):
+        uv, jac = cv2.projectPoints(v.object_points, np.asarray(rvec, np.float64), np.asarray(tvec, np.float64),
+                                    fit.K, fit.dist)
+        r = uv.reshape(-1, 2) - v.image_points
+        ssr += float(np.sum(r * r))
+        n_res += r.size
+        J_int = jac[:, 6:6 + n_int]
+        A, B, Bb = J_int @ E_f, jac[:, :6], J_int @ E_b
+        V_inv = np.linalg.pinv(B.T @ B)
+        W = A.T @ B
+        U += A.T @ A - W @ V_inv @ W.T
+        Y += A.T @ Bb - W @ V_inv @ (B.T @ Bb)
+    names = ("fx", "fy", "cx", "cy", *_MODEL_DIST[fit.model])
+    inf = {k: float("inf") for k in names}
+    dof = n_res - q - 6 * len(views)
+    if dof <= 0:
+        return inf
+    d = np.sqrt(np.diag(U))
+    if not np.all(d > 0):
+        return inf
+    Un = U / np.outer(d, d)
+    if np.linalg.cond(Un) > 1e12:
+        return inf
+    U_inv = np.linalg.inv(Un) / np.outer(d, d)
+    cov = ssr / dof * E_f @ U_inv @ E_f.T
+    if nb:
+        G = E_f @ (-U_inv @ Y) + E_b                  # d(parameters)/d(fixed values)
+        cov += G @ np.diag(np.square(sig_b)) @ G.T
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    idx = {"fx": 0, "fy": 1, "cx": 2, "cy": 3, **{n: 4 + _DIST_NAMES.index(n) for n in _MODEL_DIST[fit.model]}}
+    return {k: float(sd[idx[k]]) for k in names}
+
+
+def _fit_best(views: Sequence[View], image_size, model: str, warm: Sequence[_Fit] = (), kmodel: str = "free",
+              priors: _Priors | None = None) -> _Fit:
     """The lowest-RMS of a cold start and warm starts from ``warm`` fits: OpenCV initialises
     without distortion, which on a strongly distorted lens can end in a wrong local minimum."""
     best, error = None, None
     for start in (None, *warm):
         try:
-            f = _fit(views, image_size, model, start)
+            f = _fit(views, image_size, model, start, kmodel)
         except cv2.error as e:
             error = e
             continue
@@ -290,6 +424,8 @@ def _fit_best(views: Sequence[View], image_size, model: str, warm: Sequence[_Fit
             best = f
     if best is None:
         raise error
+    if priors is not None:
+        best.std_lin = _linear_std(views, best, priors)
     return best
 
 
@@ -329,10 +465,10 @@ def _holdout(views: Sequence[View], image_size, full: _Fit, folds: int) -> tuple
         train = [v for i, v in enumerate(views) if i % k != f]
         test = [v for i, v in enumerate(views) if i % k == f]
         try:       # warm from the all-view fit: cross-validate the model, not OpenCV's initialisation
-            fit = _fit(train, image_size, full.model, full)
+            fit = _fit(train, image_size, full.model, full, full.kmodel)
         except cv2.error:
             try:
-                fit = _fit(train, image_size, full.model)
+                fit = _fit(train, image_size, full.model, None, full.kmodel)
             except cv2.error:
                 return nan
         params.append([fit.K[0, 0], fit.K[1, 1], fit.K[0, 2], fit.K[1, 2]])
@@ -409,8 +545,9 @@ def calibrate_intrinsics(views: Sequence[View], image_size: tuple[int, int], *,
     Raises
     ------
     ValueError
-        Too few usable views, degenerate view geometry, or an undetermined focal length; the
-        message says what the views lack.
+        A singular problem only (fewer than ``min_views`` usable views, fewer observations than
+        unknowns, OpenCV failing, a focal σ above ``max_focal_std_rel``); the message starts
+        with "singular" and says what the views lack. Weak views give a result with warnings.
     """
     cfg = config or IntrinsicsConfig()
     w, h = (int(s) for s in image_size)
@@ -429,23 +566,41 @@ def calibrate_intrinsics(views: Sequence[View], image_size: tuple[int, int], *,
         else:
             usable.append(v)
     _require_views(usable, cfg, rejected_views)
+    priors = _Priors.of(cfg, (w, h))
+    simplest = cfg.models[0]
+    n_obs = 2 * sum(len(v.image_points) for v in usable)
+    fewest = _unknowns(simplest, cfg.k_models[-1], len(usable))
+    if n_obs <= fewest:
+        raise ValueError(f"singular: {n_obs // 2} corners in {len(usable)} views give {n_obs} observations for "
+                         f"{fewest} unknowns; take views with more of the board visible")
 
-    simplest, richest = cfg.models[0], cfg.models[-1]
+    def affordable(km: str) -> list[str]:
+        return [m for m in cfg.models if _unknowns(m, km, len(usable)) < n_obs]
+
     while True:
-        try:
-            simple = _fit_best(usable, (w, h), simplest)
-            fit = _fit_best(usable, (w, h), richest, warm=[simple])
-        except cv2.error as e:
-            raise ValueError(f"calibration failed on {len(usable)} views ({_cv_message(e)}); the views may "
-                             f"be degenerate: tilt the board 20–45° in different directions") from None
+        # The least constrained camera matrix OpenCV can fit: nearly parallel boards can make
+        # the free one diverge where fx = fy with a centred principal point still converges.
+        fit, error = None, None
+        for km in cfg.k_models:
+            models = affordable(km)
+            try:
+                simple = _fit_best(usable, (w, h), models[0], kmodel=km)
+                fit = _fit_best(usable, (w, h), models[-1], warm=[simple], kmodel=km) if len(models) > 1 else simple
+                break
+            except cv2.error as e:
+                error = e
+        if fit is None:
+            raise ValueError(f"singular: calibration failed on {len(usable)} views under every camera-matrix model "
+                             f"({_cv_message(error)}); tilt the board 20–45° in different directions") from None
         med = float(np.median(fit.per_view_rms_px))
         threshold = max(cfg.outlier_factor * med, cfg.outlier_floor_px)
         worst = int(np.argmax(fit.per_view_rms_px))
-        if fit.per_view_rms_px[worst] <= threshold or len(usable) <= cfg.min_views:
+        # Below 4 views one view's error is not an outlier against "the others".
+        if fit.per_view_rms_px[worst] <= threshold or len(usable) <= max(cfg.min_views, 3):
             break
         rejected_views[usable[worst].name] = (
             f"outlier: per-view RMS {fit.per_view_rms_px[worst]:.2f} px > {threshold:.2f} px "
-            f"(max({cfg.outlier_factor:g} × median {med:.2f} px, {cfg.outlier_floor_px:g} px), model {richest})")
+            f"(max({cfg.outlier_factor:g} × median {med:.2f} px, {cfg.outlier_floor_px:g} px), model {fit.model})")
         usable = usable[:worst] + usable[worst + 1:]
 
     warnings = []
@@ -454,22 +609,46 @@ def calibrate_intrinsics(views: Sequence[View], image_size: tuple[int, int], *,
                         f"(> {threshold:.2f} px) but is kept: only {len(usable)} views")
     spread, tilt = _orientation_spread_deg(fit)
     if spread < cfg.min_orientation_spread_deg:
-        raise ValueError(
-            f"degenerate views: all {len(usable)} boards have nearly the same orientation (normals within "
-            f"{spread:.1f}° of each other, {tilt.min():.1f}–{tilt.max():.1f}° from the optical axis); Zhang's "
-            f"method cannot separate the focal length from the distance. Add views with the board tilted "
-            f"20–45° about different axes")
+        warnings.append(f"all {len(usable)} boards have nearly the same orientation (normals within {spread:.1f}° "
+                        f"of each other, {tilt.min():.1f}–{tilt.max():.1f}° from the optical axis): the focal "
+                        f"length trades against the distance; add views with the board tilted 20–45° about "
+                        f"different axes")
 
-    # Every model from a cold start and warm from the simplest and the richest fit (nested models:
-    # the richer can only fit better, the simpler may need the richer's camera matrix to start).
-    fits = {simplest: _fit_best(usable, (w, h), simplest, warm=[fit]) if simplest != richest else fit}
-    # A richer model can only be less determined: refuse early if even the simplest is not.
-    _refuse_undetermined_focal(fits[simplest].params(), fits[simplest].std(), {}, len(usable), cfg)
+    # The camera-matrix model: on weak views, the one whose focal length has the smallest total σ
+    # (linearised with the fixed values' assumed spread, or the k-fold jackknife where larger).
+    base = _fit_best(usable, (w, h), simplest, warm=[fit], kmodel=fit.kmodel, priors=priors)
+    kmodel, levels = base.kmodel, {}
+    if kmodel != "free" or spread < cfg.min_orientation_spread_deg or base.focal_std_rel() > cfg.warn_focal_std_rel:
+        level_fits = {}
+        for km in cfg.k_models:
+            try:
+                f = base if km == base.kmodel else _fit_best(usable, (w, h), simplest, warm=[base], kmodel=km,
+                                                              priors=priors)
+            except cv2.error as e:
+                levels[km] = {"error": _cv_message(e)}
+                continue
+            _, jack = _holdout(usable, (w, h), f, cfg.holdout_folds)
+            rel = max(max(f.std_lin[n], jack.get(n, 0.0)) / f.params()[n] for n in ("fx", "fy"))
+            rel = rel if math.isfinite(rel) and rel > 0 else float("inf")
+            levels[km] = {"focal_std_rel": _num(rel), "fx": f.params()["fx"], "rms_px": f.rms_px}
+            level_fits[km] = (rel, f)
+        if level_fits:
+            kmodel = min(level_fits, key=lambda km: level_fits[km][0])
+            base = level_fits[kmodel][1]
+        for km, lv in levels.items():
+            lv["chosen"] = km == kmodel
+        # Decided on the simplest distortion model: a richer one only adds unknowns, and on a
+        # singular problem its optimiser drifts to a far minimum whose linearised σ looks small.
+        if level_fits:
+            _refuse_singular_focal(base.params(), {n: level_fits[kmodel][0] * base.params()[n] for n in ("fx", "fy")},
+                                   len(usable), kmodel, cfg)
+
+    fits = {simplest: base}
     candidates = []
-    for m in cfg.models:
+    for m in affordable(kmodel):
         try:
             if m not in fits:
-                fits[m] = _fit_best(usable, (w, h), m, warm=[fits[simplest], fit])
+                fits[m] = _fit_best(usable, (w, h), m, warm=[base, fit], kmodel=kmodel, priors=priors)
         except cv2.error:
             continue
         hold, jack = _holdout(usable, (w, h), fits[m], cfg.holdout_folds)
@@ -479,7 +658,17 @@ def calibrate_intrinsics(views: Sequence[View], image_size: tuple[int, int], *,
 
     std = final.std()
     kfold = chosen.std_kfold
-    _refuse_undetermined_focal(final.params(), std, kfold, len(usable), cfg)
+    _refuse_singular_focal(final.params(), {n: max(std[n], kfold.get(n, 0.0)) for n in ("fx", "fy")},
+                           len(usable), kmodel, cfg)
+    if kmodel != "free":
+        free = levels.get("free", {}).get("focal_std_rel")
+        than = f" (against {free:.1%} with fx, fy, cx, cy free)" if free is not None else ""
+        warnings.append(
+            f"weak views: fitted with {K_MODELS[kmodel][1]}, the smaller focal σ{than}; its σ includes the "
+            f"assumed spread of the fixed values (fx/fy ± {cfg.aspect_prior_std_rel:.1%}"
+            + (f", cx ± {priors.cx_px:.1f} px, cy ± {priors.cy_px:.1f} px" if kmodel == "centred" else "")
+            + "). To measure them, add views with the board tilted 20–45° about different axes, closer to the "
+              "camera and near the image edges")
     for name in ("fx", "fy"):
         value = final.params()[name]
         sigma = max(std[name], kfold.get(name, 0.0))
@@ -491,14 +680,15 @@ def calibrate_intrinsics(views: Sequence[View], image_size: tuple[int, int], *,
         warnings.append(f"corners cover only {coverage:.0%} of the image: distortion near the edges "
                         f"is extrapolated; add views with the board near the edges and corners")
     if len(usable) < 6:
-        warnings.append(f"only {len(usable)} views: aim for 15–30, tilted and spread over the image")
+        warnings.append(f"only {len(usable)} views: add at least {15 - len(usable)} more (aim for 15–30), "
+                        f"tilted and spread over the image")
 
     return IntrinsicsResult(
         image_size=(w, h), K=final.K, dist=final.dist, model=final.model, rms_px=final.rms_px,
         per_view_rms_px={v.name: float(e) for v, e in zip(usable, final.per_view_rms_px)},
         std=std, std_kfold=dict(kfold), n_views=len(usable), candidates=candidates, rejected_views=rejected_views,
         selection=selection, coverage=coverage, warnings=warnings, board=board, config=cfg,
-        camera_from_board={v.name: final.pose(i) for i, v in enumerate(usable)})
+        camera_from_board={v.name: final.pose(i) for i, v in enumerate(usable)}, k_model=kmodel, k_models=levels)
 
 
 def _select(candidates: list[Candidate], cfg: IntrinsicsConfig, n_views: int) -> tuple[Candidate, str]:
@@ -529,23 +719,26 @@ def _select(candidates: list[Candidate], cfg: IntrinsicsConfig, n_views: int) ->
     raise AssertionError("the best candidate always qualifies")
 
 
-def _refuse_undetermined_focal(params, std, kfold, n_views: int, cfg: IntrinsicsConfig) -> None:
+def _refuse_singular_focal(params, sigmas, n_views: int, kmodel: str, cfg: IntrinsicsConfig) -> None:
+    """A focal σ as large as the focal length itself means the data do not bound it: the normal
+    equations are singular to within the corner noise (every board fronto-parallel, say)."""
     for name in ("fx", "fy"):
         value = params[name]
-        sigma = max(std[name], kfold.get(name, 0.0))
+        sigma = sigmas[name]
         rel = sigma / value if value > 0 else float("inf")
         if not math.isfinite(rel) or rel > cfg.max_focal_std_rel:
             raise ValueError(
-                f"focal length undetermined: {name} = {value:.1f} ± {sigma:.1f} px ({rel:.0%}) from {n_views} "
-                f"views; add views with the board closer, tilted 20–45° about different axes and covering "
-                f"the image")
+                f"singular: {name} = {value:.1f} ± {sigma:.1f} px ({rel:.0%}) from {n_views} views with the "
+                f"best-determined camera matrix ({K_MODELS[kmodel][1]}); add views with the board closer, tilted 20–45° about different axes "
+                f"and covering the image")
 
 
 def _require_views(usable, cfg: IntrinsicsConfig, rejected: dict[str, str]) -> None:
     if len(usable) >= cfg.min_views:
         return
     why = "; ".join(f"{k}: {v}" for k, v in list(rejected.items())[:8])
-    raise ValueError(f"{len(usable)} usable views, at least {cfg.min_views} are needed"
+    raise ValueError(f"singular: {len(usable)} usable view{'s' if len(usable) != 1 else ''}, at least "
+                     f"{cfg.min_views} are needed"
                      + (f" (set aside: {why})" if why else "") + "; take 15–30 views of the board, tilted and "
                      "spread over the image")
 

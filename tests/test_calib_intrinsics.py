@@ -40,6 +40,38 @@ def _views(lens, n=20, noise=0.1, seed=0, board=BOARD, **pose_kw):
     return synthetic_views(K, d, board, poses, noise_px=noise, rng=rng)
 
 
+def independent_views(seed: int, n_views: int, *, spread_deg: float = 3.0, noise_px: float = 0.3,
+                      size=(1280, 720)):
+    """An independent generator (OpenCV's ``projectPoints``, not ``calibrate.camera``): a random
+    k1k2 lens whose principal point lies about 1 % of the image off centre and whose pixels are
+    about 0.2 % off square, and ``n_views`` views of a 9×6, 30 mm grid whose tilts (15–30°) vary
+    by only about ``spread_deg`` — nearly parallel boards. Returns (K, dist, views, size)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    w, h = size
+    f = rng.uniform(700, 1100)
+    K = np.array([[f * (1 + rng.normal(0, 0.002)), 0, (w - 1) / 2 + rng.normal(0, 0.01 * w)],
+                  [0, f, (h - 1) / 2 + rng.normal(0, 0.01 * h)], [0, 0, 1]])
+    dist = np.array([rng.uniform(-0.2, 0.05), rng.uniform(-0.05, 0.1), 0, 0, 0])
+    gx, gy = np.meshgrid(np.arange(9), np.arange(6))
+    obj = np.c_[gx.ravel(), gy.ravel(), np.zeros(54)] * 0.03
+    axis0, tilt0 = rng.uniform(0, 2 * np.pi), rng.uniform(15, 30)
+    views = []
+    while len(views) < n_views:
+        axis = axis0 + np.radians(3 * rng.uniform(-spread_deg, spread_deg))
+        tilt = np.radians(tilt0 + rng.uniform(-spread_deg, spread_deg) / 2)
+        R = (Rotation.from_rotvec(tilt * np.array([np.cos(axis), np.sin(axis), 0]))
+             * Rotation.from_rotvec([0, 0, rng.uniform(-0.3, 0.3)])).as_matrix()
+        z = f * 0.24 / (0.45 * w) * rng.uniform(0.8, 1.2)          # the 24 cm grid spans ~45 % of the width
+        centre = rng.uniform(0.25, 0.75, 2) * [w, h]
+        t = np.r_[(centre - K[:2, 2]) / f * z, z] - R @ obj.mean(axis=0)
+        uv = cv2.projectPoints(obj, cv2.Rodrigues(R)[0], t, K, dist)[0].reshape(-1, 2)
+        if np.all((uv >= 3) & (uv <= [w - 4, h - 4])):
+            views.append(View(f"v{len(views)}", obj, uv + rng.normal(0, noise_px, uv.shape)))
+    return K, dist, views, size
+
+
 def _errors(result, K):
     """Relative focal errors (fraction) and principal-point errors (px)."""
     return (result.K[0, 0] / K[0, 0] - 1, result.K[1, 1] / K[1, 1] - 1,
@@ -207,6 +239,46 @@ def test_real_charuco_tutorial_images():
     assert any("uncertain" in w for w in r.warnings)
 
 
+@needs_charuco
+def test_four_real_charuco_views_are_answered_with_sigma_and_what_to_capture(tmp_path, capsys):
+    """The tutorial's img_00..03 (board normals within 4° of each other): an answer with its σ,
+    agreeing with the five-view answer within that σ, and warnings that say what to capture."""
+    four = sorted((REAL / "charuco").glob("img_0[0-3].jpg"))
+    views, size, _ = views_from_images(four, CHARUCO)
+    r4 = calibrate_intrinsics(views, size, board=CHARUCO)
+    r5 = calibrate_intrinsics(views_from_images(sorted((REAL / "charuco").glob("*.jpg")), CHARUCO)[0], size)
+    assert r4.n_views == 4 and r4.k_model != "free"
+    for k, v4, v5 in (("fx", r4.K[0, 0], r5.K[0, 0]), ("fy", r4.K[1, 1], r5.K[1, 1]), ("cx", r4.K[0, 2], r5.K[0, 2]),
+                      ("cy", r4.K[1, 2], r5.K[1, 2])):
+        assert 0 < r4.sigma(k) < 0.5 * v4 and abs(v4 - v5) <= r4.sigma(k), (k, v4, v5, r4.sigma(k))
+    text = " ".join(r4.warnings)
+    assert "same orientation" in text and "tilted 20–45° about different axes" in text
+    assert "weak views: fitted with fx = fy" in text and "add at least 11 more" in text
+    # the command line answers too (exit 0) and prints the warnings
+    p = argparse.ArgumentParser()
+    add_intrinsics_parser(p.add_subparsers(dest="command"))
+    args = p.parse_args(["intrinsics", "--images", *map(str, four), "--board", CHARUCO, "--out", str(tmp_path / "i.json")])
+    assert intrinsics_command(args) == 0
+    out = capsys.readouterr().out
+    assert f"fx {r4.K[0, 0]:.2f} ± {r4.sigma('fx'):.2f}" in out
+    assert sum(line.startswith("warning: ") for line in out.splitlines()) == len(r4.warnings)
+    assert IntrinsicsResult.load(tmp_path / "i.json").k_model == r4.k_model
+
+
+@needs_charuco
+def test_one_real_view_or_collinear_corners_are_refused_in_one_line():
+    views, size, _ = views_from_images([REAL / "charuco" / "img_00.jpg"], CHARUCO)
+    with pytest.raises(ValueError, match=r"^singular: 1 usable view, at least 2") as e:
+        calibrate_intrinsics(views, size)
+    assert "\n" not in str(e.value)
+    views, size, _ = views_from_images(sorted((REAL / "charuco").glob("img_0*.jpg")), CHARUCO)
+    row = [View(v.name, v.object_points[:4], v.image_points[:4]) for v in views]     # one row of the board
+    row = [View(v.name, np.repeat(v.object_points, 2, 0), np.repeat(v.image_points, 2, 0)) for v in row]
+    with pytest.raises(ValueError, match=r"^singular: 0 usable views.*img_00.jpg: corners are collinear") as e:
+        calibrate_intrinsics(row, size)
+    assert "\n" not in str(e.value)
+
+
 # --- synthetic, with ground truth --------------------------------------------------------------
 
 @pytest.mark.parametrize("lens", LENSES)
@@ -238,9 +310,57 @@ def test_two_pixel_noise_is_honest():
 
 
 def test_fronto_parallel_views_are_refused():
+    """Fronto-parallel boards leave the focal length traded against the distance: singular."""
     views = _views(PLAIN, n=12, noise=0.2, tilt_deg=(0, 0), roll_deg=0, fill=0.4)
-    with pytest.raises(ValueError, match="degenerate.*same orientation"):
+    with pytest.raises(ValueError, match=r"^singular: f[xy] = .*best-determined camera matrix"):
         calibrate_intrinsics(views, PLAIN[2])
+
+
+@pytest.mark.parametrize("n_views", [3, 4])
+def test_weak_views_sigma_is_honest_against_truth(n_views):
+    """Nearly parallel boards from an independent generator, twelve lenses: the reported σ
+    explains the true error (normalised errors of about unit spread, none beyond 3.5 σ), and is
+    not inflated either."""
+    z, constrained = [], 0
+    for seed in range(12):
+        K, _, views, size = independent_views(seed, n_views)
+        r = calibrate_intrinsics(views, size, config=IntrinsicsConfig(models=("k1k2",)))
+        constrained += r.k_model != "free"
+        z.append([(r.K[0, 0] - K[0, 0]) / r.sigma("fx"), (r.K[1, 1] - K[1, 1]) / r.sigma("fy"),
+                  (r.K[0, 2] - K[0, 2]) / r.sigma("cx"), (r.K[1, 2] - K[1, 2]) / r.sigma("cy")])
+    z = np.abs(np.array(z))
+    assert constrained >= 3, "the generator is meant to give weak views"
+    # a Gaussian leaves 4.6 % beyond 2 σ and 0.05 % beyond 3.5 σ (fx, fy, cx, cy of a lens correlate)
+    assert z.max() < 3.5 and np.all(np.mean(z <= 2, axis=0) >= 0.8), z.round(2)
+    rms = np.sqrt(np.mean(z ** 2, axis=0))
+    assert np.all((rms > 0.3) & (rms < 1.5)), rms
+
+
+def test_linearised_sigma_matches_opencv_for_the_free_camera_matrix():
+    """The station's own Jacobian covariance against calibrateCameraExtended's deviations."""
+    K, dist, views, size = independent_views(3, 8, spread_deg=20)
+    r = calibrate_intrinsics(views, size, config=IntrinsicsConfig(models=("k1k2",)))
+    assert r.k_model == "free"
+    std_cv = cv2.calibrateCameraExtended([v.object_points.astype(np.float32) for v in views],
+                                         [v.image_points.astype(np.float32) for v in views], size, r.K.copy(),
+                                         r.dist.copy(), flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3
+                                         | cv2.CALIB_ZERO_TANGENT_DIST)[5].ravel()
+    for i, k in enumerate(("fx", "fy", "cx", "cy", "k1", "k2")):
+        assert r.std[k] == pytest.approx(std_cv[i if i < 4 else i], rel=0.05), k
+
+
+def test_a_fixed_principal_point_reports_its_assumed_spread():
+    K, _, views, size = independent_views(5, 3, spread_deg=0.5)
+    cfg = IntrinsicsConfig(models=("k1k2",), k_models=("centred",))
+    r = calibrate_intrinsics(views, size, config=cfg)
+    assert r.k_model == "centred" and np.allclose(r.K[:2, 2], [(size[0] - 1) / 2, (size[1] - 1) / 2])
+    assert r.std["cx"] == pytest.approx(cfg.centre_prior_std_rel * size[0])
+    assert r.std["cy"] == pytest.approx(cfg.centre_prior_std_rel * size[1])
+    blind = calibrate_intrinsics(views, size, config=IntrinsicsConfig(models=("k1k2",), k_models=("centred",),
+                                                                      centre_prior_std_rel=0.0,
+                                                                      aspect_prior_std_rel=0.0))
+    # the same estimate; the assumption's share of the focal σ is what fixing costs
+    assert blind.K[0, 0] == pytest.approx(r.K[0, 0]) and blind.std["fx"] < r.std["fx"]
 
 
 def test_three_views_work_with_looser_bounds():
@@ -252,11 +372,19 @@ def test_three_views_work_with_looser_bounds():
     assert max(abs(dfx), abs(dfy)) < 0.01 and max(abs(dcx), abs(dcy)) < 10
 
 
-def test_fewer_than_three_usable_views_are_refused():
+def test_fewer_than_two_usable_views_are_refused():
     views = _views(PLAIN, n=3, noise=0.2)
     views[2] = View("few", views[2].object_points[:4], views[2].image_points[:4])
-    with pytest.raises(ValueError, match="2 usable views.*few: 4 corners"):
+    views[1] = View("fewer", views[1].object_points[:3], views[1].image_points[:3])
+    with pytest.raises(ValueError, match="singular: 1 usable view, .*fewer: 3 corners.*few: 4 corners"):
         calibrate_intrinsics(views, PLAIN[2])
+
+
+def test_two_views_are_answered():
+    K, _, size = PLAIN
+    r = calibrate_intrinsics(_views(PLAIN, n=2, noise=0.2, seed=3), size)
+    assert r.n_views == 2 and any("only 2 views" in w for w in r.warnings)
+    _within_reported_std(r, K)
 
 
 @pytest.mark.parametrize("k1,k2", [(-0.5, 0.15), (0.5, 0.0)])
@@ -286,7 +414,7 @@ def test_tiny_far_board_is_flagged_or_refused():
     try:
         r = calibrate_intrinsics(views, size)
     except ValueError as e:
-        assert "undetermined" in str(e) or "degenerate" in str(e)
+        assert str(e).startswith("singular")
         return
     assert any("uncertain" in w for w in r.warnings)
     _within_reported_std(r, K)
