@@ -4,7 +4,9 @@ the rig calibration run in the background, its result and its comparison with th
 calibration.
 
 Detection is ``calibrate.targets.detect`` (in :class:`gui.workers.BoardWatcher`), the
-coverage picture ``calibrate.plots.coverage_image``, the solve ``calibrate.rig.calibrate_rig``
+coverage picture ``calibrate.plots.coverage_image``, how many more views each camera needs
+before its lens and its depth→colour are refined ``calibrate.needs`` (in
+:class:`gui.workers.ViewNeeds`), the solve ``calibrate.rig.calibrate_rig``
 + ``write_calibration`` and the comparison ``calibrate.compare.compare`` (in
 :class:`gui.workers.CalibrationJob`).
 """
@@ -25,7 +27,7 @@ from PyQt6.QtWidgets import (QCheckBox, QGridLayout, QGroupBox, QHBoxLayout, QLa
 from capture.device import RigInfo
 
 from .previews import bgr_to_pixmap
-from .workers import (BoardWatcher, CalibrationJob, LiveFeed, Observations, calibration_dir_name,
+from .workers import (BoardWatcher, CalibrationJob, LiveFeed, Observations, ViewNeeds, calibration_dir_name,
                       latest_calibration)
 
 __all__ = ["CalibrationPanel", "lens_model_text"]
@@ -38,7 +40,9 @@ def lens_model_text(cam, config) -> str:
     """Which lens model the rig calibration used for a camera, in words."""
     names = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
     if not cam.intrinsics_refined:
-        return f"given ({cam.n_views} views; {config.min_views_for_intrinsics} refine it)"
+        more = max(0, config.min_views_for_intrinsics - cam.n_views)
+        return (f"given, kept ({cam.n_views} views; needs {more} more to refine it)" if more
+                else f"given, kept ({cam.n_views} views)")
     n = min(8, cam.dist.size)
     spec = config.refine_distortion
     if spec == "radial":
@@ -72,6 +76,8 @@ class CalibrationPanel(QWidget):
         self.observations: Observations | None = None
         self.watcher: BoardWatcher | None = None
         self.job: CalibrationJob | None = None
+        self.view_needs: ViewNeeds | None = None
+        self.needs: dict = {}               # camera → calibrate.needs.CameraNeeds, as shown
         self._shown_job: CalibrationJob | None = None
         self._counts_key = None
 
@@ -105,6 +111,9 @@ class CalibrationPanel(QWidget):
         self.counts_label = QLabel("")
         self.counts_label.setWordWrap(True)
         cl.addWidget(self.counts_label)
+        self.needs_label = QLabel("")
+        self.needs_label.setWordWrap(True)
+        cl.addWidget(self.needs_label)
         side.addWidget(covis_box)
         result_box = QGroupBox("Calibration")
         rl = QVBoxLayout(result_box)
@@ -155,6 +164,9 @@ class CalibrationPanel(QWidget):
         self.watcher = BoardWatcher(self.feed, self.board, self.observations,
                                     min_corners=self.rig_config.min_corners)
         self.watcher.collecting = self.collect_check.isChecked()
+        self.view_needs = ViewNeeds(self.board, {c.name: c.factory.color for c in info.cameras},
+                                    min_views_for_intrinsics=self.rig_config.min_views_for_intrinsics)
+        self.needs = {}
         for grid, labels in ((self._overlay_grid, self.overlays), (self._coverage_grid, self.coverages)):
             for w in labels.values():
                 w.setParent(None)
@@ -190,6 +202,8 @@ class CalibrationPanel(QWidget):
             self.observations.clear()
         if self.watcher is not None:
             self.watcher.forget_kept()
+        if self.view_needs is not None:
+            self.view_needs.clear()
         self._counts_key = None
 
     def add_observations(self, obs) -> int:
@@ -280,6 +294,9 @@ class CalibrationPanel(QWidget):
         if self.watcher.error:
             text += f" Detector: {self.watcher.error}"
         self.counts_label.setText(text)
+        # The observations carry colour views only: this rig's frames deliver no IR image.
+        self.needs = self.view_needs.update(self.observations, ir_views=None)
+        self.needs_label.setText("\n".join(n.text() for n in self.needs.values()))
 
     def _refresh_job(self) -> None:
         job = self.job

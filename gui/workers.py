@@ -29,7 +29,7 @@ import numpy as np
 from capture.device import FrameSet, Rig, RigInfo
 
 __all__ = ["LiveFeed", "CameraStats", "TapRig", "RigStream", "Recording", "JournalTail",
-           "BoardWatcher", "CalibrationJob", "decode_color", "disk_status"]
+           "BoardWatcher", "CalibrationJob", "ViewNeeds", "decode_color", "disk_status"]
 
 #: How far back the frame rate and the recent-drop count look, seconds of host time.
 STATS_WINDOW_S = 2.0
@@ -424,6 +424,52 @@ class Observations:
         with self.lock:
             pts = [c for _, c in self.views.get(cam, {}).values()]
         return np.concatenate(pts) if pts else np.zeros((0, 2))
+
+
+class ViewNeeds:
+    """Per camera, how many more views the rig calibration needs before it refines the colour
+    lens and the depth→colour (``calibrate.needs.camera_needs``), from the views collected so far.
+
+    Each view's board normal comes from a PnP under the lens the rig reports (``lenses``: camera
+    → ``capture.device.Intrinsics``), computed once per view and kept. ``ir_views`` (camera →
+    board instants found in both the IR and the colour image) is None while the rig delivers no
+    IR image: depth→colour then cannot be refined from board views and the text says so.
+    """
+
+    def __init__(self, board, lenses: dict, *, min_views_for_intrinsics: int):
+        self.board = board
+        self.lenses = lenses
+        self.min_views_for_intrinsics = min_views_for_intrinsics
+        self._geometry: dict[tuple[str, int], Any] = {}
+
+    def _view(self, cam: str, instant: int, ids: np.ndarray, corners: np.ndarray):
+        from calibrate.needs import ViewGeometry, board_normal
+
+        key = (cam, instant)
+        if key not in self._geometry:
+            lens = self.lenses[cam]
+            normal = board_normal(self.board.object_points(ids), corners, lens.K, lens.dist)
+            self._geometry[key] = ViewGeometry(corners, normal)
+        return self._geometry[key]
+
+    def update(self, observations: "Observations", ir_views: dict[str, set] | None = None) -> dict:
+        """camera → ``calibrate.needs.CameraNeeds`` for the views in ``observations`` now."""
+        from calibrate.needs import camera_needs
+
+        views = observations.copy()
+        out = {}
+        for cam in observations.cameras:
+            colour = [self._view(cam, k, ids, c) for k, (ids, c) in sorted(views.get(cam, {}).items())]
+            covisible = None
+            if ir_views is not None:
+                covisible = [self._view(cam, k, *views[cam][k]) for k in sorted(ir_views.get(cam, ()))
+                             if k in views.get(cam, {})]
+            out[cam] = camera_needs(cam, self.lenses[cam].size, colour, covisible,
+                                    min_views_for_intrinsics=self.min_views_for_intrinsics)
+        return out
+
+    def clear(self) -> None:
+        self._geometry.clear()
 
 
 class BoardWatcher:

@@ -313,6 +313,51 @@ def test_calibration_assistant_calibrates_and_compares_with_the_previous(window,
     assert f"Rig RMS {st.result.rms_px:.3f} px" in panel.status_label.text()
 
 
+def test_assistant_says_how_many_more_views_each_camera_needs(window):
+    """The per-camera "needs N more views for its lens / M more for depth→colour" lines follow
+    calibrate.needs on the views collected, and move as views come in."""
+    from calibrate.needs import ViewGeometry, board_normal, camera_needs
+    from calibrate.rig import RigConfig
+    from calibrate.targets import parse_board
+
+    board = parse_board(CHARUCO_SPEC)
+    window.show_tab("calibration")
+    panel = window.calibration
+    need = RigConfig().min_views_for_intrinsics
+
+    def expected(obs):
+        out = {}
+        for cam in panel.observations.cameras:
+            lens = panel.info.camera(cam).factory.color
+            views = [ViewGeometry(c, board_normal(board.object_points(ids), c, lens.K, lens.dist))
+                     for _, (ids, c) in sorted(obs.get(cam, {}).items())]
+            out[cam] = camera_needs(cam, lens.size, views, None)
+        return out
+
+    first = _observations(4, seed=5)
+    panel.add_observations(first)
+    window.tick()
+    exp = expected(first)
+    assert panel.needs_label.text().splitlines() == [n.text() for n in exp.values()]
+    for cam, n in exp.items():
+        assert panel.needs[cam].lens_more == n.lens_more == need - len(first[cam]) > 0
+        assert f"{cam}: needs {n.lens_more} more view" in panel.needs_label.text()
+    assert panel.needs_label.text().count("IR not delivered by this rig") == len(exp)
+
+    more = _observations(30, seed=6)
+    panel.add_observations(more)
+    window.tick()
+    both = {cam: {**first[cam], **{1000 + k: v for k, v in more[cam].items()}} for cam in first}
+    exp = expected(both)
+    assert panel.needs_label.text().splitlines() == [n.text() for n in exp.values()]
+    assert any(n.lens_more == 0 for n in panel.needs.values())
+    for cam, n in panel.needs.items():
+        assert n.lens_views == len(both[cam]) and n.lens_more == max(0, need - len(both[cam]))
+    panel.clear()
+    window.tick()
+    assert all(n.lens_more == need for n in panel.needs.values())
+
+
 def _board_image(shift_px: tuple[int, int]) -> bytes:
     from calibrate.targets import render_board
 
