@@ -12,7 +12,7 @@ A forced model is still scored on held-out views (the result reports it), so the
 the k-fold hold-out is measured separately: it is the cost of choosing a model.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_intrinsics.py --weak [--views 3,4,5,8,15]
-        [--seeds 10] [--noise-px 0.3] [--json FILE]
+        [--spreads 3,20] [--seeds 10] [--noise-px 0.3] [--json FILE]
 
 ``--weak`` (issue 13, weak data): the true error against the reported σ on the independent
 generator of the tests (``independent_views``: OpenCV's projectPoints, a random k1k2 lens per
@@ -115,7 +115,7 @@ def weak_run(n_views: int, seed: int, spread_deg: float, noise_px: float) -> dic
 def weak_main(a) -> int:
     counts = [int(v) for v in a.views.split(",")]
     rows, summary = [], []
-    for spread in (3.0, 20.0):
+    for spread in (float(v) for v in a.spreads.split(",")):
         for n in counts:
             runs = [weak_run(n, seed, spread, a.noise_px) for seed in range(a.seeds)]
             rows += runs
@@ -148,6 +148,7 @@ def main() -> int:
     p.add_argument("--seeds", type=int, default=None, help="seeds per cell (default 3; --weak: 10)")
     p.add_argument("--noise-px", type=float, default=0.3, help="corner noise σ per axis (px)")
     p.add_argument("--weak", action="store_true", help="the weak-data table (issue 13) instead")
+    p.add_argument("--spreads", default="3,20", help="--weak: spreads of the board tilts (deg), comma-separated")
     p.add_argument("--json", help="also write every run to this file")
     a = p.parse_args()
     cv2.setNumThreads(1)               # one core, as the docs' figures say

@@ -830,6 +830,7 @@ def intrinsics_command(args: argparse.Namespace) -> int:
     s = {k: result.sigma(k) for k in ("fx", "fy", "cx", "cy")}
     print(format_candidates(result))
     print(f"chosen {result.selection}")
+    print(f"camera matrix: {K_MODELS[result.k_model][1]}" + (" (weak views)" if result.k_model != "free" else ""))
     print(f"{result.n_views} views, {size[0]}×{size[1]} px: rms {result.rms_px:.3f} px, "
           f"fx {result.K[0, 0]:.2f} ± {s['fx']:.2f}, fy {result.K[1, 1]:.2f} ± {s['fy']:.2f}, "
           f"cx {result.K[0, 2]:.2f} ± {s['cx']:.2f}, cy {result.K[1, 2]:.2f} ± {s['cy']:.2f} px (1 σ)")
