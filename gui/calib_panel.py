@@ -271,7 +271,7 @@ class CalibrationPanel(QWidget):
         from calibrate.plots import coverage_image
 
         views, corners, covis, instants = self.observations.counts()
-        key = (instants, tuple(views.values()))
+        key = (instants, tuple(views.values()), tuple(sorted(self.observations.ir_delivered)))
         if key == self._counts_key:
             return
         self._counts_key = key
@@ -294,8 +294,8 @@ class CalibrationPanel(QWidget):
         if self.watcher.error:
             text += f" Detector: {self.watcher.error}"
         self.counts_label.setText(text)
-        # The observations carry colour views only: this rig's frames deliver no IR image.
-        self.needs = self.view_needs.update(self.observations, ir_views=None)
+        # Cameras whose frames carry no IR image cannot have depth→colour refined from board views.
+        self.needs = self.view_needs.update(self.observations, ir_views=self.observations.ir_views())
         self.needs_label.setText("\n".join(n.text() for n in self.needs.values()))
 
     def _refresh_job(self) -> None:

@@ -368,25 +368,43 @@ class BoardView:
 @dataclass
 class Observations:
     """Board views collected for the rig calibration: camera → board instant → (ids, corners),
-    the form ``calibrate.rig.calibrate_rig`` takes. Thread-safe through ``lock``."""
+    the form ``calibrate.rig.calibrate_rig`` takes. ``ir_seen``: camera → the instants whose IR
+    image showed the board too (co-visible IR + colour, for depth→colour); ``ir_delivered``: the
+    cameras whose frames carry an IR image at all. Thread-safe through ``lock``."""
     cameras: list[str]
     views: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
     next_instant: int = 1
+    ir_seen: dict[str, set[int]] = field(default_factory=dict)
+    ir_delivered: set[str] = field(default_factory=set)
 
     def __post_init__(self):
         for c in self.cameras:
             self.views.setdefault(c, {})
+            self.ir_seen.setdefault(c, set())
 
-    def add(self, by_camera: dict[str, tuple[np.ndarray, np.ndarray]]) -> int:
-        """Add one board instant seen by the cameras in ``by_camera``; returns its id."""
+    def add(self, by_camera: dict[str, tuple[np.ndarray, np.ndarray]], ir_seen=()) -> int:
+        """Add one board instant seen by the cameras in ``by_camera`` (and in the IR images of
+        those in ``ir_seen``); returns its id."""
         with self.lock:
             k = self.next_instant
             self.next_instant += 1
             for cam, (ids, corners) in by_camera.items():
                 self.views.setdefault(cam, {})[k] = (np.asarray(ids).ravel(),
                                                      np.asarray(corners, np.float64).reshape(-1, 2))
+            for cam in ir_seen:
+                if cam in by_camera:
+                    self.ir_seen.setdefault(cam, set()).add(k)
             return k
+
+    def mark_ir_delivered(self, cam: str) -> None:
+        with self.lock:
+            self.ir_delivered.add(cam)
+
+    def ir_views(self) -> dict[str, set[int]]:
+        """camera → co-visible IR + colour instants, for the cameras that deliver IR only."""
+        with self.lock:
+            return {c: set(self.ir_seen.get(c, ())) for c in self.cameras if c in self.ir_delivered}
 
     def add_observations(self, obs) -> int:
         """Add every board instant of a ``calibrate.rig`` observations mapping (camera → frame
@@ -406,6 +424,8 @@ class Observations:
     def clear(self) -> None:
         with self.lock:
             for v in self.views.values():
+                v.clear()
+            for v in self.ir_seen.values():
                 v.clear()
 
     def counts(self) -> tuple[dict[str, int], dict[str, int], np.ndarray, int]:
@@ -453,7 +473,8 @@ class ViewNeeds:
         return self._geometry[key]
 
     def update(self, observations: "Observations", ir_views: dict[str, set] | None = None) -> dict:
-        """camera → ``calibrate.needs.CameraNeeds`` for the views in ``observations`` now."""
+        """camera → ``calibrate.needs.CameraNeeds`` for the views in ``observations`` now;
+        a camera missing from ``ir_views`` delivers no IR image."""
         from calibrate.needs import camera_needs
 
         views = observations.copy()
@@ -461,7 +482,7 @@ class ViewNeeds:
         for cam in observations.cameras:
             colour = [self._view(cam, k, ids, c) for k, (ids, c) in sorted(views.get(cam, {}).items())]
             covisible = None
-            if ir_views is not None:
+            if ir_views is not None and cam in ir_views:
                 covisible = [self._view(cam, k, *views[cam][k]) for k in sorted(ir_views.get(cam, ()))
                              if k in views.get(cam, {})]
             out[cam] = camera_needs(cam, self.lenses[cam].size, colour, covisible,
@@ -535,8 +556,11 @@ class BoardWatcher:
                 self._stop.wait(0.02)
                 continue
             self._seen_seq = seq
-            found, shown = {}, {}
+            found, shown, ir_seen = {}, {}, set()
             for cam, frame in fs.frames.items():
+                ir = getattr(frame, "ir", None)       # rigs and sessions before IR frames have none
+                if ir is not None:
+                    self.observations.mark_ir_delivered(cam)
                 img = decode_color(frame.color)
                 if img is None:
                     continue
@@ -550,6 +574,8 @@ class BoardWatcher:
                 if d is not None and len(d.ids) >= self.min_corners:
                     found[cam] = (d.ids, d.corners)
                     shown[cam] = BoardView(small, 1 / r, d.corners, d.ids)
+                    if ir is not None and self._board_in_ir(ir):
+                        ir_seen.add(cam)
                 else:
                     shown[cam] = BoardView(small, 1 / r, np.zeros((0, 2)), np.zeros(0, int))
             with self._lock:
@@ -562,7 +588,16 @@ class BoardWatcher:
                 if keep:
                     self._kept.append(found)
             if keep:
-                self.observations.add(found)
+                self.observations.add(found, ir_seen)
+
+    def _board_in_ir(self, ir: np.ndarray) -> bool:
+        from calibrate.targets import detect
+
+        try:
+            d = detect(self.board, ir_to_gray(ir))
+        except ValueError:
+            return False
+        return d is not None and len(d.ids) >= self.min_corners
 
     def _already_kept(self, found: dict) -> bool:
         for prev in self._kept:
@@ -571,6 +606,15 @@ class BoardWatcher:
             if all(_mean_shift_px(prev[c], found[c]) < self.min_motion_px for c in found):
                 return True
         return False
+
+
+def ir_to_gray(ir: np.ndarray) -> np.ndarray:
+    """A 16-bit IR image as 8-bit grey for the board detector: scaled so that the 99th
+    percentile of the lit pixels is white (the IR's range depends on distance and exposure)."""
+    ir = np.asarray(ir)
+    lit = ir[ir > 0]
+    top = float(np.percentile(lit, 99)) if lit.size else 1.0
+    return np.clip(ir.astype(np.float32) * (255.0 / max(top, 1.0)), 0, 255).astype(np.uint8)
 
 
 def _mean_shift_px(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> float:

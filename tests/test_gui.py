@@ -358,6 +358,39 @@ def test_assistant_says_how_many_more_views_each_camera_needs(window):
     assert all(n.lens_more == need for n in panel.needs.values())
 
 
+def test_assistant_counts_co_visible_ir_views_for_depth_to_color(window):
+    """A camera that delivers IR gets "M more for depth→colour" from its co-visible IR + colour
+    views (calibrate.needs); the others say their rig delivers no IR."""
+    from calibrate.needs import DEPTH_TO_COLOR_MIN_VIEWS, ViewGeometry, board_normal, camera_needs
+    from calibrate.targets import parse_board
+
+    board = parse_board(CHARUCO_SPEC)
+    window.show_tab("calibration")
+    panel = window.calibration
+    obs = _observations(12, seed=7)
+    frames = sorted(set().union(*(set(v) for v in obs.values())))
+    ir_frames = [f for f in frames if f in obs["cam0"]][:3]
+    panel.observations.mark_ir_delivered("cam0")
+    for f in frames:
+        by_cam = {c: v[f] for c, v in obs.items() if f in v}
+        panel.observations.add(by_cam, ir_seen={"cam0"} if f in ir_frames else ())
+    panel._counts_key = None
+    window.tick()
+    lens = panel.info.camera("cam0").factory.color
+
+    def geometry(fs):
+        return [ViewGeometry(obs["cam0"][f][1], board_normal(board.object_points(obs["cam0"][f][0]), obs["cam0"][f][1],
+                                                              lens.K, lens.dist)) for f in fs]
+
+    exp = camera_needs("cam0", lens.size, geometry([f for f in frames if f in obs["cam0"]]), geometry(ir_frames))
+    got = panel.needs["cam0"]
+    assert got.ir and got.d2c_views == 3 and got.d2c_more == exp.d2c_more >= DEPTH_TO_COLOR_MIN_VIEWS - 3
+    assert got.d2c_tilt_spread_deg == pytest.approx(exp.d2c_tilt_spread_deg)
+    lines = panel.needs_label.text().splitlines()
+    assert lines[0] == exp.text() and f"{exp.d2c_more} more for depth→colour" in lines[0]
+    assert all(line.endswith("depth→colour: IR not delivered by this rig") for line in lines[1:])
+
+
 def _board_image(shift_px: tuple[int, int]) -> bytes:
     from calibrate.targets import render_board
 
