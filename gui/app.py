@@ -126,7 +126,8 @@ class MainWindow(QMainWindow):
         ll.addWidget(self.previews, 1)
         ll.addWidget(self.record_panel)
         self.calibration = CalibrationPanel(self.feed, config.board_spec, self.session_root / "calibrations",
-                                            previous=config.previous_calibration)
+                                            previous=config.previous_calibration,
+                                            set_ir=getattr(self.rig, "set_ir", None))
         self.lights = LightsPanel(config.dmx_port, panels=config.panels, opener=lights_opener)
         self.browser = SessionBrowser(self.session_root)
         self.tabs.addTab(live, "Live && record")

@@ -58,10 +58,12 @@ def lens_model_text(cam, config) -> str:
 
 class CalibrationPanel(QWidget):
     """See the module docstring. ``calibrations_root`` is where each calibration gets its own
-    folder; ``previous`` overrides which calibration the result is compared with."""
+    folder; ``previous`` overrides which calibration the result is compared with; ``set_ir``
+    (the rig's ``set_ir``, when it can deliver IR) is switched on while the assistant is on
+    screen, so its views carry IR images for depth→colour."""
 
     def __init__(self, feed: LiveFeed, board_spec: str, calibrations_root: Path, *,
-                 previous: Path | None = None, parent=None):
+                 previous: Path | None = None, set_ir=None, parent=None):
         super().__init__(parent)
         from calibrate.rig import RigConfig
         from calibrate.targets import parse_board
@@ -72,6 +74,7 @@ class CalibrationPanel(QWidget):
         self.rig_config = RigConfig()
         self.calibrations_root = Path(calibrations_root)
         self.previous_override = previous
+        self.set_ir = set_ir
         self.info: RigInfo | None = None
         self.observations: Observations | None = None
         self.watcher: BoardWatcher | None = None
@@ -186,6 +189,8 @@ class CalibrationPanel(QWidget):
 
     def activate(self, on: bool) -> None:
         """Detect only while the assistant is on screen (it costs a core)."""
+        if self.set_ir is not None:
+            self.set_ir(on)
         if self.watcher is None:
             return
         if on:

@@ -592,9 +592,10 @@ class BoardWatcher:
 
     def _board_in_ir(self, ir: np.ndarray) -> bool:
         from calibrate.targets import detect
+        from sim.kinect import ir_to_gray8      # the project's one IR → 8-bit stretch for detectors
 
         try:
-            d = detect(self.board, ir_to_gray(ir))
+            d = detect(self.board, ir_to_gray8(ir))
         except ValueError:
             return False
         return d is not None and len(d.ids) >= self.min_corners
@@ -606,15 +607,6 @@ class BoardWatcher:
             if all(_mean_shift_px(prev[c], found[c]) < self.min_motion_px for c in found):
                 return True
         return False
-
-
-def ir_to_gray(ir: np.ndarray) -> np.ndarray:
-    """A 16-bit IR image as 8-bit grey for the board detector: scaled so that the 99th
-    percentile of the lit pixels is white (the IR's range depends on distance and exposure)."""
-    ir = np.asarray(ir)
-    lit = ir[ir > 0]
-    top = float(np.percentile(lit, 99)) if lit.size else 1.0
-    return np.clip(ir.astype(np.float32) * (255.0 / max(top, 1.0)), 0, 255).astype(np.uint8)
 
 
 def _mean_shift_px(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> float:

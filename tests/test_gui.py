@@ -438,6 +438,41 @@ def test_live_board_detection_collects_each_new_board_instant_once(window):
     assert not panel.overlays["cam0"].pixmap().isNull()
 
 
+def test_live_ir_board_views_count_for_depth_to_color(window):
+    """Frames with an IR image: the board found in both the colour and the IR image of a camera
+    counts for its depth→colour; a camera whose frames carry no IR says so."""
+    from calibrate.needs import DEPTH_TO_COLOR_MIN_VIEWS
+    from calibrate.targets import render_board
+
+    panel = window.calibration
+    window.stream.stop()                  # this test feeds the frames itself
+    window.show_tab("calibration")
+    feed, watcher = window.feed, panel.watcher
+    board_ir = np.full((576, 640), 300, np.uint16)
+    pattern, _ = render_board(CHARUCO_SPEC, dpi=10)
+    board_ir[60:60 + pattern.shape[0], 80:80 + pattern.shape[1]] = 300 + 12 * pattern.astype(np.uint16)
+    blank_ir = np.full((576, 640), 300, np.uint16)
+    for i, shift in enumerate([(0, 0), (400, 200)]):
+        colour = _board_image(shift)
+        fs = _frameset(200 + i, {"cam0": colour, "cam1": colour, "cam2": colour})
+        fs.frames["cam0"].ir = board_ir
+        fs.frames["cam1"].ir = blank_ir
+        feed.publish(fs)
+        seq = feed.snapshot()[0]
+        wait_until(lambda: watcher.analysed_seq == seq, 20, "the detector")
+        window.tick()
+    obs = panel.observations
+    assert obs.ir_delivered == {"cam0", "cam1"}
+    assert len(obs.ir_seen["cam0"]) == 2 and not obs.ir_seen["cam1"]
+    needs = panel.needs
+    assert needs["cam0"].d2c_views == 2 and needs["cam0"].d2c_more >= DEPTH_TO_COLOR_MIN_VIEWS - 2
+    assert needs["cam1"].ir and needs["cam1"].d2c_views == 0 and needs["cam1"].d2c_more == DEPTH_TO_COLOR_MIN_VIEWS
+    assert not needs["cam2"].ir
+    lines = dict(line.split(":", 1) for line in panel.needs_label.text().splitlines())
+    assert f"{needs['cam0'].d2c_more} more for depth→colour" in lines["cam0"]
+    assert "IR not delivered by this rig" in lines["cam2"] and "IR not delivered" not in lines["cam1"]
+
+
 # ---- lights -------------------------------------------------------------------------------------
 
 class FakePort:
