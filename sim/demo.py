@@ -26,7 +26,8 @@ def _complete(session: Path, sequence: str, frames: int, seed: int) -> bool:
         return False
     sim = m.get("capture", {}).get("sim", {})
     return (m.get("state") == "finalized" and m.get("frames", {}).get("count") == frames
-            and sim.get("sequence") == sequence and sim.get("seed") == seed)
+            and sim.get("sequence") == sequence and sim.get("seed") == seed
+            and sim.get("factory_error") == "typical")
 
 
 def synthesize(out: Path, sequence: str, frames: int, seed: int) -> Path:

@@ -137,7 +137,10 @@ def make_session(out: str | os.PathLike, *, scene: str = "lab", sequence: str = 
     name = f"{scene}_{sequence}_seed{seed}"
     settings = {"exposure_usec": 8000, "white_balance_k": 4500, "gain": 128, "powerline_hz": 50,
                 "depth_delay_step_usec": 160, "fps": world.fps, "ir": ir,
-                "sim": {"seed": seed, "sequence": sequence}}
+                "sim": {"seed": seed, "sequence": sequence, "factory_error": factory_error}}
+    if sequence != "capture":
+        # a calibration take says which board it shows, so calibrating it needs no --board
+        settings["calibration_board"] = world.scene.boards[sequence].spec
     with SessionWriter(out, rig, name=name, scene=scene, capture_settings=settings,
                        clock=lambda: SIM_CREATED_UTC) as writer:
         _write_static_truth(out, world, scene)

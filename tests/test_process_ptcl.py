@@ -116,8 +116,14 @@ def test_fused_cloud_lies_on_the_true_geometry(sim_capture, tmp_path):
 
 
 def test_open_scene_errors(sim_capture, tmp_path):
+    # the session as the simulator wrote it: factory lenses only, no poses
+    bare = tmp_path / "bare"
+    shutil.copytree(sim_capture, bare, ignore=shutil.ignore_patterns("spool", "ground_truth", "camera_pose"))
+    manifest = json.loads((bare / "session.json").read_text())
+    manifest.pop("calibration", None)
+    (bare / "session.json").write_text(json.dumps(manifest))
     with pytest.raises(ProcessError, match="no world_to_camera"):
-        open_scene(sim_capture)                       # the simulator's session has factory lenses only
+        open_scene(bare)
     with pytest.raises(ValueError, match="nothing.json: cannot read"):
         open_scene(sim_capture, calibration=tmp_path / "nothing.json")
 
