@@ -157,6 +157,18 @@ def _journal(session: Path) -> list[dict]:
     return [json.loads(line) for line in (session / "frames.jsonl").read_text().splitlines()]
 
 
+def _factory_finalized(session, cam: str, n: int):
+    """What a plain finalize makes of a spooled frame: colour undistorted and depth registered
+    with the unit's factory calibration."""
+    from calibrate.camera import optimal_intrinsics
+    from capture.register import register_depth, undistort_color
+    fc = session.rig.camera(cam).factory
+    K_opt = optimal_intrinsics(fc.color.K, fc.color.dist, *fc.color.size)
+    jpeg, depth = session.read_spool(cam, n)
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    return undistort_color(bgr, fc.color, K_opt), register_depth(depth, fc, K_opt, fc.color.size)
+
+
 def test_recording_from_the_gui_is_a_complete_finalized_session(window, sim_capture):
     panel = window.record_panel
     wait_until(lambda: window.previews.previews["cam0"].frames_shown > 0, 20, "the first preview")
@@ -184,8 +196,11 @@ def test_recording_from_the_gui_is_a_complete_finalized_session(window, sim_capt
     rec_s, src = open_session(session), open_session(sim_capture)
     for n in (1, 2, 3):                      # the replay loops the two source frames
         m = (n - 1) % 2 + 1
-        assert np.array_equal(rec_s.read_rgb("cam1", n), src.read_rgb("cam1", m))
-        assert np.array_equal(rec_s.read_depth("cam3", n), src.read_depth("cam3", m))
+        # the take is finalized with the units' factory calibration (the source was registered
+        # again with its true one): the source's raw frames under the factory calibration
+        rgb, depth = _factory_finalized(src, "cam1", m)[0], _factory_finalized(src, "cam3", m)[1]
+        assert np.array_equal(rec_s.read_rgb("cam1", n), rgb)
+        assert np.array_equal(rec_s.read_depth("cam3", n), depth)
     window.tick()
     assert panel.finalize_bar.value() == panel.finalize_bar.maximum() == 12
     assert "3 framesets, 3 complete, 0 dropped by the host" in panel.message_label.text()
