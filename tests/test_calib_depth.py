@@ -1,0 +1,269 @@
+"""Depth lens, depth→colour and depth bias from IR corners and board planes (calibrate.depth_camera).
+
+Ground truth comes from a generator written here, independent of the estimator: a known depth
+lens and depth→colour, board poses drawn around the camera, IR corners projected with OpenCV's
+own ``projectPoints`` plus noise, colour board poses from OpenCV's ``solvePnP`` on noisy colour
+corners (what a rig calibration hands over), and raw depth images ray-cast onto the board plane
+with distance-dependent noise and a scale/offset bias.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calibrate.depth_camera import (
+    compare_registration,
+    detect_ir,
+    estimate_depth_calibration,
+    ir_to_gray8,
+)
+from calibrate.targets import parse_board, render_board
+from capture.device import FactoryCalibration, Intrinsics
+
+BOARD = parse_board("charuco:8x6:0.09:0.07:DICT_5X5_100")        # 0.72 × 0.54 m, 35 inner corners
+TRUE_DEPTH = Intrinsics(640, 576, np.array([[503.1, 0, 327.4], [0, 503.6, 311.9], [0, 0, 1]]),
+                        np.array([-0.27, 0.085, 1.2e-4, -2.1e-4, -0.011, 0, 0, 0]))
+COLOR = Intrinsics(1920, 1080, np.array([[915.0, 0, 957.3], [0, 915.4, 548.1], [0, 0, 1]]),
+                   np.array([0.08, -0.11, 2e-4, -1e-4, 0.04, 0, 0, 0]))
+TRUE_D2C = np.eye(4)
+TRUE_D2C[:3, :3] = Rotation.from_euler("xyz", [-5.9, 0.05, -0.07], degrees=True).as_matrix()
+TRUE_D2C[:3, 3] = [-0.0321, -0.0021, 0.0039]
+TRUE_BIAS = (1.0031, 2.7e-3)                                          # scale, offset (m)
+
+
+def _factory() -> FactoryCalibration:
+    """The unit's claim: the truth with errors of a bad-but-real factory calibration."""
+    K = TRUE_DEPTH.K.copy()
+    K[0, 0] *= 1.004
+    K[1, 1] *= 1.0035
+    K[0, 2] += 2.0
+    K[1, 2] -= 1.5
+    d = TRUE_DEPTH.dist.copy()
+    d[0] *= 1.03
+    d[1] *= 0.97
+    T = TRUE_D2C.copy()
+    T[:3, :3] = Rotation.from_rotvec(np.deg2rad(0.4) * np.array([0.6, -0.64, 0.48])).as_matrix() @ T[:3, :3]
+    T[:3, 3] += [0.006, -0.005, 0.004]
+    return FactoryCalibration(COLOR, Intrinsics(640, 576, K, d), T)
+
+
+def _board_poses(rng, n: int, *, tilt_deg: float = 35.0, z_m=(1.2, 3.6)) -> list[np.ndarray]:
+    """Colour←board poses: the board's centre inside the depth camera's view, tilted."""
+    centre_b = np.array([BOARD.extent_m[0] / 2, BOARD.extent_m[1] / 2, 0.0])
+    out = []
+    while len(out) < n:
+        z = rng.uniform(*z_m)
+        x, y = rng.uniform(-0.35, 0.35) * z, rng.uniform(-0.3, 0.3) * z
+        R = Rotation.from_euler("xyz", [rng.uniform(-tilt_deg, tilt_deg), rng.uniform(-tilt_deg, tilt_deg),
+                                        rng.uniform(-20, 20)], degrees=True).as_matrix()
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = np.array([x, y, z]) - R @ centre_b
+        out.append(T)
+    return out
+
+
+def _project(T, X, intr):
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    uv, _ = cv2.projectPoints(X, rvec, T[:3, 3], intr.K, intr.dist)
+    return uv.reshape(-1, 2)
+
+
+def _corners(T, intr, rng, noise_px):
+    X = BOARD.object_points()
+    P = X @ T[:3, :3].T + T[:3, 3]
+    uv = _project(T, X, intr)
+    ok = (P[:, 2] > 0) & (uv[:, 0] > 5) & (uv[:, 1] > 5) & (uv[:, 0] < intr.width_px - 6) & \
+         (uv[:, 1] < intr.height_px - 6)
+    ids = np.nonzero(ok)[0]
+    return ids, uv[ok] + rng.normal(0, noise_px, (ok.sum(), 2))
+
+
+@lru_cache(maxsize=1)
+def _true_rays():
+    w, h = TRUE_DEPTH.size
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    pix = np.stack([u, v], -1).reshape(-1, 1, 2)
+    xy = cv2.undistortPoints(pix, TRUE_DEPTH.K, TRUE_DEPTH.dist, None, None,
+                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
+    return np.c_[xy, np.ones(len(xy))]
+
+
+def _raw_depth(T_db, rng, bias=TRUE_BIAS):
+    """Ray-cast the board plane in the depth camera; the wall behind is out of range (0)."""
+    w, h = TRUE_DEPTH.size
+    rays = _true_rays()
+    n, c = T_db[:3, 2], T_db[:3, 3]
+    z = (n @ c) / (rays @ n)
+    P_b = (rays * z[:, None] - c) @ T_db[:3, :3]                 # into board coordinates
+    ew, eh = BOARD.extent_m
+    on = (z > 0) & (P_b[:, 0] > -0.02) & (P_b[:, 0] < ew + 0.02) & (P_b[:, 1] > -0.02) & (P_b[:, 1] < eh + 0.02)
+    sigma_m = (1.0 + 0.8 * z ** 2) * 1e-3
+    meas = bias[0] * z + bias[1] + rng.normal(0, 1, z.size) * sigma_m
+    meas = np.where(on & (rng.random(z.size) > 0.05), meas, 0.0)
+    return np.clip(np.round(meas * 1e3), 0, 65535).astype(np.uint16).reshape(h, w)
+
+
+def make_take(seed: int, n_views: int = 16, *, ir: bool = True, depth: bool = True, **pose_kw):
+    """Everything one camera's take gives the estimator, and the truth beside it."""
+    rng = np.random.default_rng(seed)
+    poses, ir_c, col_c, dep = {}, {}, {}, {}
+    T_dc = np.linalg.inv(TRUE_D2C)
+    for f, T_cb in enumerate(_board_poses(rng, n_views, **pose_kw)):
+        ids_c, uv_c = _corners(T_cb, COLOR, rng, 0.05)
+        ok, rvec, tvec = cv2.solvePnP(BOARD.object_points(ids_c), uv_c, COLOR.K, COLOR.dist)
+        assert ok
+        est = np.eye(4)
+        est[:3, :3] = cv2.Rodrigues(rvec)[0]
+        est[:3, 3] = tvec.ravel()
+        poses[f] = est
+        col_c[f] = (ids_c, uv_c)
+        T_db = T_dc @ T_cb
+        if ir:
+            ids_d, uv_d = _corners(T_db, TRUE_DEPTH, rng, 0.1)
+            if len(ids_d) >= 6:
+                ir_c[f] = (ids_d, uv_d)
+        if depth:
+            dep[f] = _raw_depth(T_db, rng)
+    return {"color_from_board": poses, "ir_corners": ir_c, "color_corners": col_c, "depth": dep}
+
+
+def _d2c_error(T):
+    dR = T[:3, :3] @ TRUE_D2C[:3, :3].T
+    ang = np.degrees(np.linalg.norm(Rotation.from_matrix(dR).as_rotvec()))
+    return ang, np.linalg.norm(T[:3, 3] - TRUE_D2C[:3, 3]) * 1e3
+
+
+@pytest.fixture(scope="module")
+def full_take():
+    return make_take(3)
+
+
+@pytest.fixture(scope="module")
+def full_estimate(full_take):
+    return estimate_depth_calibration("cam0", _factory(), BOARD, **full_take)
+
+
+def test_ir_to_gray8_stretches_a_dim_far_board_and_detect_ir_finds_its_corners():
+    rng = np.random.default_rng(0)
+    dpi = 100
+    tex, _ = render_board(BOARD, dpi=dpi)
+    sq_px = int(round(BOARD.square_m / 0.0254 * dpi))
+    margin = sq_px // 2
+    T_db = np.eye(4)
+    T_db[:3, :3] = Rotation.from_euler("xy", [15, -20], degrees=True).as_matrix()
+    T_db[:3, 3] = [-0.3, -0.2, 1.8]
+    pin = Intrinsics(640, 576, TRUE_DEPTH.K)                          # no distortion: a homography
+    ew, eh = BOARD.extent_m
+    corners_b = np.array([[0, 0, 0], [ew, 0, 0], [ew, eh, 0], [0, eh, 0]])
+    # texture pixel centres at integers: board x ↔ margin + x / square · sq_px − 0.5
+    src = corners_b[:, :2] / BOARD.square_m * sq_px + margin - 0.5
+    ss = 4                                                           # supersampled, then averaged down
+    dst = (_project(T_db, corners_b, pin) + 0.5) * ss - 0.5
+    H = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+    big = cv2.warpPerspective(tex.astype(np.float32) / 255, H, (640 * ss, 576 * ss), flags=cv2.INTER_LINEAR)
+    albedo = cv2.resize(big, (640, 576), interpolation=cv2.INTER_AREA)
+    # a 16-bit IR frame of a far board: a few hundred counts of 65 535, a bright near wall corner
+    ir = 40 + albedo * 500 + rng.normal(0, 6, albedo.shape)
+    ir[:40, :40] = 30000
+    ir = np.clip(ir, 0, 65535).astype(np.uint16)
+    g = ir_to_gray8(ir)
+    assert g.dtype == np.uint8 and g.shape == ir.shape
+    on = albedo > 0.9
+    assert np.median(g[on]) - np.median(g[(albedo < 0.1) & (albedo > 0.0)]) > 100      # the pattern uses the range
+    assert (ir >> 8).astype(np.uint8)[on].max() <= 2                                     # what a plain shift would give
+    ids, uv = detect_ir(BOARD, ir)
+    assert len(ids) >= 25
+    truth = _project(T_db, BOARD.object_points(ids), pin)
+    err = np.linalg.norm(uv - truth, axis=1)
+    assert np.median(err) < 0.15 and err.max() < 0.6, (np.median(err), err.max())
+
+
+def test_ir_and_planes_recover_lens_depth_to_color_and_bias(full_estimate):
+    rec, fac = full_estimate, _factory()
+    assert rec.source == "ir" and not rec.worse_than_factory, rec.warnings
+    ang, mm = _d2c_error(rec.depth_to_color)
+    ang0, mm0 = _d2c_error(fac.depth_to_color)
+    assert ang <= 0.05 and mm <= 1.0, (ang, mm, ang0, mm0)
+    for j, name in ((0, "fx"), (1, "fy")):
+        e = abs(rec.depth.K[j, j] - TRUE_DEPTH.K[j, j])
+        e0 = abs(fac.depth.K[j, j] - TRUE_DEPTH.K[j, j])
+        assert e <= e0 / 3, (name, e, e0)
+        assert e <= 4 * rec.std[f"{name}_pct"] / 100 * rec.depth.K[j, j] + 1e-9, (name, e, rec.std)
+    for j, name in ((0, "cx"), (1, "cy")):
+        e = abs(rec.depth.K[j, 2] - TRUE_DEPTH.K[j, 2])
+        assert e <= abs(fac.depth.K[j, 2] - TRUE_DEPTH.K[j, 2]) / 3 and e <= 4 * rec.std[f"{name}_px"], (name, e)
+    # σ consistent with the true error: neither far too small nor uselessly large
+    assert ang <= 4 * rec.std["rotation_deg"] and rec.std["rotation_deg"] < 0.05, (ang, rec.std)
+    assert mm <= 4 * rec.std["translation_mm"] and rec.std["translation_mm"] < 1.0, (mm, rec.std)
+    assert abs(rec.scale - TRUE_BIAS[0]) <= max(4 * rec.std["scale"], 1e-4), (rec.scale, rec.std)
+    assert abs(rec.offset_mm - TRUE_BIAS[1] * 1e3) <= max(4 * rec.std["offset_mm"], 0.1), (rec.offset_mm, rec.std)
+    assert rec.scale_fitted and rec.n_ir_views == 16 and rec.n_plane_views == 16
+    # the registration on the take's own views improves on the factory one
+    assert rec.check["calibrated"]["plane_mm"] < rec.check["factory"]["plane_mm"]
+    assert rec.check["calibrated"]["ir_px"] < rec.check["factory"]["ir_px"]
+
+
+def test_without_ir_the_planes_give_depth_to_color_and_bias_with_their_sigma():
+    take = make_take(4, 20, ir=False)
+    rec = estimate_depth_calibration("cam1", _factory(), BOARD, **take)
+    assert rec.source == "planes"
+    assert {"fx", "fy", "cx", "cy", "k1"} <= set(rec.kept_factory)
+    assert np.array_equal(rec.depth.K, _factory().depth.K)
+    assert any("no IR frames" in w for w in rec.warnings)
+    ang, mm = _d2c_error(rec.depth_to_color)
+    ang0, mm0 = _d2c_error(_factory().depth_to_color)
+    assert ang <= 4 * max(rec.std["rotation_deg"], 1e-3) and ang < ang0 / 2, (ang, ang0, rec.std)
+    kept_t = [n for n in ("tx", "ty", "tz") if n in rec.kept_factory]
+    if not kept_t:
+        assert mm <= 4 * rec.std["translation_mm"], (mm, rec.std)
+    assert abs(rec.scale - TRUE_BIAS[0]) <= max(4 * rec.std["scale"], 1e-4)
+
+
+def test_few_parallel_views_warn_and_keep_what_they_cannot_observe():
+    take = make_take(5, 3, tilt_deg=4.0, z_m=(2.4, 2.6))
+    rec = estimate_depth_calibration("cam2", _factory(), BOARD, **take)
+    assert rec.source == "ir"
+    text = " ".join(rec.warnings)
+    assert "only 3 views" in text and "nearly parallel" in text
+    assert "scale" in rec.kept_factory and rec.scale == 1.0 and not rec.scale_fitted
+    fac = _factory()
+    kept = set(rec.kept_factory)
+    assert kept & {"k1", "k2", "p1", "p2", "k3"}
+    for j, n in enumerate(("fx", "fy")):
+        if n in kept:
+            assert rec.depth.K[j, j] == fac.depth.K[j, j]
+
+
+def test_no_usable_view_keeps_the_factory_values_and_says_why():
+    take = make_take(6, 2, ir=False)
+    rec = estimate_depth_calibration("cam3", _factory(), BOARD, **take)
+    assert rec.source == "factory" and np.array_equal(rec.depth_to_color, _factory().depth_to_color)
+    assert "singular" in rec.warnings[-1]
+    none = estimate_depth_calibration("cam3", _factory(), BOARD, {0: np.eye(4)})
+    assert none.source == "factory" and "no view" in none.warnings[-1]
+
+
+def test_a_calibration_worse_than_factory_is_flagged(full_take, full_estimate):
+    from dataclasses import replace
+    bad = full_estimate.depth_to_color.copy()
+    fac = _factory()
+    # twice the factory's own error, in the same direction
+    bad[:3, :3] = fac.depth_to_color[:3, :3] @ TRUE_D2C[:3, :3].T @ fac.depth_to_color[:3, :3]
+    bad[:3, 3] = 2 * fac.depth_to_color[:3, 3] - TRUE_D2C[:3, 3]
+    worse = replace(full_estimate, depth_to_color=bad, depth=fac.depth)
+    check = compare_registration(worse, BOARD, full_take["color_from_board"], ir_corners=full_take["ir_corners"],
+                                 depth=full_take["depth"])
+    assert check["worse_than_factory"] and "plane_mm" in check["worse"] and "ir_px" in check["worse"]
+    assert not full_estimate.check["worse_than_factory"]
+
+
+def test_raw_depth_of_the_wrong_geometry_is_refused():
+    take = make_take(7, 3)
+    take["depth"][0] = np.zeros((540, 960), np.uint16)
+    with pytest.raises(ValueError, match="cam0 frame 0: raw depth must be uint16 640×576"):
+        estimate_depth_calibration("cam0", _factory(), BOARD, **take)
