@@ -76,7 +76,10 @@ class DepthCalibration:
     ``std`` holds the 1σ of each estimate: ``fx_pct``, ``fy_pct``, ``cx_px``, ``cy_px``,
     ``dist`` (8, 0 where kept), ``rotation_deg`` / ``translation_mm`` (of depth→colour, the norm
     over the three axes), per axis ``rotation_xyz_deg`` / ``translation_xyz_mm``, ``scale``,
-    ``offset_mm``; a kept parameter has σ 0 here and its reason in ``kept_factory``.
+    ``offset_mm``; a kept parameter has σ 0 here and its reason in ``kept_factory``. These σ
+    carry the kept parameters' own factory uncertainty (:data:`FACTORY_STD`) into what was
+    estimated; ``std["data_only"]`` is the same record from the take's noise alone, which is
+    what decides whether a parameter is observed.
     """
     camera: str
     depth: Intrinsics
@@ -550,6 +553,41 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
                                                                               scale[:int(free_mask.sum())])
         return prob, q, std_full, cov_g, res
 
+    def total_std(prob: _Problem, q: np.ndarray, free_mask: np.ndarray, kept_mask: np.ndarray):
+        """σ of the estimates with the kept parameters' own factory uncertainty carried in: a
+        kept lens or translation that is off by its factory error biases what is estimated
+        (a depth cx error of 2 px turns depth→colour by 0.2°), and the data cannot show it."""
+        scale = np.r_[prior[free_mask], board_scale if refine_boards else []]
+        idx = np.r_[np.nonzero(free_mask)[0], _NP + np.arange(6 * len(frames)) if refine_boards else []].astype(int)
+        kidx = np.nonzero(kept_mask)[0]
+
+        def fun_at(delta_idx, delta):
+            qq = q.copy()
+            qq[delta_idx] += delta
+            return prob.residuals(qq)
+        r0 = prob.residuals(q)
+        J = _jacobian(lambda x: fun_at(idx, x * scale), np.zeros(idx.size), np.arange(int(free_mask.sum())),
+                      6 * len(frames) if refine_boards else 0, prob.row_frame, np.full(idx.size, 1e-4))
+        Jk = np.stack([(fun_at([j], 1e-4 * prior[j]) - r0) / 1e-4 for j in kidx], axis=1) if kidx.size else \
+            np.zeros((r0.size, 0))
+        w = 1.0 / (1.0 + (r0 / 3.0) ** 2)            # the Cauchy loss's IRLS weights at f_scale 3
+        N = (J * w[:, None]).T @ J
+        cov = np.linalg.pinv(N, rcond=1e-12, hermitian=True)
+        dx = -cov @ ((J * w[:, None]).T @ Jk)
+        cov = cov + dx @ dx.T
+        ng = int(free_mask.sum())
+        std_full = np.zeros(q.size)
+        std_full[idx] = np.sqrt(np.maximum(np.diag(cov), 0)) * scale
+        cov_g = cov[:ng, :ng] * np.outer(scale[:ng], scale[:ng])
+        return std_full, cov_g
+
+    def kept_from(free_mask: np.ndarray) -> np.ndarray:
+        """The kept lens, depth→colour and (with depth) bias scale: they carry their factory σ."""
+        kept_mask = ~free_mask
+        kept_mask[_O] = False
+        kept_mask[_S] = kept_mask[_S] and bool(planes)
+        return kept_mask
+
     q = p0.copy()
     for round_ in range(12):
         prob, q, std_full, cov_g, res = solve(free, q, sigma)
@@ -577,10 +615,13 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
     free_idx = np.nonzero(free)[0]
     if not np.isfinite(std_full[:_NP][free]).all():
         return factory_record("singular problem (a parameter has no constraint): factory values kept")
+    std_data = _std_record(p, std_full[:_NP], cov_g, free_idx)
+    std_full, cov_g = total_std(prob, q, free, kept_from(free))
 
     K, dist = prob.lens(p)
     d2c = prob.depth_to_color(p)
     std = _std_record(p, std_full[:_NP], cov_g, free_idx)
+    std["data_only"] = std_data
     # residual summaries at the solution
     r = prob.parts(q)
     rms_ir = float(np.sqrt(np.mean(r["ir"] ** 2))) if ir else float("nan")
