@@ -601,8 +601,10 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         over = free & (ratio > _OBSERVED)
         if not over.any():
             break
+        # one at a time, the least observed first: distortion terms are strongly correlated, so
+        # fixing one (k3, say) often makes the others observable
         dist_over = [j for j in _DIST if over[j]]
-        fix = dist_over if dist_over else [int(np.argmax(ratio))]
+        fix = [max(dist_over, key=lambda j: ratio[j])] if dist_over else [int(np.argmax(ratio))]
         q = q.copy()
         for j in fix:
             free[j] = False

@@ -1155,8 +1155,12 @@ def _finite(x):
 
 
 def calibration_dict(result: RigCalibration, *, serials=None, board_spec: str | None = None,
-                     source: str | None = None, depth_bias: Mapping | None = None) -> dict:
-    """The ``calibration.json`` contents (see :func:`write_calibration`)."""
+                     source: str | None = None, depth_bias: Mapping | None = None,
+                     depth_calibration: Mapping | None = None) -> dict:
+    """The ``calibration.json`` contents (see :func:`write_calibration`); ``depth_calibration``
+    (camera → :class:`calibrate.depth_camera.DepthCalibration`) adds each camera's ``depth``,
+    ``depth_to_color``, ``depth_source``, ``depth_std`` and ``factory``."""
+    from calibrate.depth_rig import calibration_entry
     serial_of = _serial_map(result.names, serials)
     cams = []
     for c in result.cameras:
@@ -1185,6 +1189,8 @@ def calibration_dict(result: RigCalibration, *, serials=None, board_spec: str | 
             "initial": {"K": c.initial_intrinsics.K.tolist(), "dist": c.initial_intrinsics.dist.tolist()},
             "rejected_views": {str(_json_frame(f)): why for f, why in c.rejected_views.items()},
         })
+        if depth_calibration and c.name in depth_calibration:
+            cams[-1].update(calibration_entry(depth_calibration[c.name]))
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "date": datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
@@ -1231,7 +1237,7 @@ def _serial_map(names: list[str], serials) -> dict[str, str]:
 
 def write_calibration(result: RigCalibration, out_dir, *, serials=None, board_spec: str,
                       scene: str = "calibration", source: str | None = None, plots: bool = True,
-                      depth_bias: Mapping | None = None) -> dict:
+                      depth_bias: Mapping | None = None, depth_calibration: Mapping | None = None) -> dict:
     """Write ``calibration.json``, the SceneHub4D ``camera_pose`` files and PNG plots.
 
     Parameters
@@ -1252,6 +1258,8 @@ def write_calibration(result: RigCalibration, out_dir, *, serials=None, board_sp
         Where the observations came from (recorded in the JSON).
     depth_bias : mapping of camera → calibrate.depth_bias.DepthBias, optional
         Recorded under ``depth_bias`` (scale, offset_mm, their σ, …) per camera.
+    depth_calibration : mapping of camera → calibrate.depth_camera.DepthCalibration, optional
+        Each camera's depth lens and depth→colour (see :func:`calibration_dict`).
 
     Returns
     -------
@@ -1263,7 +1271,8 @@ def write_calibration(result: RigCalibration, out_dir, *, serials=None, board_sp
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    doc = calibration_dict(result, serials=serials, board_spec=board_spec, source=source, depth_bias=depth_bias)
+    doc = calibration_dict(result, serials=serials, board_spec=board_spec, source=source, depth_bias=depth_bias,
+                           depth_calibration=depth_calibration)
     path = out / CALIBRATION_NAME
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
@@ -1465,14 +1474,23 @@ def rig_command(args) -> int:
             intr[cam] = initial_intrinsics(obs[cam], board, sizes[cam], cam, args.board)
     refine = getattr(args, "refine_intrinsics", None)
     result = calibrate_rig(obs, intr, board, config=RigConfig(refine_intrinsics=refine))
-    biases = None
+    biases, depth_cal = None, None
     if session_dir is not None:
         from calibrate.depth_bias import format_depth_bias, session_depth_bias
-        biases = session_depth_bias(ses, result, board.object_points())
+        if raw:
+            # the spool's raw depth (and IR) give the depth lens, depth→colour and a bias measured
+            # in the depth camera's own geometry
+            from calibrate.depth_rig import format_session_depth, session_depth_calibration
+            depth_cal = session_depth_calibration(ses, result, board, obs)
+            biases = {cam: d.depth_bias() for cam, d in depth_cal.items() if d.n_plane_views}
+        else:
+            biases = session_depth_bias(ses, result, board.object_points())
     written = write_calibration(result, args.out, serials=serials or None, board_spec=args.board,
                                 scene=getattr(args, "scene", None) or "calibration", source=source,
-                                depth_bias=biases)
+                                depth_bias=biases, depth_calibration=depth_cal)
     print(format_summary(result))
+    if depth_cal:
+        print(format_session_depth(depth_cal))
     if biases:
         print(format_depth_bias(biases))
     print(f"wrote {written['calibration']}")

@@ -272,3 +272,152 @@ def test_raw_depth_of_the_wrong_geometry_is_refused():
     take["depth"][0] = np.zeros((540, 960), np.uint16)
     with pytest.raises(ValueError, match="cam0 frame 0: raw depth must be uint16 640×576"):
         estimate_depth_calibration("cam0", _factory(), BOARD, **take)
+
+
+# --------------------------------------------------------------------------------------------
+# station-calibrate rig SESSION: the spool's raw depth (and IR, where the session has it)
+# --------------------------------------------------------------------------------------------
+
+def _texture(sq_px: int = 24):
+    """The board's printed texture and the map from board metres to texture pixels."""
+    dpi = sq_px * 0.0254 / BOARD.square_m
+    tex, _ = render_board(BOARD, dpi=dpi)
+    sq = int(round(BOARD.square_m / 0.0254 * dpi))
+    return tex, lambda xy_m: xy_m / BOARD.square_m * sq + sq // 2 - 0.5
+
+
+def _render_color(tex, to_tex, T_cb, K, size):
+    """A pinhole colour image of the board (grey surround), BGR."""
+    corners_b = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64) * BOARD.extent_m
+    src = to_tex(corners_b)
+    dst = _project(T_cb, np.c_[corners_b, np.zeros(4)], Intrinsics(*size, K))
+    H = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+    img = cv2.warpPerspective(tex, H, size, flags=cv2.INTER_LINEAR, borderValue=150)
+    return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+
+
+def _render_ir(tex, to_tex, T_db):
+    """The 16-bit IR image: the board's albedo ray-cast through the true (distorted) depth lens,
+    falling off with the square of distance."""
+    w, h = TRUE_DEPTH.size
+    rays = _true_rays()
+    n, c = T_db[:3, 2], T_db[:3, 3]
+    z = (n @ c) / (rays @ n)
+    P_b = (rays * z[:, None] - c) @ T_db[:3, :3]
+    uv = to_tex(P_b[:, :2]).astype(np.float32).reshape(h, w, 2)
+    albedo = cv2.remap(tex.astype(np.float32) / 255, uv[..., 0], uv[..., 1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0.3)
+    return np.clip((50 + 900 * albedo) * (2.0 / z.reshape(h, w)) ** 2, 0, 65535).astype(np.uint16)
+
+
+N_SESSION_VIEWS = 18
+SESSION_KC = np.array([[915.0, 0, 959.5], [0, 915.0, 539.5], [0, 0, 1]])
+
+
+@pytest.fixture(scope="module")
+def rig_session(tmp_path_factory):
+    """A two-camera station session whose spool holds colour, raw depth and IR of a board take."""
+    from capture.device import CameraFrame, CameraInfo, DepthGeometry, FrameSet, RigInfo, Role
+    from capture.session import SessionWriter
+
+    root = tmp_path_factory.mktemp("depth_rig") / "take"
+    size = (1920, 1080)
+    Kc = SESSION_KC
+    color = Intrinsics(*size, Kc, np.zeros(8))
+    fac = _factory()
+    fac = FactoryCalibration(color, fac.depth, fac.depth_to_color)
+    cam1_from_cam0 = np.eye(4)
+    cam1_from_cam0[:3, :3] = Rotation.from_euler("y", -10, degrees=True).as_matrix()
+    cam1_from_cam0[:3, 3] = cam1_from_cam0[:3, :3] @ np.array([-0.4, 0.0, 0.0])
+    rig = RigInfo("sim", tuple(CameraInfo(f"cam{i}", f"00000{i}", Role.STANDALONE, fac) for i in range(2)), 30.0)
+    tex, to_tex = _texture(64)
+    # the IR camera sees a square as ~20–40 px: the 64 px texture is low-passed first, as the
+    # lens and the sensor's pixels would, so the remap does not alias
+    tex_ir = cv2.GaussianBlur(tex, (0, 0), 1.5)
+    to_tex_ir = to_tex
+    rng = np.random.default_rng(21)
+    ir_of = {}
+    T_dc = np.linalg.inv(TRUE_D2C)
+    with SessionWriter(root, rig, name="take", scene="calibration", capture_settings={}, fsync=False) as w:
+        for n, T0 in enumerate(_board_poses(rng, N_SESSION_VIEWS, z_m=(1.3, 3.0)), start=1):
+            frames = {}
+            for cam, Tc in (("cam0", np.eye(4)), ("cam1", cam1_from_cam0)):
+                T_cb = Tc @ T0
+                T_db = T_dc @ T_cb
+                frames[cam] = CameraFrame(cam, _render_color(tex, to_tex, T_cb, Kc, size), _raw_depth(T_db, rng),
+                                          DepthGeometry.DEPTH_CAMERA, 33_333 * n, 33_333 * n, 10 ** 9 * n)
+                ir_of[cam, n] = _render_ir(tex_ir, to_tex_ir, T_db)
+            w.append(FrameSet(n, frames))
+    return root, ir_of
+
+
+def _run_rig(root, out, monkeypatch, capsys, ir_of=None):
+    from types import SimpleNamespace
+
+    from calibrate.rig import rig_command
+    from capture.session import Session
+    if ir_of is not None:
+        monkeypatch.setattr(Session, "read_spool_ir", lambda self, cam, n: ir_of.get((cam, n)), raising=False)
+    else:
+        monkeypatch.delattr(Session, "read_spool_ir", raising=False)
+    # the colour lens given and held: the colour side's own error (its fx sets the take's scale,
+    # which the depth fx and bias scale inherit) is the rig calibration's business, not this test's
+    import json
+    intr = out.parent / f"{out.name}_colour.json"
+    intr.write_text(json.dumps({"image_size": [1920, 1080], "K": SESSION_KC.tolist(), "dist": [0.0] * 5}))
+    args = SimpleNamespace(images=[str(root)], board=BOARD.spec, intrinsics=[f"cam0={intr}", f"cam1={intr}"],
+                           out=str(out), refine_intrinsics=False)
+    assert rig_command(args) == 0
+    return json.loads((out / "calibration.json").read_text()), capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_rig_command_calibrates_each_cameras_depth_side_from_the_spool(rig_session, tmp_path, monkeypatch, capsys):
+    root, ir_of = rig_session
+    doc, printed = _run_rig(root, tmp_path / "ir", monkeypatch, capsys, ir_of)
+    fac = _factory()
+    for c in doc["cameras"]:
+        assert c["depth_source"] == "ir", printed
+        assert c["depth"]["image_size"] == [640, 576] and len(c["depth"]["dist"]) == 8
+        ang, mm = _d2c_error(np.asarray(c["depth_to_color"]))
+        assert ang <= 0.05 and mm <= 1.0, (c["name"], ang, mm, printed)
+        fx = c["depth"]["K"][0][0]
+        assert abs(fx - TRUE_DEPTH.K[0, 0]) <= abs(fac.depth.K[0, 0] - TRUE_DEPTH.K[0, 0]) / 3
+        np.testing.assert_allclose(c["factory"]["depth_to_color"], fac.depth_to_color)
+        assert c["depth_std"]["rotation_deg"] > 0 and c["depth_std"]["translation_mm"] > 0
+        bias = doc["depth_bias"][c["name"]]
+        assert abs(bias["scale"] - TRUE_BIAS[0]) < 1e-3 and abs(bias["offset_mm"] - TRUE_BIAS[1] * 1e3) < 2.0
+    assert f"cam0: board found in {N_SESSION_VIEWS} of {N_SESSION_VIEWS} IR frames" in printed
+    assert "cam1: depth from ir" in printed and "registration on this take, factory → calibrated" in printed
+
+
+@pytest.mark.slow
+def test_rig_command_without_ir_falls_back_to_planes_and_says_so(rig_session, tmp_path, monkeypatch, capsys):
+    root, _ = rig_session
+    doc, printed = _run_rig(root, tmp_path / "planes", monkeypatch, capsys)
+    for c in doc["cameras"]:
+        assert c["depth_source"] == "planes"
+        np.testing.assert_allclose(c["depth"]["K"], _factory().depth.K)          # the lens stays factory
+        assert "fx" in c["depth_calibration"]["kept_factory"]
+        assert c["depth_std"]["rotation_deg"] > 0
+    assert "no IR frames: depth→colour from board planes alone (σ" in printed
+
+
+def test_calibration_json_entry_and_keeping_factory(full_take, full_estimate):
+    from calibrate.depth_rig import calibration_entry, keep_factory
+    e = calibration_entry(full_estimate)
+    assert e["depth_source"] == "ir" and e["depth"]["image_size"] == [640, 576]
+    np.testing.assert_allclose(e["depth"]["K"], full_estimate.depth.K)
+    np.testing.assert_allclose(e["depth_to_color"], full_estimate.depth_to_color)
+    np.testing.assert_allclose(e["factory"]["depth_to_color"], _factory().depth_to_color)
+    assert e["depth_std"]["rotation_deg"] == full_estimate.std["rotation_deg"]
+    import json
+    json.dumps(e, allow_nan=False)                                  # NaN σ become null
+    kept = keep_factory(full_estimate, "worse than factory")
+    k = calibration_entry(kept)
+    assert k["depth_source"] == "factory"
+    np.testing.assert_allclose(k["depth_to_color"], _factory().depth_to_color)
+    np.testing.assert_allclose(k["depth"]["K"], _factory().depth.K)
+    assert k["depth_calibration"]["kept_factory"]["rx"] == "worse than factory"
+    # the bias it keeps is the one fitted for the factory registration, not the calibrated one
+    assert kept.scale == pytest.approx(full_estimate.check["factory"]["bias"][0])
