@@ -232,7 +232,7 @@ class _Problem:
         self.R0 = np.array([T_cb0[f][:3, :3] for f in frames])
         self.t0 = np.array([T_cb0[f][:3, 3] for f in frames])
 
-        def stack(data, what):
+        def stack(data):
             ks = [k for k, f in enumerate(frames) if f in data]
             if not ks:
                 return np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, int)
@@ -240,8 +240,8 @@ class _Problem:
             uv = np.concatenate([data[frames[k]][1] for k in ks])
             fi = np.concatenate([np.full(len(data[frames[k]][0]), k) for k in ks])
             return X, uv, fi
-        self.X_ir, self.uv_ir, self.f_ir = stack(ir, "ir")
-        self.X_c, self.uv_c, self.f_c = stack(color if refine_boards else {}, "color")
+        self.X_ir, self.uv_ir, self.f_ir = stack(ir)
+        self.X_c, self.uv_c, self.f_c = stack(color if refine_boards else {})
         ks = [k for k, f in enumerate(frames) if f in planes]
         self.pix = np.concatenate([planes[frames[k]][0] for k in ks]).reshape(-1, 1, 2) if ks else np.zeros((0, 1, 2))
         self.zm = np.concatenate([planes[frames[k]][1] for k in ks]) if ks else np.zeros(0)
@@ -326,13 +326,13 @@ class _Problem:
                                (self.zm - (p[_S] * r["z_plane"] + p[_O])) / self.sig_p])
 
 
-def _jacobian(fun, x: np.ndarray, free_global: np.ndarray, n_board_cols: int, row_frame: np.ndarray,
-              h: np.ndarray) -> np.ndarray:
-    """Forward differences, grouped: a view's pose touches only its own rows, so the same pose
-    component of every view is stepped at once (6 evaluations for all views' poses)."""
+def _jacobian(fun, x: np.ndarray, ng: int, n_board_cols: int, row_frame: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Forward differences of ``fun`` at ``x``, whose first ``ng`` entries are camera parameters
+    and the last ``n_board_cols`` 6 per view, grouped: a view's pose touches only its own rows
+    (``row_frame``), so the same pose component of every view is stepped at once (6 evaluations
+    for all views' poses)."""
     r0 = fun(x)
     J = np.zeros((r0.size, x.size))
-    ng = int(free_global.sum()) if free_global.dtype == bool else len(free_global)
     for j in range(ng):
         xp = x.copy()
         xp[j] += h[j]
@@ -532,7 +532,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
             return prob.residuals(full(x))
 
         def jac(x):
-            return _jacobian(fun, x, np.arange(int(free_mask.sum())), 6 * len(frames) if refine_boards else 0,
+            return _jacobian(fun, x, int(free_mask.sum()), 6 * len(frames) if refine_boards else 0,
                              prob.row_frame, np.full(x.size, 1e-4))
 
         x0 = np.zeros(idx.size)
@@ -566,7 +566,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
             qq[delta_idx] += delta
             return prob.residuals(qq)
         r0 = prob.residuals(q)
-        J = _jacobian(lambda x: fun_at(idx, x * scale), np.zeros(idx.size), np.arange(int(free_mask.sum())),
+        J = _jacobian(lambda x: fun_at(idx, x * scale), np.zeros(idx.size), int(free_mask.sum()),
                       6 * len(frames) if refine_boards else 0, prob.row_frame, np.full(idx.size, 1e-4))
         Jk = np.stack([(fun_at([j], 1e-4 * prior[j]) - r0) / 1e-4 for j in kidx], axis=1) if kidx.size else \
             np.zeros((r0.size, 0))

@@ -194,8 +194,10 @@ def calibration_geometry(path: str | Path, session, rgbd_now: dict[str, CameraGe
         pose = c.get("world_to_camera")
         pose = None if pose is None else _rigid(pose, path, f"{where}.world_to_camera")
         source = c.get("depth_source", "factory")
-        if source not in ("calibrated", "factory"):
-            raise SessionError(f"{path}: {where}.depth_source must be 'calibrated' or 'factory', got {source!r}")
+        # station-calibrate rig writes how the depth side was measured: "ir" or "planes" (or "factory")
+        if source not in ("ir", "planes", "calibrated", "factory"):
+            raise SessionError(f"{path}: {where}.depth_source must be 'ir', 'planes', 'calibrated' or 'factory', "
+                               f"got {source!r}")
         sources = {"colour": str(path), "depth_source": source}
         if "depth" in c:
             if not isinstance(c["depth"], dict):

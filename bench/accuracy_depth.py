@@ -1,0 +1,116 @@
+"""Depth lens, depth→colour and depth bias against ground truth (figures for docs/accuracy.md).
+
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py length [SEEDS]
+        take length (views per camera) against each error, IR + planes and planes alone, on
+        the independent generator of tests/test_calib_depth.py (seeds the tests do not use)
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py rig|rig-planes SESSION CAL_DIR
+        station-calibrate rig on a sim session (rig-planes: its IR frames hidden)
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py session SESSION CAL_DIR
+        a station-calibrate rig result on a sim session against its ground_truth/cameras.json:
+        factory error and calibrated error per camera
+"""
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, "tests")
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def _d2c_err(T, T_true):
+    dR = np.asarray(T)[:3, :3] @ np.asarray(T_true)[:3, :3].T
+    return (float(np.degrees(np.linalg.norm(Rotation.from_matrix(dR).as_rotvec()))),
+            float(np.linalg.norm(np.asarray(T)[:3, 3] - np.asarray(T_true)[:3, 3]) * 1e3))
+
+
+def length(seeds=(101, 102)):
+    import test_calib_depth as t
+    from calibrate.depth_camera import estimate_depth_calibration
+    fac = t._factory()
+    a0, m0 = _d2c_err(fac.depth_to_color, t.TRUE_D2C)
+    fx0 = 100 * (fac.depth.K[0, 0] / t.TRUE_DEPTH.K[0, 0] - 1)
+    print(f"factory: depth→colour {a0:.3f}° / {m0:.2f} mm, depth fx {fx0:+.3f} %, bias scale 1, offset 0 "
+          f"(truth {t.TRUE_BIAS[0]:.4f}, {t.TRUE_BIAS[1] * 1e3:.1f} mm)")
+    print("| source | views | d2c ° (σ) | d2c mm (σ) | depth fx % | depth cx px | scale − true | offset − true mm "
+          "| kept | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for ir, views, joint in [(True, 6, True), (True, 12, True), (True, 18, True), (True, 24, True),
+                             (True, 18, False), (False, 12, True), (False, 24, True)]:
+        rows = []
+        for seed in seeds:
+            take = t.make_take(seed, views, ir=ir)
+            if not joint:
+                take.pop("color_corners")          # the rig's board poses taken as exact
+            t0 = time.perf_counter()
+            rec = estimate_depth_calibration("cam", fac, t.BOARD, **take)
+            dt = time.perf_counter() - t0
+            a, m = _d2c_err(rec.depth_to_color, t.TRUE_D2C)
+            rows.append((a, rec.std.get("rotation_deg", 0), m, rec.std.get("translation_mm", 0),
+                         100 * (rec.depth.K[0, 0] / t.TRUE_DEPTH.K[0, 0] - 1), rec.depth.K[0, 2] - t.TRUE_DEPTH.K[0, 2],
+                         rec.scale - t.TRUE_BIAS[0], rec.offset_mm - t.TRUE_BIAS[1] * 1e3, dt,
+                         ",".join(k for k in rec.kept_factory if k not in ("k4", "k5", "k6")) or "—"))
+        worst = lambda i: max(abs(r[i]) for r in rows)
+        print(f"| {'ir' if ir else 'planes'}{'' if joint else ', poses fixed'} | {views} | {worst(0):.3f} ({worst(1):.3f}) | {worst(2):.2f} ({worst(3):.2f}) "
+              f"| {worst(4):.3f} | {worst(5):.2f} | {worst(6):.5f} | {worst(7):.2f} | {' / '.join(r[9] for r in rows)} "
+              f"| {max(r[8] for r in rows):.1f} |")
+    print(f"(worst of seeds {list(seeds)}; σ as reported; 'kept' lists parameters kept at factory per seed)")
+
+
+def session(ses_dir, cal_dir):
+    truth = {c["name"]: c for c in json.loads((Path(ses_dir) / "ground_truth" / "cameras.json").read_text())["cameras"]}
+    cal = json.loads((Path(cal_dir) / "calibration.json").read_text())
+    print("| camera | source | d2c factory ° / mm | d2c calibrated ° / mm (σ) | depth fx factory → calibrated % "
+          "| depth cx factory → calibrated px | bias scale (true) | offset mm (true) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for c in cal["cameras"]:
+        tr = truth[c["name"]]
+        if "depth_to_color" not in c:
+            print(f"| {c['name']} | — | no depth calibration in {cal_dir} |")
+            continue
+        fa, fm = _d2c_err(c["factory"]["depth_to_color"], tr["depth_to_color"])
+        ca, cm = _d2c_err(c["depth_to_color"], tr["depth_to_color"])
+        Kt = np.asarray(tr["depth"]["K"])
+        Kf, Kc = np.asarray(c["factory"]["depth"]["K"]), np.asarray(c["depth"]["K"])
+        b = cal.get("depth_bias", {}).get(c["name"], {})
+        dm = tr["depth_model"]
+        s = c.get("depth_std", {})
+        print(f"| {c['name']} | {c['depth_source']} | {fa:.3f} / {fm:.2f} | {ca:.3f} / {cm:.2f} "
+              f"({s.get('rotation_deg') or 0:.3f} / {s.get('translation_mm') or 0:.2f}) "
+              f"| {100 * (Kf[0, 0] / Kt[0, 0] - 1):+.3f} → {100 * (Kc[0, 0] / Kt[0, 0] - 1):+.3f} "
+              f"| {Kf[0, 2] - Kt[0, 2]:+.2f} → {Kc[0, 2] - Kt[0, 2]:+.2f} "
+              f"| {b.get('scale', float('nan')):.5f} ({dm['scale']:.5f}) "
+              f"| {b.get('offset_mm', float('nan')):+.2f} ({dm['offset_mm']:+.2f}) |")
+
+
+def rig(ses_dir, out_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100", ir=True):
+    """``station-calibrate rig SESSION`` (the sim's board); ``ir=False`` hides the spool's IR, for
+    the planes-only figures. Until ``Session.read_spool_ir`` is on this branch the spool's
+    ``<n>_ir.npy`` files are read here."""
+    from types import SimpleNamespace
+
+    from calibrate.rig import rig_command
+    from capture.session import Session
+    if not ir:
+        Session.read_spool_ir = lambda self, cam, n: None
+    elif not hasattr(Session, "read_spool_ir"):
+        def read_spool_ir(self, cam, n):
+            p = self.root / "spool" / cam / f"{int(n)}_ir.npy"
+            return np.load(p) if p.exists() else None
+        Session.read_spool_ir = read_spool_ir
+    t0 = time.perf_counter()
+    rig_command(SimpleNamespace(images=[str(ses_dir)], board=board_spec, intrinsics=None, out=str(out_dir)))
+    print(f"rig + depth calibration: {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    what = sys.argv[1] if len(sys.argv) > 1 else "length"
+    if what == "length":
+        length(tuple(int(s) for s in sys.argv[2].split(",")) if len(sys.argv) > 2 else (101, 102))
+    elif what == "session":
+        session(sys.argv[2], sys.argv[3])
+    elif what in ("rig", "rig-planes"):
+        rig(sys.argv[2], sys.argv[3], ir=what == "rig")
+    else:
+        raise SystemExit(f"unknown mode {what!r}: length | session")
