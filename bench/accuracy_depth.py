@@ -5,6 +5,9 @@
         the independent generator of tests/test_calib_depth.py (seeds the tests do not use)
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py rig|rig-planes SESSION CAL_DIR
         station-calibrate rig on a sim session (rig-planes: its IR frames hidden)
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py direct SESSION [truth|factory]
+        the estimator on a sim session's spool without the rig solve (colour poses by solvePnP
+        with the true or the reported colour lens), against ground truth
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py session SESSION CAL_DIR
         a station-calibrate rig result on a sim session against its ground_truth/cameras.json:
         factory error and calibrated error per camera
@@ -104,12 +107,66 @@ def rig(ses_dir, out_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100", ir=Tr
     print(f"rig + depth calibration: {time.perf_counter() - t0:.0f} s")
 
 
+def direct(ses_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100", colour="truth"):
+    """The depth estimator on a sim session without the rig solve (which a short take cannot
+    link): each view's colour board pose from solvePnP on the colour corners with the true
+    (``colour="truth"``) or the reported (``"factory"``) colour lens; against ground truth."""
+    import cv2
+
+    from calibrate.depth_camera import detect_ir, estimate_depth_calibration, format_depth_calibration
+    from calibrate.targets import detect, parse_board
+    from capture.device import FactoryCalibration, Intrinsics
+    from capture.session import open_session
+    board = parse_board(board_spec)
+    ses = open_session(ses_dir)
+    truth = {c["name"]: c for c in json.loads((Path(ses_dir) / "ground_truth" / "cameras.json").read_text())["cameras"]}
+    print("| camera | views (IR) | d2c factory ° / mm | d2c calibrated ° / mm (σ) | depth fx factory → calibrated % "
+          "| depth cx factory → calibrated px | scale (true) | offset mm (true) | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for info in ses.rig.cameras:
+        cam, tr = info.name, truth[info.name]
+        lens = Intrinsics.from_dict(tr["color"]) if colour == "truth" else info.factory.color
+        poses, cols, irs, deps = {}, {}, {}, {}
+        for n in ses.spool_frames(cam):
+            color, depth = ses.read_spool(cam, n)
+            img = cv2.imdecode(np.frombuffer(color, np.uint8), cv2.IMREAD_COLOR) if isinstance(color, bytes) else color
+            d = detect(board, img)
+            if d is None or len(d.ids) < 12:
+                continue
+            ok, rvec, tvec = cv2.solvePnP(board.object_points(d.ids), d.corners, lens.K, lens.dist)
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+            poses[n], cols[n], deps[n] = T, (d.ids, d.corners), depth
+            p = Path(ses_dir) / "spool" / cam / f"{n}_ir.npy"
+            if p.exists():
+                found = detect_ir(board, np.load(p))
+                if found is not None:
+                    irs[n] = found
+        fac = FactoryCalibration(lens, info.factory.depth, info.factory.depth_to_color)
+        t0 = time.perf_counter()
+        rec = estimate_depth_calibration(cam, fac, board, poses, ir_corners=irs, color_corners=cols, depth=deps)
+        dt = time.perf_counter() - t0
+        fa, fm = _d2c_err(info.factory.depth_to_color, tr["depth_to_color"])
+        ca, cm = _d2c_err(rec.depth_to_color, tr["depth_to_color"])
+        Kt, Kf, Kc = np.asarray(tr["depth"]["K"]), info.factory.depth.K, rec.depth.K
+        dm = tr["depth_model"]
+        s = rec.std
+        print(f"| {cam} | {len(poses)} ({rec.n_ir_views}) | {fa:.3f} / {fm:.2f} | {ca:.3f} / {cm:.2f} "
+              f"({s.get('rotation_deg', 0):.3f} / {s.get('translation_mm', 0):.2f}) "
+              f"| {100 * (Kf[0, 0] / Kt[0, 0] - 1):+.3f} → {100 * (Kc[0, 0] / Kt[0, 0] - 1):+.3f} "
+              f"| {Kf[0, 2] - Kt[0, 2]:+.2f} → {Kc[0, 2] - Kt[0, 2]:+.2f} | {rec.scale:.5f} ({dm['scale']:.5f}) "
+              f"| {rec.offset_mm:+.2f} ({dm['offset_mm']:+.2f}) | {dt:.1f} |", flush=True)
+        print(format_depth_calibration(rec), file=sys.stderr)
+
+
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "length"
     if what == "length":
         length(tuple(int(s) for s in sys.argv[2].split(",")) if len(sys.argv) > 2 else (101, 102))
     elif what == "session":
         session(sys.argv[2], sys.argv[3])
+    elif what == "direct":
+        direct(sys.argv[2], colour=sys.argv[3] if len(sys.argv) > 3 else "truth")
     elif what in ("rig", "rig-planes"):
         rig(sys.argv[2], sys.argv[3], ir=what == "rig")
     else:

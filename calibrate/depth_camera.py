@@ -528,19 +528,34 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
             q[idx] = full0[idx] + x * scale
             return q
 
-        def fun(x):
+        ng = int(free_mask.sum())
+        # the factory values are a prior (one row per free lens / depth→colour parameter, in units
+        # of what a factory is good to): a take that barely constrains a parameter moves it only
+        # as far as its evidence outweighs the factory's, never to a wild value
+        pri = np.array([j < _S for j in np.nonzero(free_mask)[0]])
+        off = (full0[idx[:ng]] - p0[idx[:ng]]) / scale[:ng]
+
+        def data(x):
             return prob.residuals(full(x))
 
+        def fun(x):
+            return np.r_[data(x), (x[:ng] + off)[pri]]
+
+        J_prior = np.zeros((int(pri.sum()), idx.size))
+        J_prior[np.arange(int(pri.sum())), np.nonzero(pri)[0]] = 1.0
+
         def jac(x):
-            return _jacobian(fun, x, int(free_mask.sum()), 6 * len(frames) if refine_boards else 0,
-                             prob.row_frame, np.full(x.size, 1e-4))
+            return np.vstack([_jacobian(data, x, ng, 6 * len(frames) if refine_boards else 0,
+                                        prob.row_frame, np.full(x.size, 1e-4)), J_prior])
 
         x0 = np.zeros(idx.size)
         res = least_squares(fun, x0, jac=jac, method="trf", loss="cauchy", f_scale=3.0, x_scale=1.0,
                             tr_solver="exact", max_nfev=60, ftol=1e-9, xtol=1e-9)
         q = full(res.x)
-        # covariance from the robustly weighted Gauss–Newton Hessian (least_squares' res.jac)
-        JTJ = res.jac.T @ res.jac
+        # σ of the take alone (the prior's rows left out): what decides whether a parameter is
+        # observed; from the robustly weighted Gauss–Newton Hessian (least_squares' res.jac)
+        Jd = res.jac[:res.jac.shape[0] - int(pri.sum())]
+        JTJ = Jd.T @ Jd
         w, V = np.linalg.eigh(JTJ)
         good = w > max(w.max(), 1e-300) * 1e-12
         cov = (V[:, good] / w[good]) @ V[:, good].T
@@ -549,8 +564,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         var[null] = np.inf
         std_full = np.zeros(full0.size)
         std_full[idx] = np.sqrt(np.maximum(var, 0)) * scale
-        cov_g = cov[:int(free_mask.sum()), :int(free_mask.sum())] * np.outer(scale[:int(free_mask.sum())],
-                                                                              scale[:int(free_mask.sum())])
+        cov_g = cov[:ng, :ng] * np.outer(scale[:ng], scale[:ng])
         return prob, q, std_full, cov_g, res
 
     def total_std(prob: _Problem, q: np.ndarray, free_mask: np.ndarray, kept_mask: np.ndarray):
@@ -572,6 +586,9 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
             np.zeros((r0.size, 0))
         w = 1.0 / (1.0 + (r0 / 3.0) ** 2)            # the Cauchy loss's IRLS weights at f_scale 3
         N = (J * w[:, None]).T @ J
+        ng_ = int(free_mask.sum())
+        prior_rows = np.array([j < _S for j in np.nonzero(free_mask)[0]], float)
+        N[np.arange(ng_), np.arange(ng_)] += prior_rows      # the factory prior (unit σ in these units)
         cov = np.linalg.pinv(N, rcond=1e-12, hermitian=True)
         dx = -cov @ ((J * w[:, None]).T @ Jk)
         cov = cov + dx @ dx.T
@@ -646,6 +663,14 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         warnings.append(f"depth→colour {', '.join(d2c_kept)} kept at factory: "
                         + ("record IR frames, or capture more board orientations"
                            if not ir else "capture more views with the board at several orientations"))
+    loose = [what for what, v, lim in (("rotation", std["rotation_deg"], FACTORY_STD["rotation_deg"]),
+                                       ("translation", std["translation_mm"], FACTORY_STD["translation_mm"]))
+             if v > lim * _OBSERVED]
+    if loose and any(n in kept for n in ("fx", "fy", "cx", "cy", "k1")):
+        warnings.append(f"depth→colour {' and '.join(loose)} σ ({std['rotation_deg']:.3f}° / {std['translation_mm']:.2f} mm, "
+                        "with the kept depth lens's factory uncertainty) is over a third of the factory's: it fits this "
+                        "take's registration, partly by absorbing the kept lens's error, but is not a trustworthy "
+                        f"transform; capture ≥ {_RECOMMENDED_VIEWS['ir']} views with IR frames")
     if source == "planes":
         warnings.append("no IR frames: depth→colour from board planes alone (σ "
                         f"{std['rotation_deg']:.3f}° / {std['translation_mm']:.2f} mm); the depth lens stays factory")
