@@ -613,9 +613,17 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
             sigma = _renew_sigma(prob, q, sigma)
             prob, q, std_full, cov_g, res = solve(free, q, sigma)
         p = q[:_NP]
-        ratio = np.where(free, std_full[:_NP] / prior, 0.0)
+        # observed: the take alone pins it to a third of the factory's σ, and with the kept
+        # parameters' factory uncertainty carried in it is still expected to beat the factory
+        # (planes alone fit depth→colour's translation tightly, but through a factory lens that
+        # is itself off: measured, they made it worse than the factory's)
+        std_tot = (total_std(prob, q, free, kept_from(free))[0] if np.isfinite(std_full[:_NP][free]).all()
+                   else np.full(std_full.size, np.inf))
+        r_data = np.where(free, std_full[:_NP] / (prior * _OBSERVED), 0.0)
+        r_tot = np.where(free, std_tot[:_NP] / prior, 0.0)
+        ratio = np.maximum(r_data, r_tot)
         ratio[[_S, _O]] = 0.0                       # the bias is always estimated when measured
-        over = free & (ratio > _OBSERVED)
+        over = free & (ratio > 1.0)
         if not over.any():
             break
         # one at a time, the least observed first: distortion terms are strongly correlated, so
@@ -626,8 +634,13 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         for j in fix:
             free[j] = False
             q[j] = p0[j]
-            kept[PARAM_NAMES[j]] = (f"not observed by this take (σ {_fmt_param(j, std_full[j], p0)} > a third of "
-                                    f"what the factory is good to, {_fmt_param(j, prior[j], p0)})")
+            if r_data[j] >= r_tot[j]:
+                why = (f"not observed by this take (σ {_fmt_param(j, std_full[j], p0)} > a third of what the factory "
+                       f"is good to, {_fmt_param(j, prior[j], p0)})")
+            else:
+                why = (f"not better than factory (σ {_fmt_param(j, std_tot[j], p0)} with the kept parameters' factory "
+                       f"uncertainty > the factory's {_fmt_param(j, prior[j], p0)})")
+            kept[PARAM_NAMES[j]] = why
     else:
         prob, q, std_full, cov_g, res = solve(free, q, sigma)
     p = q[:_NP]
@@ -677,6 +690,11 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
     if not refine_boards:
         warnings.append("colour corners not given: board poses taken as exact, so σ leaves out their error")
 
+    if not free[:_S].any():
+        # nothing of the lens or depth→colour beat the factory: only the bias was measured
+        source = "factory"
+        warnings.append("no depth lens or depth→colour parameter is observed better than the factory's: factory "
+                        "values kept, only the depth bias measured")
     rec = DepthCalibration(camera, Intrinsics(dw, dh, K, dist), d2c, float(p[_S]), float(p[_O] * 1e3), std,
                            n_views, len(ir), len(planes), source, kept, warnings, factory,
                            rms_ir_px=rms_ir, plane_residual_mm=plane_res,
@@ -832,7 +850,12 @@ def format_depth_calibration(rec: DepthCalibration) -> str:
     """A few lines for the command's output: change against factory, σ, kept parameters, warnings."""
     fac = rec.factory
     if rec.source == "factory":
-        lines = [f"{rec.camera}: depth lens and depth→colour kept at factory ({rec.warnings[-1] if rec.warnings else ''})"]
+        lines = [f"{rec.camera}: depth lens and depth→colour kept at factory ({rec.n_views} views: {rec.n_ir_views} IR, "
+                 f"{rec.n_plane_views} with depth)"]
+        if rec.n_plane_views:
+            lines.append(f"{rec.camera}: bias scale {rec.scale:.5f} ± {rec.std.get('scale', np.nan):.5f}, offset "
+                         f"{rec.offset_mm:+.2f} ± {rec.std.get('offset_mm', np.nan):.2f} mm")
+        lines += [f"{rec.camera}: warning: {w}" for w in rec.warnings]
         return "\n".join(lines)
     dR = rec.depth_to_color[:3, :3] @ fac.depth_to_color[:3, :3].T
     dt = (rec.depth_to_color[:3, 3] - fac.depth_to_color[:3, 3]) * 1e3

@@ -218,14 +218,17 @@ def test_without_ir_the_planes_give_depth_to_color_and_bias_with_their_sigma():
     ang, mm = _d2c_error(rec.depth_to_color)
     ang0, mm0 = _d2c_error(_factory().depth_to_color)
     assert ang <= 4 * max(rec.std["rotation_deg"], 1e-3) and ang < ang0 / 2, (ang, ang0, rec.std)
-    # planes alone leave the translation about as uncertain as the factory's, and the σ says so
+    # through a factory lens that is itself off, planes pin the translation no better than the
+    # factory did: it is kept, and the record says why
     err_t = (rec.depth_to_color[:3, 3] - TRUE_D2C[:3, 3]) * 1e3
+    kept_t = [n for n in ("tx", "ty", "tz") if n in rec.kept_factory]
+    assert kept_t, rec.kept_factory
     for i, n in enumerate(("tx", "ty", "tz")):
         if n in rec.kept_factory:
             assert rec.depth_to_color[i, 3] == _factory().depth_to_color[i, 3]
+            assert "factory" in rec.kept_factory[n] and "σ" in rec.kept_factory[n]
         else:
             assert abs(err_t[i]) <= 4 * rec.std["translation_xyz_mm"][i], (n, err_t, rec.std)
-    assert rec.std["translation_mm"] > 1.0
     assert abs(rec.scale - TRUE_BIAS[0]) <= max(4 * rec.std["scale"], 1e-4)
 
 
