@@ -66,7 +66,7 @@ _DIST_CANDIDATES = [4, 5, 6, 7, 8]
 _OBSERVED = 1 / 3            # σ / factory σ at most this: the take observes the parameter
 _MIN_Z_SPAN_M = 0.5          # below this the bias scale is not separable from its offset
 _MIN_TILT_SPREAD_DEG = 20.0
-_RECOMMENDED_VIEWS = {"ir": 12, "planes": 16}
+_RECOMMENDED_VIEWS = {"ir": 18, "planes": 24}        # measured: bench/accuracy_depth.py length
 
 
 @dataclass
