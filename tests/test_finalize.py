@@ -179,6 +179,22 @@ def test_drop_spool_after_verifying_every_png(tmp_path, make_session):
         finalize(made.path, workers=1, progress=False, png_compression=6)
 
 
+def test_after_the_spool_is_dropped_only_the_same_calibration_runs(tmp_path, make_session):
+    made = make_session(tmp_path, dataset=False)
+    cal = _true_calibration(made)
+    cal_path = _write_cal(tmp_path / "cal.json", cal)
+    assert finalize(made.path, workers=1, progress=False, calibration=cal_path, drop_spool=True).spool_dropped
+    kept = {p: p.read_bytes() for p in made.path.rglob("*") if p.is_file()}
+    assert finalize(made.path, workers=1, progress=False).skipped == 6        # the recorded one: nothing to do
+    cal["cameras"][0]["depth_to_color"][0][3] += 0.001
+    _write_cal(cal_path, cal)
+    with pytest.raises(SessionError, match=r"spool was dropped.*\['cam0'\]"):
+        finalize(made.path, workers=1, progress=False, calibration=cal_path)
+    with pytest.raises(SessionError, match="spool was dropped.*factory"):
+        finalize(made.path, workers=1, progress=False, factory=True)
+    assert {p: p.read_bytes() for p in made.path.rglob("*") if p.is_file()} == kept
+
+
 def test_refuses_a_session_still_recording(tmp_path, make_session):
     made = make_session(tmp_path, dataset=False)
     manifest = json.loads((made.path / "session.json").read_text())
@@ -247,7 +263,12 @@ def test_calibration_registers_with_its_depth_lens_and_depth_to_color(tmp_path, 
     made = _smooth_spool_depth(make_session(tmp_path, dataset=False))
     cal = _true_calibration(made)
     cal_path = _write_cal(tmp_path / "calibration.json", cal)
+    pooled = tmp_path / "pooled"
+    shutil.copytree(made.path, pooled)
     r = finalize(made.path, workers=1, progress=False, calibration=cal_path)
+    assert finalize(pooled, workers=2, progress=False, calibration=cal_path).workers == 2   # the spawn pool path
+    for p in _pngs(made.path):
+        assert (pooled / p.relative_to(made.path)).read_bytes() == p.read_bytes(), p
 
     assert (r.written, r.skipped, r.finalized) == (6, 0, True)
     assert r.calibration == str(cal_path.resolve()) and len(r.calibration_digest) == 64
@@ -320,7 +341,8 @@ def test_recalibration_remakes_exactly_the_cameras_that_changed(tmp_path, make_s
             assert after[p][2] == old[2], p            # cam1's colour did not change: same bytes
     s = open_session(made.path)
     for n in (1, 2, 3):
-        np.testing.assert_array_equal(s.read_depth("cam1", n), _expected_with(made.path, cal["cameras"][1], "cam1", n)[1])
+        _, reg = _expected_with(made.path, cal["cameras"][1], "cam1", n)
+        np.testing.assert_array_equal(s.read_depth("cam1", n), reg)
 
     # Back to the factory: the session is again exactly what a plain finalize makes of it.
     r = finalize(made.path, workers=1, progress=False, factory=True)
@@ -331,14 +353,22 @@ def test_recalibration_remakes_exactly_the_cameras_that_changed(tmp_path, make_s
     assert not list(made.path.rglob("*.before_calibration"))
 
 
-def test_calibration_without_depth_keys_keeps_the_factory_registration(tmp_path, make_session):
+def test_calibration_without_depth_keys_keeps_the_factory_registration(tmp_path, make_session, capsys):
+    from capture.cli import main
     made = _smooth_spool_depth(make_session(tmp_path, dataset=False))
     cal = _true_calibration(made)
     for c in cal["cameras"]:
         del c["depth"], c["depth_to_color"], c["depth_source"]
-    r = finalize(made.path, workers=1, progress=False, calibration=_write_cal(tmp_path / "c.json", cal))
-    assert r.sources["cam0"]["depth"] == r.sources["cam0"]["depth_to_color"] == "factory"
-    assert len(r.notes) == 2 and all("factory" in note and "c.json" in note for note in r.notes)
+    cal_path = _write_cal(tmp_path / "c.json", cal)
+    capsys.readouterr()
+    assert main(["finalize", str(made.path), "--calibration", str(cal_path), "--workers", "1", "--quiet"]) == 0
+    out, err = capsys.readouterr()
+    r = json.loads(out)
+    assert r["calibration"] == str(cal_path.resolve()) and r["written"] == 6
+    assert r["sources"]["cam0"]["depth"] == r["sources"]["cam0"]["depth_to_color"] == "factory"
+    assert r["sources"]["cam0"]["colour"] == str(cal_path.resolve())
+    assert len(r["notes"]) == 2 and all("factory" in note and "c.json" in note for note in r["notes"])
+    assert err.count("factory depth and depth_to_color") == 2
     s = open_session(made.path)
     _, depth = s.read_spool("cam1", 2)
     np.testing.assert_array_equal(s.read_depth("cam1", 2), register_depth(
@@ -404,3 +434,65 @@ def test_bad_calibration_is_one_line_exit_2_and_touches_nothing(tmp_path, make_s
     assert rc == 2 and err.count("\n") == 1 and str(bad) in err and says in err, err
     assert "Traceback" not in err
     assert {p: p.read_bytes() for p in made.path.rglob("*") if p.is_file()} == before
+
+
+def _sim_true_calibration(src) -> tuple[dict, dict]:
+    """A calibration.json holding the simulator's true lenses, depth→colour and poses."""
+    gt = json.loads((src / "ground_truth" / "cameras.json").read_text())
+    cams = []
+    for c in gt["cameras"]:
+        col, dep = c["color"], c["depth"]
+        cams.append({"name": c["name"], "serial": c["serial"], "image_size": [col["width_px"], col["height_px"]],
+                     "K": col["K"], "dist": col["dist"], "K_optimal": c["K_optimal"],
+                     "world_to_camera": c["world_to_color"],
+                     "depth": {"image_size": [dep["width_px"], dep["height_px"]], "K": dep["K"], "dist": dep["dist"]},
+                     "depth_to_color": c["depth_to_color"], "depth_source": "calibrated"})
+    return {"cameras": cams}, gt
+
+
+def sim_registration_errors_mm(session, src, gt) -> dict[str, np.ndarray]:
+    """Registered depth minus the true depth (mm), per camera over both frames, compared where
+    the file says each pixel looks: the true z map (raw colour geometry, true lens) is resampled
+    to the K the rgbd/ images claim. The unit's true depth bias is taken out of the measured
+    depth first, so what is left is registration and noise."""
+    s = open_session(session)
+    Ks = s.rgbd_intrinsics()
+    unit_mm = json.loads((src / "ground_truth" / "sim.json").read_text())["depth_unit_m"] * 1e3
+    out = {}
+    for c in gt["cameras"]:
+        cam, col, dm = c["name"], c["color"], c["depth_model"]
+        m1, m2 = cv2.initUndistortRectifyMap(np.array(col["K"]), np.array(col["dist"]), None, Ks[cam],
+                                             (col["width_px"], col["height_px"]), cv2.CV_32FC1)
+        errs = []
+        for n in s.camera_frames(cam):
+            z_true = cv2.imread(str(src / "ground_truth" / "depth" / cam / f"{n}_color.png"), cv2.IMREAD_UNCHANGED)
+            z_true = cv2.remap(z_true.astype(np.float64) * unit_mm, m1, m2, cv2.INTER_NEAREST)
+            z = s.read_depth(cam, n).astype(np.float64)
+            ok = (z > 0) & (z_true > 0)
+            errs.append((z[ok] - dm["offset_mm"]) / dm["scale"] - z_true[ok])
+        out[cam] = np.concatenate(errs)
+    return out
+
+
+def test_sim_true_calibration_registers_closer_than_the_factory(sim_capture, tmp_path):
+    """On a simulated capture whose units report an imperfect factory calibration, finalizing
+    with the true calibration puts the registered depth on the true surface (median signed
+    error ≈ 0 once the depth bias is out; what is left is sensor noise) and closer to it than
+    the factory registration, camera by camera."""
+    cal, gt = _sim_true_calibration(sim_capture)
+    assert json.loads((sim_capture / "ground_truth" / "sim.json").read_text())["factory_error"] == "typical"
+    cal_path = _write_cal(tmp_path / "true_calibration.json", cal)
+    runs = {}
+    for name, kw in (("factory", {}), ("true", {"calibration": cal_path})):
+        session = tmp_path / name
+        shutil.copytree(sim_capture, session, ignore=shutil.ignore_patterns("ground_truth", "photogrammetry"))
+        assert finalize(session, workers=1, progress=False, **kw).finalized
+        runs[name] = sim_registration_errors_mm(session, sim_capture, gt)
+    medians = {name: {cam: float(np.median(np.abs(e))) for cam, e in errs.items()} for name, errs in runs.items()}
+    print("median |registered − true depth| mm (bias removed):", json.dumps(medians))
+    print("signed median mm:", json.dumps({name: {cam: float(np.median(e)) for cam, e in errs.items()}
+                                           for name, errs in runs.items()}))
+    for cam in runs["true"]:
+        assert abs(np.median(runs["true"][cam])) < 0.5, cam
+        assert medians["true"][cam] < medians["factory"][cam], cam
+    assert sum(medians["true"].values()) < 0.6 * sum(medians["factory"].values())
