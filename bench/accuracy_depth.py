@@ -89,19 +89,13 @@ def session(ses_dir, cal_dir):
 
 def rig(ses_dir, out_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100", ir=True):
     """``station-calibrate rig SESSION`` (the sim's board); ``ir=False`` hides the spool's IR, for
-    the planes-only figures. Until ``Session.read_spool_ir`` is on this branch the spool's
-    ``<n>_ir.npy`` files are read here."""
+    the planes-only figures."""
     from types import SimpleNamespace
 
     from calibrate.rig import rig_command
     from capture.session import Session
     if not ir:
         Session.read_spool_ir = lambda self, cam, n: None
-    elif not hasattr(Session, "read_spool_ir"):
-        def read_spool_ir(self, cam, n):
-            p = self.root / "spool" / cam / f"{int(n)}_ir.npy"
-            return np.load(p) if p.exists() else None
-        Session.read_spool_ir = read_spool_ir
     t0 = time.perf_counter()
     rig_command(SimpleNamespace(images=[str(ses_dir)], board=board_spec, intrinsics=None, out=str(out_dir)))
     print(f"rig + depth calibration: {time.perf_counter() - t0:.0f} s")
@@ -137,9 +131,9 @@ def direct(ses_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100", colour="tru
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
             poses[n], cols[n], deps[n] = T, (d.ids, d.corners), depth
-            p = Path(ses_dir) / "spool" / cam / f"{n}_ir.npy"
-            if p.exists():
-                found = detect_ir(board, np.load(p))
+            ir = ses.read_spool_ir(cam, n)
+            if ir is not None:
+                found = detect_ir(board, ir)
                 if found is not None:
                     irs[n] = found
         fac = FactoryCalibration(lens, info.factory.depth, info.factory.depth_to_color)

@@ -319,7 +319,8 @@ SESSION_KC = np.array([[915.0, 0, 959.5], [0, 915.0, 539.5], [0, 0, 1]])
 
 @pytest.fixture(scope="module")
 def rig_session(tmp_path_factory):
-    """A two-camera station session whose spool holds colour, raw depth and IR of a board take."""
+    """A two-camera station session whose spool holds colour, raw depth and IR of a board take
+    (the IR ray-cast through the true depth lens, so the corners found in it are real detections)."""
     from capture.device import CameraFrame, CameraInfo, DepthGeometry, FrameSet, RigInfo, Role
     from capture.session import SessionWriter
 
@@ -339,7 +340,6 @@ def rig_session(tmp_path_factory):
     tex_ir = cv2.GaussianBlur(tex, (0, 0), 1.5)
     to_tex_ir = to_tex
     rng = np.random.default_rng(21)
-    ir_of = {}
     T_dc = np.linalg.inv(TRUE_D2C)
     with SessionWriter(root, rig, name="take", scene="calibration", capture_settings={}, fsync=False) as w:
         for n, T0 in enumerate(_board_poses(rng, N_SESSION_VIEWS, z_m=(1.3, 3.0)), start=1):
@@ -348,21 +348,19 @@ def rig_session(tmp_path_factory):
                 T_cb = Tc @ T0
                 T_db = T_dc @ T_cb
                 frames[cam] = CameraFrame(cam, _render_color(tex, to_tex, T_cb, Kc, size), _raw_depth(T_db, rng),
-                                          DepthGeometry.DEPTH_CAMERA, 33_333 * n, 33_333 * n, 10 ** 9 * n)
-                ir_of[cam, n] = _render_ir(tex_ir, to_tex_ir, T_db)
+                                          DepthGeometry.DEPTH_CAMERA, 33_333 * n, 33_333 * n, 10 ** 9 * n,
+                                          ir=_render_ir(tex_ir, to_tex_ir, T_db))
             w.append(FrameSet(n, frames))
-    return root, ir_of
+    return root
 
 
-def _run_rig(root, out, monkeypatch, capsys, ir_of=None):
+def _run_rig(root, out, monkeypatch, capsys, ir=True):
     from types import SimpleNamespace
 
     from calibrate.rig import rig_command
     from capture.session import Session
-    if ir_of is not None:
-        monkeypatch.setattr(Session, "read_spool_ir", lambda self, cam, n: ir_of.get((cam, n)), raising=False)
-    else:
-        monkeypatch.delattr(Session, "read_spool_ir", raising=False)
+    if not ir:
+        monkeypatch.setattr(Session, "read_spool_ir", lambda self, cam, n: None)      # a take without IR
     # the colour lens given and held: the colour side's own error (its fx sets the take's scale,
     # which the depth fx and bias scale inherit) is the rig calibration's business, not this test's
     import json
@@ -376,8 +374,8 @@ def _run_rig(root, out, monkeypatch, capsys, ir_of=None):
 
 @pytest.mark.slow
 def test_rig_command_calibrates_each_cameras_depth_side_from_the_spool(rig_session, tmp_path, monkeypatch, capsys):
-    root, ir_of = rig_session
-    doc, printed = _run_rig(root, tmp_path / "ir", monkeypatch, capsys, ir_of)
+    root = rig_session
+    doc, printed = _run_rig(root, tmp_path / "ir", monkeypatch, capsys)
     fac = _factory()
     for c in doc["cameras"]:
         assert c["depth_source"] == "ir", printed
@@ -396,13 +394,14 @@ def test_rig_command_calibrates_each_cameras_depth_side_from_the_spool(rig_sessi
 
 @pytest.mark.slow
 def test_rig_command_without_ir_falls_back_to_planes_and_says_so(rig_session, tmp_path, monkeypatch, capsys):
-    root, _ = rig_session
-    doc, printed = _run_rig(root, tmp_path / "planes", monkeypatch, capsys)
+    root = rig_session
+    doc, printed = _run_rig(root, tmp_path / "planes", monkeypatch, capsys, ir=False)
     for c in doc["cameras"]:
         assert c["depth_source"] == "planes"
         np.testing.assert_allclose(c["depth"]["K"], _factory().depth.K)          # the lens stays factory
         assert "fx" in c["depth_calibration"]["kept_factory"]
-        assert c["depth_std"]["rotation_deg"] > 0
+        ang, _ = _d2c_error(np.asarray(c["depth_to_color"]))
+        assert ang < _d2c_error(_factory().depth_to_color)[0] and c["depth_std"]["rotation_deg"] > 0
     assert "no IR frames: depth→colour from board planes alone (σ" in printed
 
 
