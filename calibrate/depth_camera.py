@@ -39,8 +39,8 @@ from calibrate.camera import invert_pose, project, rotation_angle_deg
 from calibrate.depth_bias import DepthBias, board_outline
 from capture.device import FactoryCalibration, Intrinsics
 
-__all__ = ["DepthCalibration", "FACTORY_STD", "ir_to_gray8", "detect_ir", "estimate_depth_calibration",
-           "registration_metrics", "format_depth_calibration", "PARAM_NAMES"]
+__all__ = ["DepthCalibration", "FACTORY_STD", "RECOMMENDED_VIEWS", "ir_to_gray8", "detect_ir", "estimate_depth_calibration",
+           "registration_metrics", "compare_registration", "format_depth_calibration", "PARAM_NAMES"]
 
 #: Names of the camera-level parameters, in the order of the internal parameter vector.
 PARAM_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
@@ -66,7 +66,8 @@ _DIST_CANDIDATES = [4, 5, 6, 7, 8]
 _OBSERVED = 1 / 3            # σ / factory σ at most this: the take observes the parameter
 _MIN_Z_SPAN_M = 0.5          # below this the bias scale is not separable from its offset
 _MIN_TILT_SPREAD_DEG = 20.0
-_RECOMMENDED_VIEWS = {"ir": 18, "planes": 24}        # measured: bench/accuracy_depth.py length
+#: Board views per camera that reach the targets (measured: ``bench/accuracy_depth.py length``).
+RECOMMENDED_VIEWS = {"ir": 18, "planes": 24}
 
 
 @dataclass
@@ -107,6 +108,12 @@ class DepthCalibration:
     scale_fitted: bool = False
 
     @property
+    def views_needed(self) -> int:
+        """More board views this camera needs for the take length that reaches the targets
+        (:data:`RECOMMENDED_VIEWS`, with IR when it has IR frames, else planes)."""
+        return max(0, RECOMMENDED_VIEWS["ir" if self.n_ir_views else "planes"] - self.n_views)
+
+    @property
     def worse_than_factory(self) -> bool:
         return bool(self.check.get("worse_than_factory", False))
 
@@ -132,6 +139,7 @@ class DepthCalibration:
                 "warnings": list(self.warnings), "check": self.check, "rms_ir_px": self.rms_ir_px,
                 "plane_residual_mm": self.plane_residual_mm, "n_pixels": self.n_pixels,
                 "z_range_m": list(self.z_range_m), "scale_fitted": self.scale_fitted,
+                "views_needed": self.views_needed,
                 "factory": self.factory.to_dict()}
 
 
@@ -476,7 +484,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
     if source == "planes" and len(planes) < 3:
         return factory_record(f"only {len(planes)} view(s) of board depth and no IR corners: depth→colour is "
                               "singular; factory values kept — capture ≥ 3 board orientations (ideally "
-                              f"{_RECOMMENDED_VIEWS['planes']}), or record IR frames")
+                              f"{RECOMMENDED_VIEWS['planes']}), or record IR frames")
 
     # initial depth noise per view about the factory planes (the bias is not yet known)
     prob0 = _Problem(factory_c, frames, T_cb0, X_of, ir, col, planes, False,
@@ -660,7 +668,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
     plane_res = _mad(prob.zm - (p[_S] * r["z_plane"] + p[_O])) * 1e3 if planes else float("nan")
 
     # weak data: say what to capture
-    need = _RECOMMENDED_VIEWS["ir" if ir else "planes"]
+    need = RECOMMENDED_VIEWS["ir" if ir else "planes"]
     if n_views < need:
         warnings.append(f"only {n_views} views: σ is large and parameters may stay at factory; capture ≥ {need} "
                         "board views spread over the depth image and over distance")
@@ -683,7 +691,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         warnings.append(f"depth→colour {' and '.join(loose)} σ ({std['rotation_deg']:.3f}° / {std['translation_mm']:.2f} mm, "
                         "with the kept depth lens's factory uncertainty) is over a third of the factory's: it fits this "
                         "take's registration, partly by absorbing the kept lens's error, but is not a trustworthy "
-                        f"transform; capture ≥ {_RECOMMENDED_VIEWS['ir']} views with IR frames")
+                        f"transform; capture ≥ {RECOMMENDED_VIEWS['ir']} views with IR frames")
     if source == "planes":
         warnings.append("no IR frames: depth→colour from board planes alone (σ "
                         f"{std['rotation_deg']:.3f}° / {std['translation_mm']:.2f} mm); the depth lens stays factory")

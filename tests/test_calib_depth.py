@@ -16,6 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calibrate.depth_camera import (
+    RECOMMENDED_VIEWS,
     compare_registration,
     detect_ir,
     estimate_depth_calibration,
@@ -238,6 +239,7 @@ def test_few_parallel_views_warn_and_keep_what_they_cannot_observe():
     assert rec.source == "ir"
     text = " ".join(rec.warnings)
     assert "only 3 views" in text and "nearly parallel" in text
+    assert rec.views_needed == RECOMMENDED_VIEWS["ir"] - 3
     assert "scale" in rec.kept_factory and rec.scale == 1.0 and not rec.scale_fitted
     fac = _factory()
     kept = set(rec.kept_factory)
