@@ -1483,6 +1483,8 @@ def rig_command(args) -> int:
             from calibrate.depth_rig import format_session_depth, session_depth_calibration
             depth_cal = session_depth_calibration(ses, result, board, obs)
             biases = {cam: d.depth_bias() for cam, d in depth_cal.items() if d.n_plane_views}
+            if set(biases) != set(result.names):      # no raw depth: the registered rgbd/ depth, if any
+                biases = {**session_depth_bias(ses, result, board.object_points()), **biases}
         else:
             biases = session_depth_bias(ses, result, board.object_points())
     written = write_calibration(result, args.out, serials=serials or None, board_spec=args.board,
