@@ -709,8 +709,9 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
                            n_pixels=int(sum(len(v[1]) for v in planes.values())),
                            z_range_m=(float(z_all.min()), float(z_all.max())) if z_all.size else (np.nan, np.nan),
                            scale_fitted=bool(free[_S]))
-    rec.check = compare_registration(rec, board, color_from_board, ir_corners=ir, depth=depth,
-                                     max_pixels_per_view=max_pixels_per_view, erode_px=erode_px)
+    if source != "factory":                         # with the factory geometry there is nothing to compare
+        rec.check = compare_registration(rec, board, color_from_board, ir_corners=ir, depth=depth,
+                                         max_pixels_per_view=max_pixels_per_view, erode_px=erode_px)
     if rec.worse_than_factory:
         warnings.append("the calibrated registration fits this take worse than the factory one "
                         f"({_check_text(rec.check)}): keep the factory values")
@@ -771,7 +772,7 @@ def registration_metrics(cal: FactoryCalibration, board, color_from_board: Mappi
     ``plane_mm``: median distance, in the colour camera, of the board's raw depth pixels
     (back-projected with the depth lens, the bias removed, carried by depth→colour) to the board
     plane of the colour pose — what a registered depth image's error on the board is.
-    ``ir_px``: RMS reprojection of the board corners into the IR image. ``bias``: (scale,
+    ``ir_px``: median reprojection error of the board corners in the IR image. ``bias``: (scale,
     offset_mm) to remove; None fits the best one for this registration, so a factory
     registration is not blamed for a bias it never claimed to know.
     """
@@ -788,7 +789,8 @@ def registration_metrics(cal: FactoryCalibration, board, color_from_board: Mappi
         X = board.object_points(ids)
         e.append(project(X @ T_db[:3, :3].T + T_db[:3, 3], K, dist) - np.asarray(uv).reshape(-1, 2))
     if e:
-        out["ir_px"] = float(np.sqrt(np.mean(np.concatenate(e) ** 2)))
+        # median, as for the planes: one mis-detected corner must not outweigh a better fit
+        out["ir_px"] = float(np.median(np.linalg.norm(np.concatenate(e), axis=1)))
     samples = []
     for f, d in (depth or {}).items():
         if f not in color_from_board:
