@@ -614,7 +614,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         return kept_mask
 
     q = p0.copy()
-    for round_ in range(12):
+    for round_ in range(_NP + 1):                  # at most every parameter fixed, one a round
         prob, q, std_full, cov_g, res = solve(free, q, sigma)
         if round_ == 0:
             # the noise levels (σ per residual kind, per view for depth) come from the fit
