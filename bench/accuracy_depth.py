@@ -8,6 +8,8 @@
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py direct SESSION [truth|factory]
         the estimator on a sim session's spool without the rig solve (colour poses by solvePnP
         with the true or the reported colour lens), against ground truth
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py ir-corners SESSION
+        the IR board corners of a sim session against the true board poses
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py session SESSION CAL_DIR
         a station-calibrate rig result on a sim session against its ground_truth/cameras.json:
         factory error and calibrated error per camera
@@ -153,12 +155,42 @@ def direct(ses_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100", colour="tru
         print(format_depth_calibration(rec), file=sys.stderr)
 
 
+def ir_corners(ses_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100"):
+    """IR board corners (``detect_ir``) of a sim session against the true board poses and depth lens."""
+    from calibrate.camera import project
+    from calibrate.depth_camera import detect_ir
+    from calibrate.targets import parse_board
+    from capture.session import open_session
+    board = parse_board(board_spec)
+    ses = open_session(ses_dir)
+    gt = Path(ses_dir) / "ground_truth"
+    truth = {c["name"]: c for c in json.loads((gt / "cameras.json").read_text())["cameras"]}
+    poses = json.loads((gt / "board.json").read_text())["world_from_board"]
+    print("| camera | frame | corners | board z m | median px | max px |")
+    print("|---|---|---|---|---|---|")
+    for cam in ses.camera_names:
+        t = truth[cam]
+        W2D, K, dist = (np.asarray(t["world_to_depth"]), np.asarray(t["depth"]["K"]), np.asarray(t["depth"]["dist"]))
+        for n in ses.spool_frames(cam):
+            ir = ses.read_spool_ir(cam, n)
+            found = None if ir is None else detect_ir(board, ir)
+            if found is None:
+                continue
+            ids, uv = found
+            T = W2D @ np.asarray(poses[str(n)])
+            X = board.object_points(ids)
+            e = np.linalg.norm(project(X @ T[:3, :3].T + T[:3, 3], K, dist) - uv, axis=1)
+            print(f"| {cam} | {n} | {len(ids)} | {T[2, 3]:.2f} | {np.median(e):.3f} | {e.max():.2f} |")
+
+
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "length"
     if what == "length":
         length(tuple(int(s) for s in sys.argv[2].split(",")) if len(sys.argv) > 2 else (101, 102))
     elif what == "session":
         session(sys.argv[2], sys.argv[3])
+    elif what == "ir-corners":
+        ir_corners(sys.argv[2])
     elif what == "direct":
         direct(sys.argv[2], colour=sys.argv[3] if len(sys.argv) > 3 else "truth")
     elif what in ("rig", "rig-planes"):
