@@ -157,6 +157,18 @@ def _journal(session: Path) -> list[dict]:
     return [json.loads(line) for line in (session / "frames.jsonl").read_text().splitlines()]
 
 
+def _factory_finalized(session, cam: str, n: int):
+    """What a plain finalize makes of a spooled frame: colour undistorted and depth registered
+    with the unit's factory calibration."""
+    from calibrate.camera import optimal_intrinsics
+    from capture.register import register_depth, undistort_color
+    fc = session.rig.camera(cam).factory
+    K_opt = optimal_intrinsics(fc.color.K, fc.color.dist, *fc.color.size)
+    jpeg, depth = session.read_spool(cam, n)
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    return undistort_color(bgr, fc.color, K_opt), register_depth(depth, fc, K_opt, fc.color.size)
+
+
 def test_recording_from_the_gui_is_a_complete_finalized_session(window, sim_capture):
     panel = window.record_panel
     wait_until(lambda: window.previews.previews["cam0"].frames_shown > 0, 20, "the first preview")
@@ -184,8 +196,11 @@ def test_recording_from_the_gui_is_a_complete_finalized_session(window, sim_capt
     rec_s, src = open_session(session), open_session(sim_capture)
     for n in (1, 2, 3):                      # the replay loops the two source frames
         m = (n - 1) % 2 + 1
-        assert np.array_equal(rec_s.read_rgb("cam1", n), src.read_rgb("cam1", m))
-        assert np.array_equal(rec_s.read_depth("cam3", n), src.read_depth("cam3", m))
+        # the take is finalized with the units' factory calibration (the source was registered
+        # again with its true one): the source's raw frames under the factory calibration
+        rgb, depth = _factory_finalized(src, "cam1", m)[0], _factory_finalized(src, "cam3", m)[1]
+        assert np.array_equal(rec_s.read_rgb("cam1", n), rgb)
+        assert np.array_equal(rec_s.read_depth("cam3", n), depth)
     window.tick()
     assert panel.finalize_bar.value() == panel.finalize_bar.maximum() == 12
     assert "3 framesets, 3 complete, 0 dropped by the host" in panel.message_label.text()
@@ -313,6 +328,84 @@ def test_calibration_assistant_calibrates_and_compares_with_the_previous(window,
     assert f"Rig RMS {st.result.rms_px:.3f} px" in panel.status_label.text()
 
 
+def test_assistant_says_how_many_more_views_each_camera_needs(window):
+    """The per-camera "needs N more views for its lens / M more for depth→colour" lines follow
+    calibrate.needs on the views collected, and move as views come in."""
+    from calibrate.needs import ViewGeometry, board_normal, camera_needs
+    from calibrate.rig import RigConfig
+    from calibrate.targets import parse_board
+
+    board = parse_board(CHARUCO_SPEC)
+    window.show_tab("calibration")
+    panel = window.calibration
+    need = RigConfig().min_views_for_intrinsics
+
+    def expected(obs):
+        out = {}
+        for cam in panel.observations.cameras:
+            lens = panel.info.camera(cam).factory.color
+            views = [ViewGeometry(c, board_normal(board.object_points(ids), c, lens.K, lens.dist))
+                     for _, (ids, c) in sorted(obs.get(cam, {}).items())]
+            out[cam] = camera_needs(cam, lens.size, views, None)
+        return out
+
+    first = _observations(4, seed=5)
+    panel.add_observations(first)
+    window.tick()
+    exp = expected(first)
+    assert panel.needs_label.text().splitlines() == [n.text() for n in exp.values()]
+    for cam, n in exp.items():
+        assert panel.needs[cam].lens_more == n.lens_more == need - len(first[cam]) > 0
+        assert f"{cam}: needs {n.lens_more} more view" in panel.needs_label.text()
+    assert panel.needs_label.text().count("IR not delivered by this rig") == len(exp)
+
+    more = _observations(30, seed=6)
+    panel.add_observations(more)
+    window.tick()
+    both = {cam: {**first[cam], **{1000 + k: v for k, v in more[cam].items()}} for cam in first}
+    exp = expected(both)
+    assert panel.needs_label.text().splitlines() == [n.text() for n in exp.values()]
+    assert any(n.lens_more == 0 for n in panel.needs.values())
+    for cam, n in panel.needs.items():
+        assert n.lens_views == len(both[cam]) and n.lens_more == max(0, need - len(both[cam]))
+    panel.clear()
+    window.tick()
+    assert all(n.lens_more == need for n in panel.needs.values())
+
+
+def test_assistant_counts_co_visible_ir_views_for_depth_to_color(window):
+    """A camera that delivers IR gets "M more for depth→colour" from its co-visible IR + colour
+    views (calibrate.needs); the others say their rig delivers no IR."""
+    from calibrate.needs import DEPTH_TO_COLOR_MIN_VIEWS, ViewGeometry, board_normal, camera_needs
+    from calibrate.targets import parse_board
+
+    board = parse_board(CHARUCO_SPEC)
+    window.show_tab("calibration")
+    panel = window.calibration
+    obs = _observations(12, seed=7)
+    frames = sorted(set().union(*(set(v) for v in obs.values())))
+    ir_frames = [f for f in frames if f in obs["cam0"]][:3]
+    panel.observations.mark_ir_delivered("cam0")
+    for f in frames:
+        by_cam = {c: v[f] for c, v in obs.items() if f in v}
+        panel.observations.add(by_cam, ir_seen={"cam0"} if f in ir_frames else ())
+    panel._counts_key = None
+    window.tick()
+    lens = panel.info.camera("cam0").factory.color
+
+    def geometry(fs):
+        return [ViewGeometry(obs["cam0"][f][1], board_normal(board.object_points(obs["cam0"][f][0]), obs["cam0"][f][1],
+                                                              lens.K, lens.dist)) for f in fs]
+
+    exp = camera_needs("cam0", lens.size, geometry([f for f in frames if f in obs["cam0"]]), geometry(ir_frames))
+    got = panel.needs["cam0"]
+    assert got.ir and got.d2c_views == 3 and got.d2c_more == exp.d2c_more >= DEPTH_TO_COLOR_MIN_VIEWS - 3
+    assert got.d2c_tilt_spread_deg == pytest.approx(exp.d2c_tilt_spread_deg)
+    lines = panel.needs_label.text().splitlines()
+    assert lines[0] == exp.text() and f"{exp.d2c_more} more for depth→colour" in lines[0]
+    assert all(line.endswith("depth→colour: IR not delivered by this rig") for line in lines[1:])
+
+
 def _board_image(shift_px: tuple[int, int]) -> bytes:
     from calibrate.targets import render_board
 
@@ -358,6 +451,41 @@ def test_live_board_detection_collects_each_new_board_instant_once(window):
     live = watcher.views()
     assert len(live["cam0"].ids) == expected and len(live["cam2"].ids) == 0
     assert not panel.overlays["cam0"].pixmap().isNull()
+
+
+def test_live_ir_board_views_count_for_depth_to_color(window):
+    """Frames with an IR image: the board found in both the colour and the IR image of a camera
+    counts for its depth→colour; a camera whose frames carry no IR says so."""
+    from calibrate.needs import DEPTH_TO_COLOR_MIN_VIEWS
+    from calibrate.targets import render_board
+
+    panel = window.calibration
+    window.stream.stop()                  # this test feeds the frames itself
+    window.show_tab("calibration")
+    feed, watcher = window.feed, panel.watcher
+    board_ir = np.full((576, 640), 300, np.uint16)
+    pattern, _ = render_board(CHARUCO_SPEC, dpi=10)
+    board_ir[60:60 + pattern.shape[0], 80:80 + pattern.shape[1]] = 300 + 12 * pattern.astype(np.uint16)
+    blank_ir = np.full((576, 640), 300, np.uint16)
+    for i, shift in enumerate([(0, 0), (400, 200)]):
+        colour = _board_image(shift)
+        fs = _frameset(200 + i, {"cam0": colour, "cam1": colour, "cam2": colour})
+        fs.frames["cam0"].ir = board_ir
+        fs.frames["cam1"].ir = blank_ir
+        feed.publish(fs)
+        seq = feed.snapshot()[0]
+        wait_until(lambda: watcher.analysed_seq == seq, 20, "the detector")
+        window.tick()
+    obs = panel.observations
+    assert obs.ir_delivered == {"cam0", "cam1"}
+    assert len(obs.ir_seen["cam0"]) == 2 and not obs.ir_seen["cam1"]
+    needs = panel.needs
+    assert needs["cam0"].d2c_views == 2 and needs["cam0"].d2c_more >= DEPTH_TO_COLOR_MIN_VIEWS - 2
+    assert needs["cam1"].ir and needs["cam1"].d2c_views == 0 and needs["cam1"].d2c_more == DEPTH_TO_COLOR_MIN_VIEWS
+    assert not needs["cam2"].ir
+    lines = dict(line.split(":", 1) for line in panel.needs_label.text().splitlines())
+    assert f"{needs['cam0'].d2c_more} more for depth→colour" in lines["cam0"]
+    assert "IR not delivered by this rig" in lines["cam2"] and "IR not delivered" not in lines["cam1"]
 
 
 # ---- lights -------------------------------------------------------------------------------------
