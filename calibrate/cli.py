@@ -25,6 +25,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--board", required=True, help="board spec, e.g. charuco:7x5:0.1:0.075:DICT_5X5_100")
     r.add_argument("--intrinsics", nargs="*", default=None, metavar="CAM=JSON",
                    help="known intrinsics per camera (default: estimated from these images)")
+    r.add_argument("--views", nargs="*", default=None, metavar="CAM=DIR",
+                   help="single-camera views per camera (e.g. the close views taken for its intrinsics): "
+                        "refined jointly with the rig views, each with its own board pose")
     r.add_argument("--out", required=True)
     r.add_argument("--scene", default=None, help="scene name for the SceneHub4D camera files")
     g = r.add_mutually_exclusive_group()

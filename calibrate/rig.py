@@ -70,6 +70,7 @@ __all__ = [
     "observations_from_images",
     "pose_from_rvec_tvec",
     "rig_command",
+    "single_view_frame",
     "write_calibration",
 ]
 
@@ -99,7 +100,7 @@ class RigConfig:
     and so against each camera's rotation (pose σ ×2–3, errors to 0.3°), and the rational
     denominators k4–k6 nearly cancel k1–k3 (5–10× the evaluations for the same answer); both
     stay as the intrinsics stage found them."""
-    robust_loss: str = "soft_l1"
+    robust_loss: str = "cauchy"
     """scipy loss of the joint refinement ('soft_l1', 'huber', 'cauchy', 'linear')."""
     robust_scale: float = 2.5
     """f_scale = this × the median corner residual (px) of the current solution."""
@@ -114,6 +115,13 @@ class RigConfig:
     """Evaluation budget of each robust-scale round of the joint refinement."""
     reference: str | None = None
     """The camera whose frame is the world (default: the first camera)."""
+    weight_views: bool = True
+    """Weigh each view by its own robust corner noise (far boards are noisier than close ones)
+    in the joint refinement; False: every corner alike, one loss scale."""
+    uncertainty: str = "sandwich"
+    """How the reported σ are computed: 'sandwich' (cluster-robust by view, robust weights, board
+    poses marginalised: :func:`_camera_covariance_sandwich`) or 'gauss' (σ²(JᵀJ)⁻¹ with one σ
+    from the median residual, which trusts every corner to be independent and alike)."""
 
     def __post_init__(self):
         if self.solver not in ("auto", "dense", "sparse", "sparse_block", "sparse_raw"):
@@ -125,6 +133,8 @@ class RigConfig:
         if self.min_covisible_frames < 1:
             raise ValueError("RigConfig.min_covisible_frames must be at least 1")
         _free_distortion(self.refine_distortion, 8)          # validates the spec
+        if self.uncertainty not in ("sandwich", "gauss"):
+            raise ValueError(f"RigConfig.uncertainty must be 'sandwich' or 'gauss', got {self.uncertainty!r}")
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -413,8 +423,11 @@ class _Bundle:
 
     def __init__(self, cam: np.ndarray, frame: np.ndarray, X: np.ndarray, uv: np.ndarray,
                  cam_poses: np.ndarray, frame_poses: np.ndarray, intr: np.ndarray,
-                 *, fixed_camera: int, refine: Sequence[bool], free_dist: Sequence[Sequence[int]]):
+                 *, fixed_camera: int, refine: Sequence[bool], free_dist: Sequence[Sequence[int]],
+                 weight: np.ndarray | None = None):
         self.c, self.f, self.X, self.uv = cam, frame, X, uv
+        # per corner 1/σ of its view, relative (see calibrate_rig): residuals in units of noise
+        self.weight = None if weight is None else np.asarray(weight, np.float64)
         self.C, self.F = len(cam_poses), len(frame_poses)
         self.cam0 = np.array(cam_poses, np.float64)       # (C, 6) rotvec, t
         self.frame0 = np.array(frame_poses, np.float64)   # (F, 6)
@@ -495,7 +508,10 @@ class _Bundle:
         return out
 
     def residuals_unpacked(self, cam_poses, frame_poses, intr) -> np.ndarray:
-        return (self._project(cam_poses, frame_poses, intr) - self.uv).ravel()
+        r = self._project(cam_poses, frame_poses, intr) - self.uv
+        if self.weight is not None:
+            r = r * self.weight[:, None]
+        return r.ravel()
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         return self.residuals_unpacked(*self.unpack(x))
@@ -553,6 +569,8 @@ class _Bundle:
                 (-x_ * N * r2 / D ** 2, -y_ * N * r2 / D ** 2), (-x_ * N * r4 / D ** 2, -y_ * N * r4 / D ** 2),
                 (-x_ * N * r6 / D ** 2, -y_ * N * r6 / D ** 2))):
             cols["intr", 4 + i] = np.stack([fx * gx, fy * gy], 1)
+        if self.weight is not None:
+            cols = {key: v * self.weight[:, None] for key, v in cols.items()}
         return np.concatenate([cols[kind, s][m].ravel() for kind, s, m in self.groups])
 
     def jac_values_numeric(self, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
@@ -666,6 +684,95 @@ def _camera_covariance(bundle: _Bundle, x: np.ndarray, sigma_px: float) -> dict[
     d = np.sqrt(np.maximum(np.diag(S), 1e-300))
     cov = np.linalg.pinv(S / np.outer(d, d), rcond=1e-12, hermitian=True) / np.outer(d, d)
     return c_idx, cov * sigma_px ** 2
+
+
+def _robust_derivatives(r: np.ndarray, loss: str, f_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """ρ'(z) and ρ''(z), z = (r / f_scale)², of scipy's losses, per residual component: the
+    influence of a residual is ψ(r) = ρ'·r and its slope ψ'(r) = ρ' + 2zρ''."""
+    z = (r / f_scale) ** 2
+    if loss == "linear":
+        return np.ones_like(z), np.zeros_like(z)
+    if loss == "soft_l1":
+        return 1 / np.sqrt(1 + z), -0.5 * (1 + z) ** -1.5
+    if loss == "huber":
+        big = z > 1
+        zz = np.maximum(z, 1)
+        return np.where(big, zz ** -0.5, 1.0), np.where(big, -0.5 * zz ** -1.5, 0.0)
+    if loss == "cauchy":
+        return 1 / (1 + z), -1 / (1 + z) ** 2
+    if loss == "arctan":
+        return 1 / (1 + z ** 2), -2 * z / (1 + z ** 2) ** 2
+    raise ValueError(f"unknown loss {loss!r}")
+
+
+def _camera_covariance_sandwich(bundle: _Bundle, x: np.ndarray, loss: str, f_scale: float,
+                                view_of_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Covariance of the camera-level unknowns (board poses marginalised) that does not trust
+    the residuals to be independent, equal-variance and Gaussian: the cluster-robust sandwich
+    S⁻¹ (Σ_views g̃ g̃ᵀ) S⁻¹ of the robust (IRLS-weighted) problem.
+
+    Why: corner errors are neither independent nor alike. Within an image they share the blur,
+    the perspective and the detector's bias (a view's residuals are correlated), close single
+    views are 2–5× more precise than boards at 3 m, and a robust loss has down-weighted some
+    corners. The textbook σ² (JᵀJ)⁻¹ with one σ from the median residual takes the precise
+    close views' σ for every view and every corner as independent, which on the held-out rig
+    claimed 3–8× too little. Here each view's score g_v = J_vᵀ W_v r_v, reduced by the Schur
+    complement to the camera unknowns (g̃_v = g_v,c − Y_fᵀ g_v,f), is the unit of information,
+    inflated by its leverage (a view's board pose absorbs 6 of its residual dimensions).
+    Returns (camera-level parameter indices, covariance).
+    """
+    r = bundle.residuals(x)
+    rho1, rho2 = _robust_derivatives(r, loss, f_scale)
+    w = rho1
+    # the curvature of the robust cost is Σ ψ'(r) JᵀJ, not the IRLS Σ ρ' JᵀJ: a corner in the
+    # loss's tail moves the solution less than its weight says (ψ' < ρ'), and taking ρ' would
+    # understate the covariance
+    slope = np.maximum(rho1 + 2 * (r / f_scale) ** 2 * rho2, 0.0)
+    J = bundle.jac_sparse(x)
+    Jw = csr_matrix(J.multiply(np.sqrt(slope)[:, None]))
+    c_idx, f_idx, S, Y, _ = _schur_parts(Jw, bundle)
+    # per-view scores, every unknown: rows of J scaled by w·r, summed per view
+    obs_of_row = np.repeat(np.arange(len(view_of_obs)), 2)
+    V = int(view_of_obs.max()) + 1
+    A = csr_matrix((np.ones(len(obs_of_row)), (view_of_obs[obs_of_row], np.arange(len(obs_of_row)))),
+                   shape=(V, bundle.n_residuals))
+    G = (A @ csr_matrix(J.multiply((w * r)[:, None]))).toarray()
+    frame_of_view = np.zeros(V, int)
+    frame_of_view[view_of_obs] = bundle.f
+    gf = G[:, f_idx].reshape(V, bundle.F, 6)[np.arange(V), frame_of_view]       # (V, 6)
+    Gt = G[:, c_idx] - np.einsum("vi,vic->vc", gf, Y[frame_of_view])
+    # leverage: a view's residual dimensions minus its share of its board pose's 6
+    m_v = np.bincount(view_of_obs, minlength=V) * 2.0
+    m_f = np.bincount(frame_of_view, weights=m_v, minlength=bundle.F)
+    p_v = 6.0 * m_v / m_f[frame_of_view]
+    Gt *= np.sqrt(m_v / np.maximum(m_v - p_v, 1.0))[:, None]
+    B = Gt.T @ Gt * (V / max(V - 1, 1))
+    d = np.sqrt(np.maximum(np.diag(S), 1e-300))
+    S_inv = np.linalg.pinv(S / np.outer(d, d), rcond=1e-12, hermitian=True) / np.outer(d, d)
+    cov = S_inv @ B @ S_inv
+    return c_idx, (cov + cov.T) / 2
+
+
+def _view_noise(bundle: _Bundle, x: np.ndarray, view_of_obs: np.ndarray, frame_of_obs: np.ndarray) -> np.ndarray:
+    """Robust per-axis σ (px) of each view's corner residuals: 1.4826 × MAD, inflated for the
+    residual dimensions its board pose absorbs, floored at half the median view's σ (a view of
+    a few lucky corners must not get a huge weight)."""
+    cp, fp, ip = bundle.unpack(x)
+    r = np.abs(bundle._project(cp, fp, ip) - bundle.uv)
+    V = int(view_of_obs.max()) + 1
+    sig = np.empty(V)
+    m_v = np.bincount(view_of_obs, minlength=V) * 2.0
+    frame_of_view = np.zeros(V, int)
+    frame_of_view[view_of_obs] = frame_of_obs
+    m_f = np.bincount(frame_of_view, weights=m_v)
+    order = np.argsort(view_of_obs, kind="stable")
+    bounds = np.searchsorted(view_of_obs[order], np.arange(V + 1))
+    for v in range(V):
+        rv = r[order[bounds[v]:bounds[v + 1]]].ravel()
+        p = 6.0 * m_v[v] / m_f[frame_of_view[v]]
+        sig[v] = 1.4826 * np.median(rv) * np.sqrt(m_v[v] / max(m_v[v] - p, 1.0))
+    floor = max(0.5 * float(np.median(sig)), 1e-4)
+    return np.maximum(sig, floor)
 
 
 def _solve(bundle: _Bundle, cfg: RigConfig, *, solver: str | None = None) -> tuple[np.ndarray, dict]:
@@ -940,8 +1047,27 @@ def _check_inputs(observations: Observations, intrinsics) -> tuple[list[str], li
     return names, out
 
 
-def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigConfig | None = None
-                  ) -> RigCalibration:
+def single_view_frame(camera: str, frame: Hashable) -> str:
+    """The board-instant id a single-camera view gets in the joint problem (never a rig frame's)."""
+    return f"single/{camera}/{frame}"
+
+
+def _merge_views(observations: Observations, views: Observations | None) -> Observations:
+    if not views:
+        return observations
+    unknown = [c for c in views if c not in observations]
+    if unknown:
+        raise ValueError(f"single-camera views for camera(s) {unknown} that are not in the rig ({list(observations)})")
+    merged = {}
+    for cam, frames in observations.items():
+        merged[cam] = dict(frames)
+        for f, item in (views.get(cam) or {}).items():
+            merged[cam][single_view_frame(cam, f)] = item
+    return merged
+
+
+def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigConfig | None = None,
+                  views: Observations | None = None) -> RigCalibration:
     """Every camera's pose in one world from views of a board carried through the rig.
 
     Parameters
@@ -956,6 +1082,10 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
     board : ndarray of shape (M, 3), mapping, or Board
         Board points in metres by corner id (see :func:`board_point_lookup`).
     config : RigConfig, optional
+    views : mapping of str to mapping of frame to (ids, corners), optional
+        Single-camera views (e.g. the close views taken for the intrinsics): each adds its own
+        board pose to the joint refinement (as frame :func:`single_view_frame`), so that the
+        lenses are refined on every view at once rather than taken from a separate fit.
 
     Returns
     -------
@@ -969,6 +1099,7 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
     """
     cfg = config or RigConfig()
     names, intr_in = _check_inputs(observations, intrinsics)
+    observations = _merge_views(observations, views)
     lookup = board_point_lookup(board)
     ref = 0 if cfg.reference is None else names.index(cfg.reference) if cfg.reference in names else None
     if ref is None:
@@ -1074,13 +1205,32 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
     bundle = _Bundle(cam_arr, frm_arr, X, uv, cam_poses, frame_poses, intr,
                      fixed_camera=ref, refine=refine, free_dist=free_dist)
     x, info = _solve(bundle, cfg)
+    view_of_obs = np.zeros(len(cam_arr), int)
+    for i, (k, f) in enumerate(keys):
+        view_of_obs[(cam_arr == k) & (frm_arr == frame_index[f])] = i
+    view_sigma = None
+    if cfg.weight_views:
+        # Corners of a board 3 m away are several times noisier than those of a close view: one
+        # loss scale for all either treats the far (rig) corners as outliers or lets the close
+        # ones count for too little. Each view's residuals are divided by its own robust σ.
+        for _ in range(2):
+            view_sigma = _view_noise(bundle, x, view_of_obs, frm_arr)
+            weight = float(np.median(view_sigma)) / view_sigma[view_of_obs]
+            cam_poses, frame_poses, intr_ref = bundle.unpack(x)
+            bundle = _Bundle(cam_arr, frm_arr, X, uv, cam_poses, frame_poses, intr_ref,
+                             fixed_camera=ref, refine=refine, free_dist=free_dist, weight=weight)
+            x, info = _solve(bundle, cfg)
     solver_info.update(info)
     cam_poses, frame_poses, intr_ref = bundle.unpack(x)
-    r = bundle.residuals(x).reshape(-1, 2)
+    rw = bundle.residuals(x).reshape(-1, 2)
+    r = bundle._project(cam_poses, frame_poses, intr_ref) - uv          # pixels, unweighted
     err = np.linalg.norm(r, axis=1)
     # noise per axis: robust (MAD) so that outlier corners do not inflate the uncertainties
-    sigma = float(1.4826 * np.median(np.abs(r)) * np.sqrt(bundle.n_residuals / max(bundle.n_residuals - bundle.n_params, 1)))
-    c_idx, cov_c = _camera_covariance(bundle, x, sigma)
+    sigma = float(1.4826 * np.median(np.abs(rw)) * np.sqrt(bundle.n_residuals / max(bundle.n_residuals - bundle.n_params, 1)))
+    if cfg.uncertainty == "sandwich":
+        c_idx, cov_c = _camera_covariance_sandwich(bundle, x, cfg.robust_loss, info["f_scale_px"][-1], view_of_obs)
+    else:
+        c_idx, cov_c = _camera_covariance(bundle, x, sigma)
     pos = -np.ones(bundle.n_params, int)
     pos[c_idx] = np.arange(len(c_idx))
 
@@ -1434,6 +1584,15 @@ def rig_command(args) -> int:
     unknown = sorted(set(given) - set(loaders))
     if unknown:
         raise ValueError(f"--intrinsics names camera(s) {unknown} that have no images (cameras: {list(loaders)})")
+    view_dirs = _parse_pairs(getattr(args, "views", None), "--views")
+    unknown = sorted(set(view_dirs) - set(loaders))
+    if unknown:
+        raise ValueError(f"--views names camera(s) {unknown} that have no rig images (cameras: {list(loaders)})")
+    view_paths, view_sizes = _images_from_dirs(view_dirs) if view_dirs else ({}, {})
+    for cam, size in view_sizes.items():
+        if tuple(size) != tuple(sizes[cam]):
+            raise ValueError(f"{cam}: --views images are {size[0]}×{size[1]} px, its rig images "
+                             f"{sizes[cam][0]}×{sizes[cam][1]}")
 
     from calibrate.targets import detect
     obs: dict = {}
@@ -1450,6 +1609,18 @@ def rig_command(args) -> int:
             if d is not None and len(d.ids):
                 obs[cam][f] = (np.asarray(d.ids).ravel(), np.asarray(d.corners, np.float64).reshape(-1, 2))
         print(f"{cam}: board found in {len(obs[cam])} of {len(frames)} images")
+    single: dict = {}
+    for cam, files in view_paths.items():
+        single[cam] = {}
+        for f, p in files.items():
+            img = _read_image(p)
+            if (img.shape[1], img.shape[0]) != tuple(sizes[cam]):
+                raise ValueError(f"{p}: image is {img.shape[1]}×{img.shape[0]} px, {cam}'s others "
+                                 f"{sizes[cam][0]}×{sizes[cam][1]}")
+            d = detect(board, img)
+            if d is not None and len(d.ids):
+                single[cam][f] = (np.asarray(d.ids).ravel(), np.asarray(d.corners, np.float64).reshape(-1, 2))
+        print(f"{cam}: board found in {len(single[cam])} of {len(files)} single views")
 
     intr = {}
     for cam in obs:
@@ -1462,9 +1633,12 @@ def rig_command(args) -> int:
         elif cam in known:
             intr[cam] = known[cam]
         else:
-            intr[cam] = initial_intrinsics(obs[cam], board, sizes[cam], cam, args.board)
+            # every view of the camera, close ones included, for the starting lens
+            both = dict(obs[cam])
+            both.update({single_view_frame(cam, f): v for f, v in single.get(cam, {}).items()})
+            intr[cam] = initial_intrinsics(both, board, sizes[cam], cam, args.board)
     refine = getattr(args, "refine_intrinsics", None)
-    result = calibrate_rig(obs, intr, board, config=RigConfig(refine_intrinsics=refine))
+    result = calibrate_rig(obs, intr, board, config=RigConfig(refine_intrinsics=refine), views=single or None)
     biases = None
     if session_dir is not None:
         from calibrate.depth_bias import format_depth_bias, session_depth_bias

@@ -39,7 +39,7 @@ from calibrate.camera import invert_pose, look_at, project, undistort_pixels
 from calibrate.targets import Board, parse_board, render_board
 
 __all__ = ["HeldoutCamera", "RigScene", "BOARD_SPEC", "LENSES", "make_rig_scene", "render_view",
-           "write_rig_scene", "main"]
+           "write_rig_scene", "calibration_errors", "main"]
 
 #: 7×5 squares of 12 cm, 9 cm markers, a dictionary the sim does not use (it uses DICT_5X5_100).
 BOARD_SPEC = "charuco:7x5:0.12:0.09:DICT_4X4_50"
@@ -141,7 +141,8 @@ def make_rig_scene(seed: int = 0, *, scale: float = 1.0, n_rig: int = 40, n_sing
     Cameras sit on a circle of ``radius_m`` at 1.3–1.6 m height looking at the middle (azimuths
     jittered by ±8°). Rig framesets face the midpoint between two neighbours (pair n mod 4,
     ±25°) at 0–0.6 m from the middle, tilted up to 25°; a frameset is kept when at least two
-    cameras see 12 or more corners. Single views put the board 0.8–1.6 m in front of one camera,
+    cameras see 12 or more corners. Single views put the board at 0.27–0.53 × ``radius_m`` (0.8–1.6 m
+    at 3 m) in front of one camera,
     at a random place in its image, tilted 15–45°.
     """
     rng = np.random.default_rng(seed)
@@ -183,7 +184,7 @@ def make_rig_scene(seed: int = 0, *, scale: float = 1.0, n_rig: int = 40, n_sing
             tries += 1
             if tries > 100 * n_single:
                 raise RuntimeError(f"held-out rig: could not place close views in {c.name}'s image")
-            d = rng.uniform(0.8, 1.6)
+            d = rng.uniform(0.27, 0.53) * radius_m
             u, v = rng.uniform(0.2, 0.8) * c.width_px, rng.uniform(0.2, 0.8) * c.height_px
             ray, _ = undistort_pixels(np.array([[u, v]]), c.K, c.dist)
             p_cam = np.r_[ray[0], 1.0] * d
@@ -345,6 +346,8 @@ def write_rig_scene(out, scene: RigScene, *, supersample: int = 3, noise_seed: i
     """
     out = Path(out)
     texture = _texture(scene.board)
+    # optical blur is a property of the lens: in pixels it shrinks with the image
+    blur_px = 0.7 * scene.scale
     rng = np.random.default_rng(scene.seed + 7919 if noise_seed is None else noise_seed)
     counts = {}
     for cam in scene.cameras:
@@ -353,14 +356,15 @@ def write_rig_scene(out, scene: RigScene, *, supersample: int = 3, noise_seed: i
         for i, Twb in enumerate(scene.rig_frames):
             if _corners_in_view(cam, Twb, scene.board, min_cos=0.2) >= 4:
                 _png(out / "rig" / cam.name / f"{i:03d}.png",
-                     render_view(cam, cam.world_to_camera @ Twb, texture, rays, rng))
+                     render_view(cam, cam.world_to_camera @ Twb, texture, rays, rng, blur_px=blur_px))
                 n += 1
         for i, Twb in enumerate(scene.single_frames[cam.name]):
             _png(out / "single" / cam.name / f"{i:03d}.png",
-                 render_view(cam, cam.world_to_camera @ Twb, texture, rays, rng))
+                 render_view(cam, cam.world_to_camera @ Twb, texture, rays, rng, blur_px=blur_px))
         counts[cam.name] = {"rig": n, "single": len(scene.single_frames[cam.name])}
     truth = {
         "generator": "sim.heldout", "seed": scene.seed, "scale": scene.scale, "supersample": supersample,
+        "blur_px": blur_px,
         "board": scene.board.spec, "world": "z up; poses world→camera, metres, OpenCV axes",
         "cameras": {c.name: c.to_dict() for c in scene.cameras},
         "rig_world_from_board": {f"{i:03d}": T.tolist() for i, T in enumerate(scene.rig_frames)},
@@ -371,6 +375,34 @@ def write_rig_scene(out, scene: RigScene, *, supersample: int = 3, noise_seed: i
     out.mkdir(parents=True, exist_ok=True)
     (out / "truth.json").write_text(json.dumps(truth, indent=1) + "\n", encoding="utf-8")
     return truth
+
+
+def calibration_errors(truth: dict, calibration: dict) -> dict[str, dict]:
+    """Per camera, a calibration against ``truth.json``: fx, fy error (%), cx, cy error (px), and
+    the pose relative to the first camera (the world is arbitrary): rotation error (deg) and
+    the camera centre's error in the first camera's frame (mm).
+
+    ``calibration`` is a ``calibration.json`` document (``cameras``: name, K, world_to_camera).
+    """
+    cams = {c["name"]: c for c in calibration["cameras"]}
+    names = list(truth["cameras"])
+    ref = names[0]
+    T_ref = np.asarray(cams[ref]["world_to_camera"])
+    G_ref = np.asarray(truth["cameras"][ref]["world_to_camera"])
+    out = {}
+    for n in names:
+        tc, ec = truth["cameras"][n], cams[n]
+        Kt, Ke = np.asarray(tc["K"]), np.asarray(ec["K"])
+        # camera n in the first camera's frame: ref ← n
+        est = T_ref @ invert_pose(np.asarray(ec["world_to_camera"]))
+        true = G_ref @ invert_pose(np.asarray(tc["world_to_camera"]))
+        dR = est[:3, :3] @ true[:3, :3].T
+        ang = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        out[n] = {"fx_pct": float((Ke[0, 0] / Kt[0, 0] - 1) * 100), "fy_pct": float((Ke[1, 1] / Kt[1, 1] - 1) * 100),
+                  "cx_px": float(Ke[0, 2] - Kt[0, 2]), "cy_px": float(Ke[1, 2] - Kt[1, 2]),
+                  "rotation_deg": 0.0 if n == ref else ang,
+                  "centre_mm": 0.0 if n == ref else float(np.linalg.norm(est[:3, 3] - true[:3, 3]) * 1e3)}
+    return out
 
 
 def main(argv=None) -> int:
