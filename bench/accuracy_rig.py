@@ -1,7 +1,10 @@
 """Rig calibration against ground truth: solvers, accuracy, and the joint refinement against the
-pairwise-only pose tree (figures for docs/accuracy.md).
+pairwise-only pose tree (figures for docs/accuracy.md); and the held-out rig of
+:mod:`sim.heldout` (another renderer, board and lenses), old chain against the joint refinement.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_rig.py [solvers|accuracy|refinement]
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_rig.py heldout [--root DIR] [--seeds 1,2,3]
+        [--scale 1.0] [--supersample 2] [--render-only]
 """
 import sys, time, json, os, itertools, statistics
 sys.path.insert(0, "tests")
@@ -91,9 +94,139 @@ def refinement_table(rows):
     return "\n".join(lines)
 
 
+# --------------------------------------------------------------------------------------------
+# held-out rig (sim.heldout): the old chain against the joint refinement
+# --------------------------------------------------------------------------------------------
+
+def _heldout_observations(root):
+    """Detections of every image under root (cached beside them: detection is not what is timed)."""
+    import pickle
+    from pathlib import Path
+    import cv2
+    from calibrate.targets import detect, parse_board
+    root = Path(root)
+    truth = json.loads((root / "truth.json").read_text())
+    board = parse_board(truth["board"])
+    cache = root / "detections.pkl"
+    if cache.exists():
+        return truth, board, *pickle.loads(cache.read_bytes())
+    out = []
+    for kind in ("rig", "single"):
+        obs = {}
+        for cam in truth["cameras"]:
+            obs[cam] = {}
+            for p in sorted((root / kind / cam).glob("*.png")):
+                d = detect(board, cv2.imread(str(p), cv2.IMREAD_GRAYSCALE))
+                if d is not None and len(d.ids):
+                    obs[cam][p.stem] = (d.ids, d.corners)
+        out.append(obs)
+    cache.write_bytes(pickle.dumps(tuple(out)))
+    return truth, board, *out
+
+
+def _zhang(truth, board, single):
+    """``station-calibrate intrinsics`` on each camera's single views."""
+    from calibrate.intrinsics import View, calibrate_intrinsics
+    from capture.device import Intrinsics
+    intr, models = {}, {}
+    for cam, c in truth["cameras"].items():
+        size = tuple(c["image_size"])
+        views = [View(f, board.object_points(i), uv) for f, (i, uv) in single[cam].items()]
+        r = calibrate_intrinsics(views, size, board=truth["board"])
+        intr[cam] = Intrinsics(*size, r.K, np.asarray(r.dist).ravel())
+        models[cam] = r.model
+    return intr, models
+
+
+#: The rig stage as it was before the joint refinement (issue 13): soft-L1, every corner alike,
+#: σ²(JᵀJ)⁻¹ with one σ from the median residual.
+OLD_RIG = dict(robust_loss="soft_l1", weight_views=False, uncertainty="gauss")
+
+
+def heldout_run(root, method):
+    from sim.heldout import calibration_errors
+    truth, board, rig_obs, single = _heldout_observations(root)
+    t = time.perf_counter()
+    intr, models = _zhang(truth, board, single)
+    if method == "old":
+        res = calibrate_rig(rig_obs, intr, board, config=RigConfig(**OLD_RIG))
+    elif method == "joint":
+        res = calibrate_rig(rig_obs, intr, board, views=single)
+    elif method == "joint-gauss":
+        res = calibrate_rig(rig_obs, intr, board, views=single, config=RigConfig(uncertainty="gauss"))
+    else:
+        raise ValueError(method)
+    total = time.perf_counter() - t
+    doc = {"cameras": [{"name": c.name, "K": c.K, "world_to_camera": c.world_to_camera} for c in res.cameras]}
+    err = calibration_errors(truth, doc)
+    ratios = []
+    for c in res.cameras[1:]:
+        e = err[c.name]
+        ratios += [e["rotation_deg"] / max(c.rotation_std_deg, 1e-12), e["centre_mm"] / max(c.translation_std_mm, 1e-12)]
+        for k in ("cx", "cy"):
+            if c.intrinsics_std.get(k):
+                ratios.append(abs(e[f"{k}_px"]) / c.intrinsics_std[k])
+    worst = lambda k: max(abs(v[k]) for v in err.values())
+    return dict(seed=truth["seed"], method=method, models=models, time_s=total,
+                fx_pct=max(worst("fx_pct"), worst("fy_pct")), cxy_px=max(worst("cx_px"), worst("cy_px")),
+                rot_deg=worst("rotation_deg"), centre_mm=worst("centre_mm"),
+                rot_std_deg=max(c.rotation_std_deg for c in res.cameras),
+                centre_std_mm=max(c.translation_std_mm for c in res.cameras),
+                ratio_median=float(np.median(ratios)), ratio_max=float(np.max(ratios)),
+                per_camera={c.name: dict(err[c.name], rotation_std_deg=c.rotation_std_deg,
+                                         centre_std_mm=c.translation_std_mm, **{f"{k}_std_px": v for k, v in c.intrinsics_std.items()})
+                            for c in res.cameras},
+                rms_px=res.rms_px)
+
+
+def heldout_table(rows):
+    lines = ["| method | seed | worst fx/fy | worst cx/cy | worst rotation | worst centre | σ claimed (rot / centre, worst camera) "
+             "| \|error\| / σ, median / max | time |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['method']} | {r['seed']} | {r['fx_pct']:.3f} % | {r['cxy_px']:.2f} px | {r['rot_deg']:.3f}° | "
+                     f"{r['centre_mm']:.2f} mm | {r['rot_std_deg']:.3f}° / {r['centre_std_mm']:.2f} mm | "
+                     f"{r['ratio_median']:.1f} / {r['ratio_max']:.1f} | {r['time_s']:.1f} s |")
+    return "\n".join(lines)
+
+
+def heldout_main(argv):
+    import argparse
+    from pathlib import Path
+    from sim.heldout import make_rig_scene, write_rig_scene
+    p = argparse.ArgumentParser(prog="accuracy_rig.py heldout")
+    p.add_argument("--root", default="/tmp/heldout_bench")
+    p.add_argument("--seeds", default="1,2,3")
+    p.add_argument("--scale", type=float, default=1.0)
+    p.add_argument("--supersample", type=int, default=2)
+    p.add_argument("--render-only", action="store_true")
+    p.add_argument("--methods", default="old,joint,joint-gauss")
+    a = p.parse_args(argv)
+    rows = []
+    for seed in (int(s) for s in a.seeds.split(",")):
+        root = Path(a.root) / f"seed{seed}"
+        if not (root / "truth.json").exists():
+            t = time.perf_counter()
+            write_rig_scene(root, make_rig_scene(seed, scale=a.scale), supersample=a.supersample)
+            print(f"seed {seed}: rendered in {time.perf_counter() - t:.0f} s", flush=True)
+        if a.render_only:
+            continue
+        for m in a.methods.split(","):
+            r = heldout_run(root, m)
+            rows.append(r)
+            print(json.dumps({k: v for k, v in r.items() if k != "per_camera"}), flush=True)
+    if rows:
+        print(heldout_table(rows))
+        out = Path(a.root) / "heldout.json"
+        out.write_text(json.dumps(rows, indent=1))
+        print(f"wrote {out}")
+
+
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "accuracy"
     rows = []
+    if what == "heldout":
+        heldout_main(sys.argv[2:])
+        sys.exit(0)
     if what == "solvers":
         for frames in (40, 80):
             for mode in ("fixed-zhang", "refine-radial"):

@@ -115,6 +115,10 @@ class RigConfig:
     """Evaluation budget of each robust-scale round of the joint refinement."""
     reference: str | None = None
     """The camera whose frame is the world (default: the first camera)."""
+    select_distortion: bool = True
+    """Per camera with a 4- or 5-term lens and its distortion refined: also fit the 8-term
+    rational model and keep it when the camera's residuals call for it (BIC) or the polynomial
+    folds over inside the image (:func:`_select_rational`)."""
     weight_views: bool = True
     """Weigh each view by its own robust corner noise (far boards are noisier than close ones)
     in the joint refinement; False: every corner alike, one loss scale."""
@@ -775,6 +779,82 @@ def _view_noise(bundle: _Bundle, x: np.ndarray, view_of_obs: np.ndarray, frame_o
     return np.maximum(sig, floor)
 
 
+def _robust_cost(r: np.ndarray, loss: str, f_scale: float) -> np.ndarray:
+    """f² ρ((r / f)²) per residual component: ≈ r² for small r, as scipy minimises (× ½)."""
+    z = (r / f_scale) ** 2
+    rho = {"linear": lambda z: z, "soft_l1": lambda z: 2 * (np.sqrt(1 + z) - 1), "cauchy": np.log1p,
+           "huber": lambda z: np.where(z <= 1, z, 2 * np.sqrt(np.maximum(z, 1)) - 1),
+           "arctan": np.arctan}[loss]
+    return f_scale ** 2 * rho(z)
+
+
+def _folds_over(intr_row: np.ndarray, n_terms: int, size) -> bool:
+    K = np.array([[intr_row[0], 0, intr_row[2]], [0, intr_row[1], intr_row[3]], [0, 0, 1.0]])
+    try:
+        optimal_intrinsics(K, intr_row[4:4 + n_terms], int(size[0]), int(size[1]), alpha=0.0)
+    except ValueError:
+        return True
+    return False
+
+
+def _select_rational(bundle: _Bundle, x: np.ndarray, info: dict, cfg: RigConfig, refine, free_dist,
+                     n_terms: list[int], names: list[str], sizes):
+    """Per camera whose lens is refined with a polynomial model (4 or 5 terms): keep it, or take
+    the 8-term rational model, by the Bayesian information criterion on that camera's robust
+    cost (3 more unknowns: k4, k5, k6); a polynomial lens that folds over inside the image takes
+    the rational one when that does not.
+
+    Why: the intrinsics stage chooses its model on 15–30 close views, where a 5-term polynomial
+    can follow a wide rational lens nearly as well and is chosen for being simpler; the rig then
+    extrapolates it to the image corners, and the lens folds over (no undistorted image can
+    be made) or bends the far views' rays, which the poses absorb.
+    """
+    cand = [k for k in range(bundle.C) if refine[k] and n_terms[k] < 8 and free_dist[k]]
+    if not cand:
+        return bundle, x, info, n_terms, {}
+    f_scale = info["f_scale_px"][-1]
+    cp, fp, ip = bundle.unpack(x)
+    fd8 = [sorted(set(fd) | ({4, 5, 6, 7} if k in cand else set())) for k, fd in enumerate(free_dist)]
+    b8 = _Bundle(bundle.c, bundle.f, bundle.X, bundle.uv, cp, fp, ip, fixed_camera=_fixed_camera(bundle),
+                 refine=refine, free_dist=fd8, weight=bundle.weight)
+    x8, info8 = _solve(b8, cfg)
+    r_poly = _robust_cost(bundle.residuals(x), cfg.robust_loss, f_scale).reshape(-1, 2).sum(axis=1)
+    r_rat = _robust_cost(b8.residuals(x8), cfg.robust_loss, f_scale).reshape(-1, 2).sum(axis=1)
+    rw = bundle.residuals(x)
+    var = float((1.4826 * np.median(np.abs(rw))) ** 2)
+    _, _, ip8 = b8.unpack(x8)
+    chosen, report = [], {}
+    for k in cand:
+        m = bundle.c == k
+        gain = float((r_poly[m].sum() - r_rat[m].sum()) / max(var, 1e-30))
+        bic = 3 * math.log(2 * m.sum())
+        fold_poly = _folds_over(ip[k], n_terms[k], sizes[k])
+        fold_rat = _folds_over(ip8[k], 8, sizes[k])
+        take = (not fold_rat) and (gain > bic or fold_poly)
+        report[names[k]] = {"model": "rational" if take else f"{n_terms[k]} terms", "cost_drop_sigma2": gain,
+                            "bic_threshold": bic, "polynomial_folds_over": fold_poly, "rational_folds_over": fold_rat}
+        if take:
+            chosen.append(k)
+    if not chosen:
+        return bundle, x, info, n_terms, report
+    # the chosen models from the rational solution; the others keep k4–k6 at zero
+    ip_final = ip8.copy()
+    for k in range(bundle.C):
+        if k not in chosen:
+            ip_final[k] = ip[k]
+    cp8, fp8, _ = b8.unpack(x8)
+    fd = [fd8[k] if k in chosen else free_dist[k] for k in range(bundle.C)]
+    final = _Bundle(bundle.c, bundle.f, bundle.X, bundle.uv, cp8, fp8, ip_final, fixed_camera=_fixed_camera(b8),
+                    refine=refine, free_dist=fd, weight=bundle.weight)
+    xf, infof = _solve(final, cfg)
+    n_terms = [8 if k in chosen else n for k, n in enumerate(n_terms)]
+    return final, xf, infof, n_terms, report
+
+
+def _fixed_camera(b: _Bundle) -> int:
+    return int(np.flatnonzero(b.cam_idx[:, 0] < 0)[0])
+
+
 def _solve(bundle: _Bundle, cfg: RigConfig, *, solver: str | None = None) -> tuple[np.ndarray, dict]:
     """Robust refinement with the loss scale re-estimated from the solution until it settles
     (f_scale = ``robust_scale`` × median corner residual, at most four rounds).
@@ -1220,6 +1300,10 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
             bundle = _Bundle(cam_arr, frm_arr, X, uv, cam_poses, frame_poses, intr_ref,
                              fixed_camera=ref, refine=refine, free_dist=free_dist, weight=weight)
             x, info = _solve(bundle, cfg)
+    n_terms = [min(8, np.asarray(i.dist).size) for i in intr_in]
+    if cfg.select_distortion:
+        bundle, x, info, n_terms, solver_info["distortion_selection"] = _select_rational(
+            bundle, x, info, cfg, refine, free_dist, n_terms, names, [i.size for i in intr_in])
     solver_info.update(info)
     cam_poses, frame_poses, intr_ref = bundle.unpack(x)
     rw = bundle.residuals(x).reshape(-1, 2)
@@ -1241,7 +1325,7 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
     refined_intr = []
     for k in range(C):
         fx, fy, cx, cy = intr_ref[k, :4]
-        nd = min(8, np.asarray(intr_in[k].dist).size)
+        nd = n_terms[k]
         dist = intr_ref[k, 4:4 + nd].copy()
         refined_intr.append(Intrinsics(intr_in[k].width_px, intr_in[k].height_px,
                                        np.array([[fx, 0.0, cx], [0, fy, cy], [0, 0, 1.0]]), dist))
