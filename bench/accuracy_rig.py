@@ -143,17 +143,35 @@ def _zhang(truth, board, single):
 OLD_RIG = dict(robust_loss="soft_l1", weight_views=False, uncertainty="gauss")
 
 
+_ZHANG: dict = {}
+
+
 def heldout_run(root, method):
     from sim.heldout import calibration_errors
     truth, board, rig_obs, single = _heldout_observations(root)
-    t = time.perf_counter()
-    intr, models = _zhang(truth, board, single)
+    key = str(root)
+    if key not in _ZHANG:
+        t = time.perf_counter()
+        _ZHANG[key] = (*_zhang(truth, board, single), time.perf_counter() - t)
+    intr, models, zhang_s = _ZHANG[key]
+    t = time.perf_counter() - zhang_s          # the intrinsics stage is part of every chain's time
     if method == "old":
         res = calibrate_rig(rig_obs, intr, board, config=RigConfig(**OLD_RIG))
     elif method == "joint":
         res = calibrate_rig(rig_obs, intr, board, views=single)
     elif method == "joint-gauss":
         res = calibrate_rig(rig_obs, intr, board, views=single, config=RigConfig(uncertainty="gauss"))
+    elif method in ("joint-lens-fixed-sigma", "old-lens-fixed"):
+        # the σ a calibration reports when it takes its lenses as exact: the pose block of the
+        # information with the lens unknowns held (conditioned on), not marginalised
+        if method == "old-lens-fixed":
+            res = calibrate_rig(rig_obs, intr, board, config=RigConfig(refine_intrinsics=False, **OLD_RIG))
+        else:
+            res = calibrate_rig(rig_obs, intr, board, views=single)
+            fixed = calibrate_rig(rig_obs, {c.name: c.intrinsics for c in res.cameras}, board, views=single,
+                                  config=RigConfig(refine_intrinsics=False, uncertainty="gauss", select_distortion=False))
+            for c, f in zip(res.cameras, fixed.cameras):
+                c.rotation_std_deg, c.translation_std_mm, c.intrinsics_std = f.rotation_std_deg, f.translation_std_mm, {}
     else:
         raise ValueError(method)
     total = time.perf_counter() - t
@@ -199,7 +217,7 @@ def heldout_main(argv):
     p.add_argument("--scale", type=float, default=1.0)
     p.add_argument("--supersample", type=int, default=2)
     p.add_argument("--render-only", action="store_true")
-    p.add_argument("--methods", default="old,joint,joint-gauss")
+    p.add_argument("--methods", default="old,old-lens-fixed,joint,joint-gauss,joint-lens-fixed-sigma")
     a = p.parse_args(argv)
     rows = []
     for seed in (int(s) for s in a.seeds.split(",")):
