@@ -31,6 +31,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="--rig sim: inject a fault (station-sim replay --help lists them)")
     r.add_argument("--config", help="--rig kinect: station config JSON (master serial, exposure, …)")
+    r.add_argument("--ir", action="store_true",
+                   help="also keep the depth camera's IR image of every frame (spool <n>_ir.npy; "
+                        "calibration takes need it; --rig kinect: also on when the config says "
+                        "\"ir\": true); --rig sim: the source must have IR frames")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     v = sub.add_parser("recover", help="make a crashed recording consistent and finalizable",
@@ -42,8 +46,15 @@ def _parser() -> argparse.ArgumentParser:
     f = sub.add_parser("finalize", help="spool → dataset layout: decode, undistort, register depth, write PNGs",
                        description="Write the dataset-layout PNGs of every journaled camera-frame (parallel over "
                                    "all cores, resumable, byte-identical on re-runs). Re-run after a "
-                                   "recalibration. The spool is kept unless --drop-spool.")
+                                   "recalibration with --calibration: only the cameras whose calibration "
+                                   "changed are re-made. The spool is kept unless --drop-spool.")
     f.add_argument("session")
+    f.add_argument("--calibration", default=None, metavar="FILE",
+                   help="calibration.json from `station-calibrate rig` (or its folder): register depth with its "
+                        "depth lenses and depth→colour and undistort colour with its lenses instead of the "
+                        "factory's; recorded in session.json, so later plain runs keep using it")
+    f.add_argument("--factory", action="store_true",
+                   help="go back to the factory calibration (forget the one session.json records)")
     f.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     f.add_argument("--drop-spool", action="store_true", help="remove the spool after a verified finalize")
     f.add_argument("--png-compression", type=int, default=None, help="PNG level (default: chosen by measurement)")
@@ -70,8 +81,11 @@ def _rig(args):
             raise ValueError("--rig sim needs --source SESSION (a session to replay, e.g. from station-sim make)")
         from sim.replay import ReplayRig, parse_fault
         from .session import open_session
-        fps = (open_session(args.source).rig or None)
-        fps = fps.fps if fps is not None else 30.0
+        source = open_session(args.source)
+        if args.ir and not any(source.spool_ir_frames(c) for c in source.camera_names):
+            raise ValueError(f"{args.source}: --ir, but this session has no IR frames to replay "
+                             "(make one with `station-sim make … --ir`)")
+        fps = source.rig.fps if source.rig is not None else 30.0
         return ReplayRig(args.source, realtime=True, length=max(1, round(args.seconds * fps)),
                          faults=[parse_fault(f) for f in args.fault])
     if args.fault:
@@ -86,7 +100,7 @@ def _record(args) -> int:
     config = getattr(rig, "config", None)
     res = record(rig, args.session, seconds=args.seconds, name=args.name, scene=args.scene,
                  capture_settings=config.capture_settings() if config is not None else None,
-                 progress=not args.quiet)
+                 progress=not args.quiet, ir=args.ir or bool(getattr(config, "ir", False)))
     print(json.dumps({"session": str(res.session), "framesets": res.framesets, "complete": res.complete,
                       "dropped_by_host": res.dropped_by_host, "missing_per_camera": res.missing,
                       "seconds": round(res.seconds, 2), "spool_mb_per_s": round(res.spool_mb_per_s, 1),
@@ -105,11 +119,19 @@ def _recover(args) -> int:
 
 def _finalize(args) -> int:
     from .finalize import finalize
+    if args.calibration is not None and args.factory:
+        raise ValueError("finalize: --calibration and --factory exclude each other")
     res = finalize(args.session, workers=args.workers, drop_spool=args.drop_spool,
-                   png_compression=args.png_compression, progress=not args.quiet)
+                   png_compression=args.png_compression, progress=not args.quiet,
+                   calibration=args.calibration, factory=args.factory)
+    for note in res.notes:
+        print(f"station-capture finalize: {note}", file=sys.stderr)
     print(json.dumps({"session": str(res.session), "framesets": res.framesets, "written": res.written,
                       "skipped": res.skipped, "missing": [m.to_dict() for m in res.missing],
                       "finalized": res.finalized, "spool_dropped": res.spool_dropped,
+                      "calibration": res.calibration or "factory", "calibration_digest": res.calibration_digest,
+                      "sources": res.sources, "remade_cameras": res.remade_cameras,
+                      "written_per_camera": res.written_per_camera, "notes": res.notes,
                       "seconds": round(res.elapsed_s, 2), "framesets_per_s": round(res.framesets_per_s, 2)},
                      indent=1))
     return 0 if res.finalized else 1
@@ -139,6 +161,7 @@ def _info(args) -> int:
     for cam in s.camera_names:
         c = s.cameras[cam]
         summary["cameras"][cam] = {"serial": c.serial, "frames": len(s.camera_frames(cam)),
+                                   "ir_frames": len(s.spool_ir_frames(cam)),
                                    "calibration": str(c.source), "posed": c.world_to_camera is not None,
                                    "fx_px": round(float(c.optimal.K[0, 0]), 3)}
     json.dump(summary, sys.stdout, indent=1)

@@ -29,7 +29,7 @@ import numpy as np
 from capture.device import FrameSet, Rig, RigInfo
 
 __all__ = ["LiveFeed", "CameraStats", "TapRig", "RigStream", "Recording", "JournalTail",
-           "BoardWatcher", "CalibrationJob", "decode_color", "disk_status"]
+           "BoardWatcher", "CalibrationJob", "ViewNeeds", "decode_color", "disk_status"]
 
 #: How far back the frame rate and the recent-drop count look, seconds of host time.
 STATS_WINDOW_S = 2.0
@@ -368,25 +368,43 @@ class BoardView:
 @dataclass
 class Observations:
     """Board views collected for the rig calibration: camera → board instant → (ids, corners),
-    the form ``calibrate.rig.calibrate_rig`` takes. Thread-safe through ``lock``."""
+    the form ``calibrate.rig.calibrate_rig`` takes. ``ir_seen``: camera → the instants whose IR
+    image showed the board too (co-visible IR + colour, for depth→colour); ``ir_delivered``: the
+    cameras whose frames carry an IR image at all. Thread-safe through ``lock``."""
     cameras: list[str]
     views: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
     next_instant: int = 1
+    ir_seen: dict[str, set[int]] = field(default_factory=dict)
+    ir_delivered: set[str] = field(default_factory=set)
 
     def __post_init__(self):
         for c in self.cameras:
             self.views.setdefault(c, {})
+            self.ir_seen.setdefault(c, set())
 
-    def add(self, by_camera: dict[str, tuple[np.ndarray, np.ndarray]]) -> int:
-        """Add one board instant seen by the cameras in ``by_camera``; returns its id."""
+    def add(self, by_camera: dict[str, tuple[np.ndarray, np.ndarray]], ir_seen=()) -> int:
+        """Add one board instant seen by the cameras in ``by_camera`` (and in the IR images of
+        those in ``ir_seen``); returns its id."""
         with self.lock:
             k = self.next_instant
             self.next_instant += 1
             for cam, (ids, corners) in by_camera.items():
                 self.views.setdefault(cam, {})[k] = (np.asarray(ids).ravel(),
                                                      np.asarray(corners, np.float64).reshape(-1, 2))
+            for cam in ir_seen:
+                if cam in by_camera:
+                    self.ir_seen.setdefault(cam, set()).add(k)
             return k
+
+    def mark_ir_delivered(self, cam: str) -> None:
+        with self.lock:
+            self.ir_delivered.add(cam)
+
+    def ir_views(self) -> dict[str, set[int]]:
+        """camera → co-visible IR + colour instants, for the cameras that deliver IR only."""
+        with self.lock:
+            return {c: set(self.ir_seen.get(c, ())) for c in self.cameras if c in self.ir_delivered}
 
     def add_observations(self, obs) -> int:
         """Add every board instant of a ``calibrate.rig`` observations mapping (camera → frame
@@ -407,6 +425,8 @@ class Observations:
         with self.lock:
             for v in self.views.values():
                 v.clear()
+            for v in self.ir_seen.values():
+                v.clear()
 
     def counts(self) -> tuple[dict[str, int], dict[str, int], np.ndarray, int]:
         """(views per camera, corners per camera, co-visibility matrix (C, C) of board
@@ -424,6 +444,53 @@ class Observations:
         with self.lock:
             pts = [c for _, c in self.views.get(cam, {}).values()]
         return np.concatenate(pts) if pts else np.zeros((0, 2))
+
+
+class ViewNeeds:
+    """Per camera, how many more views the rig calibration needs before it refines the colour
+    lens and the depth→colour (``calibrate.needs.camera_needs``), from the views collected so far.
+
+    Each view's board normal comes from a PnP under the lens the rig reports (``lenses``: camera
+    → ``capture.device.Intrinsics``), computed once per view and kept. ``ir_views`` (camera →
+    board instants found in both the IR and the colour image) is None while the rig delivers no
+    IR image: depth→colour then cannot be refined from board views and the text says so.
+    """
+
+    def __init__(self, board, lenses: dict, *, min_views_for_intrinsics: int):
+        self.board = board
+        self.lenses = lenses
+        self.min_views_for_intrinsics = min_views_for_intrinsics
+        self._geometry: dict[tuple[str, int], Any] = {}
+
+    def _view(self, cam: str, instant: int, ids: np.ndarray, corners: np.ndarray):
+        from calibrate.needs import ViewGeometry, board_normal
+
+        key = (cam, instant)
+        if key not in self._geometry:
+            lens = self.lenses[cam]
+            normal = board_normal(self.board.object_points(ids), corners, lens.K, lens.dist)
+            self._geometry[key] = ViewGeometry(corners, normal)
+        return self._geometry[key]
+
+    def update(self, observations: "Observations", ir_views: dict[str, set] | None = None) -> dict:
+        """camera → ``calibrate.needs.CameraNeeds`` for the views in ``observations`` now;
+        a camera missing from ``ir_views`` delivers no IR image."""
+        from calibrate.needs import camera_needs
+
+        views = observations.copy()
+        out = {}
+        for cam in observations.cameras:
+            colour = [self._view(cam, k, ids, c) for k, (ids, c) in sorted(views.get(cam, {}).items())]
+            covisible = None
+            if ir_views is not None and cam in ir_views:
+                covisible = [self._view(cam, k, *views[cam][k]) for k in sorted(ir_views.get(cam, ()))
+                             if k in views.get(cam, {})]
+            out[cam] = camera_needs(cam, self.lenses[cam].size, colour, covisible,
+                                    min_views_for_intrinsics=self.min_views_for_intrinsics)
+        return out
+
+    def clear(self) -> None:
+        self._geometry.clear()
 
 
 class BoardWatcher:
@@ -489,8 +556,11 @@ class BoardWatcher:
                 self._stop.wait(0.02)
                 continue
             self._seen_seq = seq
-            found, shown = {}, {}
+            found, shown, ir_seen = {}, {}, set()
             for cam, frame in fs.frames.items():
+                ir = getattr(frame, "ir", None)       # rigs and sessions before IR frames have none
+                if ir is not None:
+                    self.observations.mark_ir_delivered(cam)
                 img = decode_color(frame.color)
                 if img is None:
                     continue
@@ -504,6 +574,8 @@ class BoardWatcher:
                 if d is not None and len(d.ids) >= self.min_corners:
                     found[cam] = (d.ids, d.corners)
                     shown[cam] = BoardView(small, 1 / r, d.corners, d.ids)
+                    if ir is not None and self._board_in_ir(ir):
+                        ir_seen.add(cam)
                 else:
                     shown[cam] = BoardView(small, 1 / r, np.zeros((0, 2)), np.zeros(0, int))
             with self._lock:
@@ -516,7 +588,17 @@ class BoardWatcher:
                 if keep:
                     self._kept.append(found)
             if keep:
-                self.observations.add(found)
+                self.observations.add(found, ir_seen)
+
+    def _board_in_ir(self, ir: np.ndarray) -> bool:
+        from calibrate.targets import detect
+        from sim.kinect import ir_to_gray8      # the project's one IR → 8-bit stretch for detectors
+
+        try:
+            d = detect(self.board, ir_to_gray8(ir))
+        except ValueError:
+            return False
+        return d is not None and len(d.ids) >= self.min_corners
 
     def _already_kept(self, found: dict) -> bool:
         for prev in self._kept:
