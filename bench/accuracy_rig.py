@@ -139,8 +139,8 @@ def _zhang(truth, board, single):
 
 
 #: The rig stage as it was before the joint refinement (issue 13): soft-L1, every corner alike,
-#: σ²(JᵀJ)⁻¹ with one σ from the median residual.
-OLD_RIG = dict(robust_loss="soft_l1", weight_views=False, uncertainty="gauss")
+#: σ²(JᵀJ)⁻¹ with one σ from the median residual, the given lens model kept.
+OLD_RIG = dict(robust_loss="soft_l1", weight_views=False, uncertainty="gauss", select_distortion=False)
 
 
 _ZHANG: dict = {}
@@ -185,7 +185,8 @@ def heldout_run(root, method):
             if c.intrinsics_std.get(k):
                 ratios.append(abs(e[f"{k}_px"]) / c.intrinsics_std[k])
     worst = lambda k: max(abs(v[k]) for v in err.values())
-    return dict(seed=truth["seed"], method=method, models=models, time_s=total,
+    sel = {c: v["model"] for c, v in (res.solver.get("distortion_selection") or {}).items()}
+    return dict(seed=truth["seed"], method=method, models=models, joint_models=sel, time_s=total,
                 fx_pct=max(worst("fx_pct"), worst("fy_pct")), cxy_px=max(worst("cx_px"), worst("cy_px")),
                 rot_deg=worst("rotation_deg"), centre_mm=worst("centre_mm"),
                 rot_std_deg=max(c.rotation_std_deg for c in res.cameras),
@@ -234,7 +235,7 @@ def heldout_main(argv):
             print(json.dumps({k: v for k, v in r.items() if k != "per_camera"}), flush=True)
     if rows:
         print(heldout_table(rows))
-        out = Path(a.root) / "heldout.json"
+        out = Path(a.root) / f"heldout_{a.seeds.replace(',', '_')}.json"
         out.write_text(json.dumps(rows, indent=1))
         print(f"wrote {out}")
 
