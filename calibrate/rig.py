@@ -15,12 +15,16 @@ Pipeline (:func:`calibrate_rig`):
    relative pose: robust average of the per-frame relative poses, then a two-camera bundle
    adjustment (intrinsics fixed, robust loss) whose RMS is the pair's ``rms_px``;
 3. a pose tree from the world camera along the cheapest pairs (cost = pair RMS / √frames);
-4. a joint bundle adjustment of all camera poses, board poses and (per camera, when it has
-   enough views) fx, fy, cx, cy and the radial distortion terms, with
-   ``scipy.optimize.least_squares``: soft-L1 loss at ``robust_scale`` × the median corner
-   residual, re-scaled until stable; analytic sparse Jacobian, LSMR in variables whitened by the
-   Schur complement of the board poses (poses first with the given lenses, then everything);
-5. diagnostics: per-camera and per-view RMS, pose standard deviations from the Jacobian, and
+4. a joint bundle adjustment of all camera poses, board poses (rig instants and, when given,
+   single-camera views) and (per camera, when it has enough views) fx, fy, cx, cy and the
+   radial distortion terms, with ``scipy.optimize.least_squares``: Cauchy loss at
+   ``robust_scale`` × the median corner residual, re-scaled until stable, each view's
+   residuals divided by its own robust noise; analytic sparse Jacobian, LSMR in variables
+   whitened by the Schur complement of the board poses (poses first with the given lenses,
+   then everything); per camera, the 8-term rational lens instead of a polynomial one when its
+   residuals call for it;
+5. diagnostics: per-camera and per-view RMS, pose and lens standard deviations from a
+   cluster-robust (per view) sandwich with the board poses and lenses marginalised, and
    loop closure: pairs re-estimated with the refined intrinsics, composed around every cycle
    of the pair graph.
 """
@@ -101,7 +105,9 @@ class RigConfig:
     denominators k4–k6 nearly cancel k1–k3 (5–10× the evaluations for the same answer); both
     stay as the intrinsics stage found them."""
     robust_loss: str = "cauchy"
-    """scipy loss of the joint refinement ('soft_l1', 'huber', 'cauchy', 'linear')."""
+    """scipy loss of the joint refinement ('soft_l1', 'huber', 'cauchy', 'linear'). Cauchy
+    bounds the pull of a corner that is several scales off (a misdetection in an oblique view);
+    soft-L1 gave the same poses on the held-out rig (docs/accuracy.md) but grows without bound."""
     robust_scale: float = 2.5
     """f_scale = this × the median corner residual (px) of the current solution."""
     min_robust_scale_px: float = 0.02
@@ -1665,6 +1671,8 @@ def rig_command(args) -> int:
         paths, sizes = _images_from_dirs(dirs)
         loaders = {cam: {f: (lambda p=p: _read_image(p)) for f, p in files.items()} for cam, files in paths.items()}
         source = "images " + " ".join(f"{c}={d}" for c, d in dirs.items())
+    if view_dirs_given := _parse_pairs(getattr(args, "views", None), "--views"):
+        source += "; single views " + " ".join(f"{c}={d}" for c, d in view_dirs_given.items())
     unknown = sorted(set(given) - set(loaders))
     if unknown:
         raise ValueError(f"--intrinsics names camera(s) {unknown} that have no images (cameras: {list(loaders)})")

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import json
 
-import cv2
 import numpy as np
 import pytest
 
 from calibrate.camera import project
 from calibrate.cli import main as calibrate_main
-from calibrate.targets import detect, parse_board
+from calibrate.targets import detect
 from sim.heldout import calibration_errors, make_rig_scene, render_view, write_rig_scene
 from sim.heldout import _camera_rays, _texture
 
@@ -25,13 +24,6 @@ GOAL_CXY_PX = 0.5
 GOAL_ROTATION_DEG = 0.05
 GOAL_CENTRE_MM = 2.0
 GOAL_FOCAL_PCT = 0.05
-
-
-def _true_corners(truth: dict, board, cam: str, world_from_board) -> np.ndarray:
-    c = truth["cameras"][cam]
-    T = np.asarray(c["world_to_camera"]) @ np.asarray(world_from_board)
-    P = board.object_points() @ T[:3, :3].T + T[:3, 3]
-    return project(P, np.asarray(c["K"]), np.asarray(c["dist"]))
 
 
 def test_rendered_corners_are_where_the_truth_puts_them():
