@@ -22,7 +22,9 @@ def _parser() -> argparse.ArgumentParser:
                                    "the SceneHub4D camera files and PNG plots.")
     r.add_argument("--images", nargs="+", required=True, metavar="CAM=DIR",
                    help="cam0=DIR cam1=DIR …, or a single session directory")
-    r.add_argument("--board", required=True, help="board spec, e.g. charuco:7x5:0.1:0.075:DICT_5X5_100")
+    r.add_argument("--board", default=None,
+                   help="board spec, e.g. charuco:7x5:0.1:0.075:DICT_5X5_100 (default for a session: the "
+                        "board it recorded)")
     r.add_argument("--intrinsics", nargs="*", default=None, metavar="CAM=JSON",
                    help="known intrinsics per camera (default: estimated from these images)")
     r.add_argument("--views", nargs="*", default=None, metavar="CAM=DIR",

@@ -19,16 +19,17 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from calibrate.depth_camera import RECOMMENDED_VIEWS
+
 __all__ = ["DEPTH_TO_COLOR_MIN_VIEWS", "DEPTH_TO_COLOR_MIN_TILT_SPREAD_DEG", "LENS_MIN_TILT_SPREAD_DEG",
            "MIN_EDGE_COVERAGE", "MIN_BOARD_SPAN", "ViewGeometry", "CameraNeeds", "camera_needs", "rig_needs",
            "board_normal", "tilt_spread_deg", "edge_coverage", "board_span"]
 
-#: Co-visible IR + colour board views before a camera's depth→colour is refined. The transform
-#: is estimated like a stereo pair's: from the board's pose seen in both images of each view,
-#: and the depth camera's own lens is refined from the same views. Six views give each of the
-#: transform's six unknowns more than one independent pose to average and leave Zhang's method
-#: on the IR lens (three views at the least) a k-fold hold-out of two views per fold.
-DEPTH_TO_COLOR_MIN_VIEWS = 6
+#: Co-visible IR + colour board views a take gives each camera for its depth→colour: the take
+#: length at which the depth side reached its targets on held-out data
+#: (:data:`calibrate.depth_camera.RECOMMENDED_VIEWS`, measured in ``bench/accuracy_depth.py``;
+#: with fewer the estimate still comes, with its σ and a warning).
+DEPTH_TO_COLOR_MIN_VIEWS = RECOMMENDED_VIEWS["ir"]
 #: ... and the largest angle between two of those views' board normals. A board pose's worst
 #: direction is its tilt traded against its distance; boards at one orientation share that
 #: error, so the transform's rotation absorbs it. 20° is the low end of the 20–45° tilts Zhang's

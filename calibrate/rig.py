@@ -1629,17 +1629,32 @@ def _images_from_dirs(dirs: dict[str, str]) -> tuple[dict, dict]:
     return images, sizes
 
 
+def _board_spec(given: str | None, session_dir) -> str:
+    """The board of a take: as given, else the one the session recorded (a calibration take
+    records it in its capture settings)."""
+    if given:
+        return given
+    if session_dir is not None:
+        from capture.session import open_session
+        spec = ((open_session(session_dir).manifest or {}).get("capture") or {}).get("calibration_board")
+        if spec:
+            return spec
+        raise ValueError(f"{session_dir}: the session does not record its calibration board; give --board")
+    raise ValueError("--board is needed: image folders do not say which board they show")
+
+
 def rig_command(args) -> int:
     """``station-calibrate rig``: ``args.images`` (NAME=DIR …, or one session directory),
-    ``args.board`` (spec), ``args.intrinsics`` (NAME=intr.json …, optional), ``args.out``;
+    ``args.board`` (spec; default: the session's recorded board), ``args.intrinsics`` (NAME=intr.json …, optional), ``args.out``;
     optional ``args.refine_intrinsics`` (True/False/None), ``args.scene``."""
     from calibrate.targets import parse_board
 
-    board = parse_board(args.board)
     items = list(getattr(args, "images", None) or [])
     session_dir = getattr(args, "session", None)
     if session_dir is None and len(items) == 1 and "=" not in items[0]:
         session_dir = items[0]
+    board_spec = _board_spec(getattr(args, "board", None), session_dir)
+    board = parse_board(board_spec)
     serials: dict[str, str] = {}
     given = {k: load_intrinsics_json(v) for k, v in _parse_pairs(getattr(args, "intrinsics", None),
                                                                    "--intrinsics").items()}
@@ -1737,7 +1752,7 @@ def rig_command(args) -> int:
             # every view of the camera, close ones included, for the starting lens
             both = dict(obs[cam])
             both.update({single_view_frame(cam, f): v for f, v in single.get(cam, {}).items()})
-            intr[cam] = initial_intrinsics(both, board, sizes[cam], cam, args.board)
+            intr[cam] = initial_intrinsics(both, board, sizes[cam], cam, board_spec)
     refine = getattr(args, "refine_intrinsics", None)
     result = calibrate_rig(obs, intr, board, config=RigConfig(refine_intrinsics=refine), views=single or None)
     biases, depth_cal = None, None
@@ -1753,7 +1768,7 @@ def rig_command(args) -> int:
                 biases = {**session_depth_bias(ses, result, board.object_points()), **biases}
         else:
             biases = session_depth_bias(ses, result, board.object_points())
-    written = write_calibration(result, args.out, serials=serials or None, board_spec=args.board,
+    written = write_calibration(result, args.out, serials=serials or None, board_spec=board_spec,
                                 scene=getattr(args, "scene", None) or "calibration", source=source,
                                 depth_bias=biases, depth_calibration=depth_cal)
     print(format_summary(result))

@@ -591,14 +591,13 @@ class BoardWatcher:
                 self.observations.add(found, ir_seen)
 
     def _board_in_ir(self, ir: np.ndarray) -> bool:
-        from calibrate.targets import detect
-        from sim.kinect import ir_to_gray8      # the project's one IR → 8-bit stretch for detectors
+        from calibrate.depth_camera import detect_ir     # the detector the calibration itself uses
 
         try:
-            d = detect(self.board, ir_to_gray8(ir))
+            d = detect_ir(self.board, ir)
         except ValueError:
             return False
-        return d is not None and len(d.ids) >= self.min_corners
+        return d is not None and len(d[0]) >= self.min_corners
 
     def _already_kept(self, found: dict) -> bool:
         for prev in self._kept:

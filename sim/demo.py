@@ -105,7 +105,7 @@ def calibrate_rig(out: Path, frames: int, seed: int) -> Path:
     calib_dir = out / "calibration"
     done = calib_dir / "calibration.json"
     if not (done.exists() and done.stat().st_mtime > (sequence / "session.json").stat().st_mtime):
-        if calibrate_main(["rig", str(sequence), "--out", str(calib_dir)]) != 0:   # the board is the session's
+        if calibrate_main(["rig", "--images", str(sequence), "--out", str(calib_dir)]) != 0:   # the board is the session's
             raise SystemExit("rig calibration failed")
     lens = lens_errors(sequence, done)
     pose = calibration_errors(done, sequence)

@@ -20,7 +20,7 @@ from capture.device import CameraInfo, FactoryCalibration, Intrinsics, Role, dep
 from .scene import CAPTURE_CENTER_M
 
 __all__ = ["SimCamera", "DepthModel", "IRModel", "make_rig", "color_sensor", "depth_sensor", "ir_sensor",
-           "ir_to_gray8", "factory_report",
+           "factory_report",
            "FACTORY_ERRORS", "NOMINAL_COLOR", "NOMINAL_DEPTH", "NOMINAL_DEPTH_TO_COLOR", "DEPTH_RANGE_M"]
 
 NOMINAL_COLOR = Intrinsics(1920, 1080, np.array([[917.7, 0, 959.2], [0, 917.9, 549.5], [0, 0, 1]]),
@@ -320,22 +320,3 @@ def ir_sensor(range_m: np.ndarray, cos_incidence: np.ndarray, albedo: np.ndarray
     counts = signal + sigma * rng.standard_normal(signal.shape, dtype=np.float32)
     counts[~ok] = 0
     return np.clip(np.rint(counts), 0, 65535).astype(np.uint16)
-
-
-def ir_to_gray8(ir: np.ndarray, *, low_pct: float = 1.0, high_pct: float = 99.0) -> np.ndarray:
-    """A 16-bit IR image → 8-bit grey for detectors: a linear stretch between the
-    ``low_pct`` and ``high_pct`` percentiles of the pixels that read anything (> 0).
-
-    Percentiles, not the range: IR counts span 0–65535 with a few saturated glints, and a
-    near board may read 3000 while the room reads 100, so a fixed shift would leave the
-    pattern in a handful of grey levels. Pure; an image with no signal gives all zeros.
-    """
-    ir = np.asarray(ir)
-    if ir.ndim != 2:
-        raise ValueError(f"ir_to_gray8: expected an (H, W) IR image, got shape {ir.shape}")
-    signal = ir[ir > 0]
-    if signal.size == 0:
-        return np.zeros(ir.shape, np.uint8)
-    lo, hi = np.percentile(signal, [low_pct, high_pct])
-    scale = 255.0 / max(float(hi - lo), 1.0)
-    return np.clip((ir.astype(np.float32) - lo) * scale, 0, 255).astype(np.uint8)

@@ -166,27 +166,28 @@ def test_chessboard_corners_are_where_the_board_pose_says():
 
 def test_charuco_corners_in_the_ir_image_are_where_the_true_depth_lens_says(charuco_cam0):
     from calibrate.camera import invert_pose
-    from calibrate.targets import detect, parse_board
-    from sim.kinect import ir_to_gray8
+    from calibrate.depth_camera import detect_ir
+    from calibrate.targets import parse_board
     from sim.scene import CHARUCO_SPEC
     world, rendered = charuco_cam0
     cam = world.cameras[0]
     ir = rendered.ir
     assert ir.dtype == np.uint16 and ir.shape == (576, 640)
     board = parse_board(CHARUCO_SPEC)
-    det = detect(board, ir_to_gray8(ir))
-    assert det is not None and len(det) >= 12
-    obj = board.object_points(det.ids)
+    det = detect_ir(board, ir)
+    assert det is not None and len(det[0]) >= 12
+    ids, corners = det
+    obj = board.object_points(ids)
     to_board = world.board_world_from[0]
     fd = cam.truth.depth
     truth = project(transform_points(cam.world_to_depth @ to_board, obj), fd.K, fd.dist)
-    err = np.linalg.norm(det.corners - truth, axis=1)
+    err = np.linalg.norm(corners - truth, axis=1)
     assert np.median(err) < 0.3 and err.max() < 1.0
     # Power: the lens and depth→colour the unit reports put them elsewhere.
     rep = cam.info.factory
     reported = project(transform_points(invert_pose(rep.depth_to_color) @ cam.world_to_color @ to_board, obj),
                        rep.depth.K, rep.depth.dist)
-    assert np.median(np.linalg.norm(det.corners - reported, axis=1)) > 1.0
+    assert np.median(np.linalg.norm(corners - reported, axis=1)) > 1.0
 
 
 def test_ir_off_leaves_colour_and_depth_as_they_were(charuco_cam0):
@@ -222,21 +223,6 @@ def test_ir_sensor_follows_its_model():
     assert not none.any()
     again = ir_sensor(r, cos, albedo, model, np.random.default_rng(1), lit=lit)
     assert np.array_equal(again, ir)
-
-
-def test_ir_to_gray8_stretches_the_signal_between_its_percentiles():
-    from sim.kinect import ir_to_gray8
-    ir = np.zeros((10, 100), np.uint16)
-    ir[:, 1:] = np.arange(1, 100, dtype=np.uint16) * 100          # 100 … 9900, and 0 = no signal
-    ir[0, 1] = 65535                                             # one glint
-    g = ir_to_gray8(ir, low_pct=0, high_pct=100)
-    assert g.dtype == np.uint8 and g[5, 0] == 0 and g[0, 1] == 255
-    lo, hi = np.percentile(ir[ir > 0], [1, 99])
-    g = ir_to_gray8(ir)
-    expected = np.clip((ir.astype(np.float32) - lo) * (255 / (hi - lo)), 0, 255).astype(np.uint8)
-    np.testing.assert_array_equal(g, expected)
-    assert g[5, 50] == pytest.approx(255 * (5000 - lo) / (hi - lo), abs=1)
-    assert not ir_to_gray8(np.zeros((4, 4), np.uint16)).any()
 
 
 def test_ir_is_on_for_calibration_takes_and_off_for_a_capture(sim_capture):
