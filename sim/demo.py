@@ -16,7 +16,7 @@ import numpy as np
 
 DEMO_FRAMES = 6
 DEMO_SEED = 0
-DEMO_CALIB_FRAMES = 24
+DEMO_CALIB_FRAMES = 72
 
 
 def _complete(session: Path, sequence: str, frames: int, seed: int) -> bool:
