@@ -111,7 +111,9 @@ class DepthCalibration:
     def views_needed(self) -> int:
         """More board views this camera needs for the take length that reaches the targets
         (:data:`RECOMMENDED_VIEWS`, with IR when it has IR frames, else planes)."""
-        return max(0, RECOMMENDED_VIEWS["ir" if self.n_ir_views else "planes"] - self.n_views)
+        if self.n_ir_views:
+            return max(0, RECOMMENDED_VIEWS["ir"] - self.n_ir_views)
+        return max(0, RECOMMENDED_VIEWS["planes"] - self.n_plane_views)
 
     @property
     def worse_than_factory(self) -> bool:
@@ -669,9 +671,10 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
 
     # weak data: say what to capture
     need = RECOMMENDED_VIEWS["ir" if ir else "planes"]
-    if n_views < need:
-        warnings.append(f"only {n_views} views: σ is large and parameters may stay at factory; capture ≥ {need} "
-                        "board views spread over the depth image and over distance")
+    have = len(ir) if ir else len(planes)
+    if have < need:
+        warnings.append(f"only {have} {'IR' if ir else 'depth'} views: σ is large and parameters may stay at factory; "
+                        f"capture ≥ {need} board views spread over the depth image and over distance")
     if spread < _MIN_TILT_SPREAD_DEG:
         warnings.append(f"boards nearly parallel (normals within {spread:.0f}°): tilt the board by ±30° about both "
                         "axes between views")

@@ -62,7 +62,8 @@ def session_depth_calibration(ses, result, board, color_obs: Mapping, *, max_vie
         if cam not in infos:
             continue
         seen = {v.frame: v.n_corners for v in result.view_errors if v.camera == cam}
-        frames = [f for f in result.world_from_board if seen.get(f, 0) >= min_corners]
+        # spool frames only: single views (``--views``) have no depth or IR
+        frames = [f for f in result.world_from_board if isinstance(f, (int, np.integer)) and seen.get(f, 0) >= min_corners]
         if len(frames) > max_views:
             frames = [frames[i] for i in np.linspace(0, len(frames) - 1, max_views).round().astype(int)]
         raw = _depth_is_raw(ses, cam)

@@ -238,7 +238,7 @@ def test_few_parallel_views_warn_and_keep_what_they_cannot_observe():
     rec = estimate_depth_calibration("cam2", _factory(), BOARD, **take)
     assert rec.source == "ir"
     text = " ".join(rec.warnings)
-    assert "only 3 views" in text and "nearly parallel" in text
+    assert "only 3 IR views" in text and "nearly parallel" in text
     assert rec.views_needed == RECOMMENDED_VIEWS["ir"] - 3
     assert "scale" in rec.kept_factory and rec.scale == 1.0 and not rec.scale_fitted
     fac = _factory()
