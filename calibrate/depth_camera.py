@@ -45,7 +45,6 @@ __all__ = ["DepthCalibration", "FACTORY_STD", "RECOMMENDED_VIEWS", "ir_to_gray8"
 #: Names of the camera-level parameters, in the order of the internal parameter vector.
 PARAM_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6",
                "rx", "ry", "rz", "tx", "ty", "tz", "scale", "offset")
-_LENS = slice(0, 12)
 _DIST = list(range(4, 12))
 _ROT = [12, 13, 14]
 _TRA = [15, 16, 17]
@@ -131,18 +130,6 @@ class DepthCalibration:
         return DepthBias(self.camera, self.scale, self.offset_mm, self.std.get("scale", np.nan),
                          self.std.get("offset_mm", np.nan), self.plane_residual_mm, self.n_pixels,
                          self.n_plane_views, tuple(self.z_range_m), self.scale_fitted, note)
-
-    def to_dict(self) -> dict:
-        return {"camera": self.camera, "depth": self.depth.to_dict(),
-                "depth_to_color": self.depth_to_color.tolist(), "scale": self.scale,
-                "offset_mm": self.offset_mm, "std": self.std, "n_views": self.n_views,
-                "n_ir_views": self.n_ir_views, "n_plane_views": self.n_plane_views,
-                "source": self.source, "kept_factory": dict(self.kept_factory),
-                "warnings": list(self.warnings), "check": self.check, "rms_ir_px": self.rms_ir_px,
-                "plane_residual_mm": self.plane_residual_mm, "n_pixels": self.n_pixels,
-                "z_range_m": list(self.z_range_m), "scale_fitted": self.scale_fitted,
-                "views_needed": self.views_needed,
-                "factory": self.factory.to_dict()}
 
 
 # --------------------------------------------------------------------------------------------

@@ -158,7 +158,8 @@ class MainWindow(QMainWindow):
         return TABS[self.tabs.currentIndex()]
 
     def _tab_changed(self, index: int) -> None:
-        self.calibration.activate(TABS[index] == "calibration")
+        recording = self.recording is not None and self.recording.running
+        self.calibration.activate(TABS[index] == "calibration", ir=not recording)
 
     # ---- the rig ----------------------------------------------------------------------------
 
@@ -176,11 +177,17 @@ class MainWindow(QMainWindow):
             self.stream.stop()
             self.stream = None
         config = getattr(self.rig, "config", None)
-        settings = config.capture_settings() if hasattr(config, "capture_settings") else None
+        settings = dict(config.capture_settings()) if hasattr(config, "capture_settings") else {}
+        # a take started from the calibration assistant is a calibration take: it keeps the IR
+        # frames the depth side is calibrated from and says which board it shows
+        calibration_take = self.current_tab() == "calibration"
+        if calibration_take:
+            settings["calibration_board"] = self.config.board_spec
         self.session_root.mkdir(parents=True, exist_ok=True)
         self.recording = Recording(self.rig, self.feed, self.session_root / name, seconds=seconds, name=name,
                                    finalize=finalize, finalize_workers=self.config.finalize_workers,
-                                   capture_settings=settings).start()
+                                   capture_settings=settings or None,
+                                   ir=calibration_take or bool(getattr(config, "ir", False))).start()
         self.record_panel.show_recording(self.recording)
         return self.recording
 

@@ -187,9 +187,10 @@ class CalibrationPanel(QWidget):
         self.covis_table.setVerticalHeaderLabels(names)
         self._counts_key = None
 
-    def activate(self, on: bool) -> None:
-        """Detect only while the assistant is on screen (it costs a core)."""
-        if self.set_ir is not None:
+    def activate(self, on: bool, *, ir: bool = True) -> None:
+        """Detect only while the assistant is on screen (it costs a core); ``ir=False`` leaves
+        the rig's IR as it is (a recording owns it while it runs)."""
+        if ir and self.set_ir is not None:
             self.set_ir(on)
         if self.watcher is None:
             return

@@ -303,8 +303,10 @@ class Recording(_Job):
 
     def __init__(self, rig: Rig, feed: LiveFeed, session_dir: Path, *, seconds: float,
                  name: str | None = None, finalize: bool = True, finalize_workers: int | None = None,
-                 capture_settings: dict | None = None, on_done: Callable[[], None] | None = None):
+                 capture_settings: dict | None = None, on_done: Callable[[], None] | None = None,
+                 ir: bool = False):
         self.session_dir = Path(session_dir)
+        self.ir = ir
         self.seconds = float(seconds)
         self.name = name
         self.finalize = finalize
@@ -337,7 +339,7 @@ class Recording(_Job):
             self._set(phase="recording", started_s=time.monotonic())
             res = record(self._tap, self.session_dir, seconds=self.seconds, name=self.name,
                          capture_settings=self.capture_settings, progress=False,
-                         stop_event=self._stop)
+                         stop_event=self._stop, ir=self.ir)
             self._set(result=res)
             if self.finalize and res.framesets:
                 self.journal.poll()
