@@ -583,6 +583,8 @@ def calibrate_intrinsics(views: Sequence[View], image_size: tuple[int, int], *,
         fit, error = None, None
         for km in cfg.k_models:
             models = affordable(km)
+            if not models:
+                continue
             try:
                 simple = _fit_best(usable, (w, h), models[0], kmodel=km)
                 fit = _fit_best(usable, (w, h), models[-1], warm=[simple], kmodel=km) if len(models) > 1 else simple
@@ -590,8 +592,9 @@ def calibrate_intrinsics(views: Sequence[View], image_size: tuple[int, int], *,
             except cv2.error as e:
                 error = e
         if fit is None:
+            why = _cv_message(error) if error is not None else "more unknowns than corner observations"
             raise ValueError(f"singular: calibration failed on {len(usable)} views under every camera-matrix model "
-                             f"({_cv_message(error)}); tilt the board 20–45° in different directions") from None
+                             f"({why}); tilt the board 20–45° in different directions") from None
         med = float(np.median(fit.per_view_rms_px))
         threshold = max(cfg.outlier_factor * med, cfg.outlier_floor_px)
         worst = int(np.argmax(fit.per_view_rms_px))
