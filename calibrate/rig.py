@@ -823,7 +823,7 @@ def _select_rational(bundle: _Bundle, x: np.ndarray, info: dict, cfg: RigConfig,
     fd8 = [sorted(set(fd) | ({4, 5, 6, 7} if k in cand else set())) for k, fd in enumerate(free_dist)]
     b8 = _Bundle(bundle.c, bundle.f, bundle.X, bundle.uv, cp, fp, ip, fixed_camera=_fixed_camera(bundle),
                  refine=refine, free_dist=fd8, weight=bundle.weight)
-    x8, info8 = _solve(b8, cfg)
+    x8, _ = _solve(b8, cfg)
     r_poly = _robust_cost(bundle.residuals(x), cfg.robust_loss, f_scale).reshape(-1, 2).sum(axis=1)
     r_rat = _robust_cost(b8.residuals(x8), cfg.robust_loss, f_scale).reshape(-1, 2).sum(axis=1)
     rw = bundle.residuals(x)
@@ -833,7 +833,7 @@ def _select_rational(bundle: _Bundle, x: np.ndarray, info: dict, cfg: RigConfig,
     for k in cand:
         m = bundle.c == k
         gain = float((r_poly[m].sum() - r_rat[m].sum()) / max(var, 1e-30))
-        bic = 3 * math.log(2 * m.sum())
+        bic = (len(fd8[k]) - len(free_dist[k])) * math.log(2 * m.sum())    # the unknowns the rational lens adds
         fold_poly = _folds_over(ip[k], n_terms[k], sizes[k])
         fold_rat = _folds_over(ip8[k], 8, sizes[k])
         take = (not fold_rat) and (gain > bic or fold_poly)
