@@ -99,7 +99,9 @@ class RigConfig:
     min_views_for_intrinsics: int = 10
     refine_distortion: str | tuple = "radial"
     """Which distortion terms to refine with the intrinsics, among those given: 'radial'
-    (k1, k2, k3), 'all', 'none', or a tuple of indices in OpenCV order (0 = k1 … 7 = k6).
+    (k1, k2, k3; k2 and k3 dropped again for a camera whose refined lens leaves the given one by
+    more than :data:`EDGE_GUARD_PX` at the image's edge), 'all', 'none', or a tuple of indices in
+    OpenCV order (0 = k1 … 7 = k6).
     Measured on the synthetic rig: refining p1, p2 with the rig lets them trade against cx, cy
     and so against each camera's rotation (pose σ ×2–3, errors to 0.3°), and the rational
     denominators k4–k6 nearly cancel k1–k3 (5–10× the evaluations for the same answer); both
@@ -1109,6 +1111,53 @@ def _free_distortion(spec, n_given: int) -> list[int]:
     return sorted({int(i) for i in idx if i < n_given})
 
 
+#: k2 and k3 act mostly where a take's corners seldom go, the image's edge: a camera whose
+#: refined lens moves the edge by more than this from the given lens (beyond the few px a
+#: factory lens is off there) is refitted with k1 alone. On the demo's take (corners within
+#: 56–73 % of the half-diagonal) k1–k3 left two lenses 6.8 and 12.4 px off at the corners,
+#: where the alignment's wall tags are, k1 alone ≤ 1.4 px, with the same poses.
+EDGE_GUARD_PX = 4.0
+
+
+def _edge_shift_px(intr_row: np.ndarray, given_dist: np.ndarray, size: tuple[int, int]) -> float:
+    """Largest move of the image border's pixels between the given and the refined distortion
+    (the refined camera matrix for both)."""
+    w, h = size
+    t = np.linspace(0, 1, 25)
+    border = np.concatenate([np.c_[t * (w - 1), np.zeros_like(t)], np.c_[t * (w - 1), np.full_like(t, h - 1)],
+                             np.c_[np.zeros_like(t), t * (h - 1)], np.c_[np.full_like(t, w - 1), t * (h - 1)]])
+    fx, fy, cx, cy = intr_row[:4]
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    xy = cv2.undistortPoints(border.reshape(-1, 1, 2), K, given_dist, criteria=(3, 50, 1e-10)).reshape(-1, 2)
+    moved = project(np.c_[xy, np.ones(len(xy))], K, intr_row[4:])
+    return float(np.max(np.linalg.norm(moved - border, axis=1)))
+
+
+def _edge_guard(bundle: "_Bundle", x: np.ndarray, info: dict, cfg: RigConfig, intr_given: np.ndarray,
+                intr_in, names) -> tuple["_Bundle", np.ndarray, dict, dict]:
+    """Refit with k1 alone the cameras whose k2/k3 moved the image edge by > EDGE_GUARD_PX."""
+    cam_poses, frame_poses, intr_ref = bundle.unpack(x)
+    report, guard = {}, []
+    for k in range(bundle.C):
+        if not (bundle.intr_idx[k, 5] >= 0 or bundle.intr_idx[k, 8] >= 0):      # k2 / k3 not refined
+            continue
+        shift = _edge_shift_px(intr_ref[k], intr_given[k, 4:], intr_in[k].size)
+        report[names[k]] = {"edge_shift_px": shift, "k2_k3_dropped": shift > EDGE_GUARD_PX}
+        if shift > EDGE_GUARD_PX:
+            guard.append(k)
+    if not guard:
+        return bundle, x, info, report
+    free = [[i for i in range(8) if bundle.intr_idx[k, 4 + i] >= 0 and not (k in guard and i in (1, 4))]
+            for k in range(bundle.C)]
+    intr_start = intr_ref.copy()
+    intr_start[guard] = intr_given[guard]          # the given lens, k1 refined again from there
+    refine = [bool(np.any(bundle.intr_idx[k] >= 0)) for k in range(bundle.C)]
+    b = _Bundle(bundle.c, bundle.f, bundle.X, bundle.uv, cam_poses, frame_poses, intr_start,
+                fixed_camera=_fixed_camera(bundle), refine=refine, free_dist=free, weight=bundle.weight)
+    x2, info2 = _solve(b, cfg)
+    return b, x2, info2, report
+
+
 def _check_inputs(observations: Observations, intrinsics) -> tuple[list[str], list[Intrinsics]]:
     if not isinstance(observations, Mapping) or not observations:
         raise ValueError("observations must map camera name → {frame: (ids, corners_px)} for at least two cameras")
@@ -1310,6 +1359,8 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
     if cfg.select_distortion:
         bundle, x, info, n_terms, solver_info["distortion_selection"] = _select_rational(
             bundle, x, info, cfg, refine, free_dist, n_terms, names, [i.size for i in intr_in])
+    if cfg.refine_distortion == "radial":
+        bundle, x, info, solver_info["distortion_edge_guard"] = _edge_guard(bundle, x, info, cfg, intr, intr_in, names)
     solver_info.update(info)
     cam_poses, frame_poses, intr_ref = bundle.unpack(x)
     rw = bundle.residuals(x).reshape(-1, 2)

@@ -483,7 +483,7 @@ def test_sim_true_calibration_registers_closer_than_the_factory(sim_capture, tmp
     assert json.loads((sim_capture / "ground_truth" / "sim.json").read_text())["factory_error"] == "typical"
     cal_path = _write_cal(tmp_path / "true_calibration.json", cal)
     runs = {}
-    for name, kw in (("factory", {}), ("true", {"calibration": cal_path})):
+    for name, kw in (("factory", {"factory": True}), ("true", {"calibration": cal_path})):
         session = tmp_path / name
         shutil.copytree(sim_capture, session, ignore=shutil.ignore_patterns("ground_truth", "photogrammetry"))
         assert finalize(session, workers=1, progress=False, **kw).finalized
