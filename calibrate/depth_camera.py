@@ -55,12 +55,13 @@ _NP = len(PARAM_NAMES)
 #: a few tenths of a percent and about 1.5 px, distortion to a few percent of each term,
 #: depth→colour to about 0.1–0.5° and 2–10 mm. A parameter the take cannot pin to a third of
 #: this keeps its factory value. Distortion σ is relative to the coefficient with a floor that
-#: moves a pixel at r = 0.5 by about 0.1 px of a 505 px lens. ``dist_rel`` is per coefficient: the rational model's terms nearly cancel each other, so
-#: independent errors of 5 % move the depth image's corners by ~10 px, far beyond any factory's
-#: error, and a kept term's prior that wide leaves nothing else observable (on the demo's
-#: 72-frameset take every lens kept its factory value); 1 % moves them by 1.7 px (median,
-#: 6.7 px at the extreme corners), the size of the factory's own errors.
-FACTORY_STD = {"f_rel": 0.003, "c_px": 1.5, "dist_rel": 0.01,
+#: moves a pixel at r = 0.5 by about 0.1 px of a 505 px lens. ``dist_rel`` is per coefficient:
+#: the rational model's terms nearly cancel each other, so independent errors of 5 % move the
+#: depth image's corners by ~10 px, beyond any factory's error, and a kept term's prior that
+#: wide left every depth lens of the demo's 72-frameset take at its factory value; 1 % (1.7 px
+#: median) did best there but then a 3 % error on k1/k2 (tests/test_calib_depth.py) goes into
+#: depth→colour; 2 % passes both (docs/accuracy.md, the calibration take).
+FACTORY_STD = {"f_rel": 0.003, "c_px": 1.5, "dist_rel": 0.02,
                "dist_floor": (0.0016, 0.006, 0.0008, 0.0008, 0.025, 0.0016, 0.006, 0.025),
                "rotation_deg": 0.2, "translation_mm": 3.0, "scale": 0.003, "offset_mm": 5.0}
 #: Distortion terms the estimator may free; the rational denominator (k4–k6) nearly cancels the

@@ -1680,6 +1680,25 @@ def _images_from_dirs(dirs: dict[str, str]) -> tuple[dict, dict]:
     return images, sizes
 
 
+def _detect_each(board, loaders: Mapping, size: tuple[int, int], cam: str, what: str) -> dict:
+    """frame → (ids, corners) where the board is found in ``loaders``' images (frame → a
+    function reading the image, or returning None for a frame without one)."""
+    found = {}
+    for f, load in loaders.items():
+        img = load()
+        if img is None:
+            continue
+        if (img.shape[1], img.shape[0]) != tuple(size):
+            raise ValueError(f"{cam} frame {f}: image is {img.shape[1]}×{img.shape[0]} px, the camera's "
+                             f"others {size[0]}×{size[1]}")
+        from calibrate.targets import detect
+        d = detect(board, img)
+        if d is not None and len(d.ids):
+            found[f] = (np.asarray(d.ids).ravel(), np.asarray(d.corners, np.float64).reshape(-1, 2))
+    print(f"{cam}: board found in {len(found)} of {len(loaders)} {what}")
+    return found
+
+
 def _board_spec(given: str | None, session_dir) -> str:
     """The board of a take: as given, else the one the session recorded (a calibration take
     records it in its capture settings)."""
@@ -1761,33 +1780,9 @@ def rig_command(args) -> int:
             raise ValueError(f"{cam}: --views images are {size[0]}×{size[1]} px, its rig images "
                              f"{sizes[cam][0]}×{sizes[cam][1]}")
 
-    from calibrate.targets import detect
-    obs: dict = {}
-    for cam, frames in loaders.items():
-        obs[cam] = {}
-        for f, load in frames.items():
-            img = load()
-            if img is None:
-                continue
-            if (img.shape[1], img.shape[0]) != tuple(sizes[cam]):
-                raise ValueError(f"{cam} frame {f}: image is {img.shape[1]}×{img.shape[0]} px, the camera's "
-                                 f"others {sizes[cam][0]}×{sizes[cam][1]}")
-            d = detect(board, img)
-            if d is not None and len(d.ids):
-                obs[cam][f] = (np.asarray(d.ids).ravel(), np.asarray(d.corners, np.float64).reshape(-1, 2))
-        print(f"{cam}: board found in {len(obs[cam])} of {len(frames)} images")
-    single: dict = {}
-    for cam, files in view_paths.items():
-        single[cam] = {}
-        for f, p in files.items():
-            img = _read_image(p)
-            if (img.shape[1], img.shape[0]) != tuple(sizes[cam]):
-                raise ValueError(f"{p}: image is {img.shape[1]}×{img.shape[0]} px, {cam}'s others "
-                                 f"{sizes[cam][0]}×{sizes[cam][1]}")
-            d = detect(board, img)
-            if d is not None and len(d.ids):
-                single[cam][f] = (np.asarray(d.ids).ravel(), np.asarray(d.corners, np.float64).reshape(-1, 2))
-        print(f"{cam}: board found in {len(single[cam])} of {len(files)} single views")
+    obs = {cam: _detect_each(board, frames, sizes[cam], cam, "images") for cam, frames in loaders.items()}
+    single = {cam: _detect_each(board, {f: (lambda p=p: _read_image(p)) for f, p in files.items()}, sizes[cam], cam,
+                                "single views") for cam, files in view_paths.items()}
 
     intr = {}
     for cam in obs:
