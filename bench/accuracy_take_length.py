@@ -23,25 +23,20 @@ import cv2
 import numpy as np
 
 from calibrate.depth_rig import session_depth_calibration
-from calibrate.rig import calibrate_rig, write_calibration
-from calibrate.targets import detect, parse_board
+from calibrate.rig import _detect_each, calibrate_rig, write_calibration
+from calibrate.targets import parse_board
 from capture.session import open_session
-from sim.truth import calibration_errors, lens_errors, registration_surface_error_mm
-from capture.device import Intrinsics
+from sim.truth import calibration_errors, depth_lens, lens_errors, registration_surface_error_mm
 
 TARGETS = {"color_fx_pct": 0.05, "color_cx_px": 0.5, "d2c_deg": 0.05, "d2c_mm": 1.0, "pose_deg": 0.05, "pose_mm": 2.0}
 
 
 def colour_observations(ses, board) -> dict:
-    obs = {}
-    for cam in ses.camera_names:
-        obs[cam] = {}
-        for n in ses.spool_frames(cam):
-            jpeg, _ = ses.read_spool(cam, n)
-            d = detect(board, cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR))
-            if d is not None and len(d.ids):
-                obs[cam][n] = (np.asarray(d.ids).ravel(), np.asarray(d.corners, np.float64).reshape(-1, 2))
-    return obs
+    """The board in every spooled colour frame, found as ``station-calibrate rig`` finds it."""
+    def loader(cam, n):
+        return lambda: cv2.imdecode(np.frombuffer(ses.read_spool(cam, n)[0], np.uint8), cv2.IMREAD_COLOR)
+    return {cam: _detect_each(board, {n: loader(cam, n) for n in ses.spool_frames(cam)},
+                              ses.cameras[cam].intrinsics.size, cam, "images") for cam in ses.camera_names}
 
 
 def _worst(rows, key):
@@ -68,10 +63,7 @@ def measure(root: Path, n_frames: int, obs: dict, board, spec: str) -> dict:
     cams = []
     for name, e in lens.items():
         f, c = e["factory"], e["calibrated"]
-        d = cal[name]["depth"]
-        reg = registration_surface_error_mm(root, name, Intrinsics(*d["image_size"], np.asarray(d["K"]),
-                                                                   np.asarray(d["dist"])),
-                                            cal[name]["depth_to_color"])
+        reg = registration_surface_error_mm(root, name, depth_lens(cal[name]["depth"]), cal[name]["depth_to_color"])
         cams.append({"camera": name, "colour_views": result.camera(name).n_views,
                      "ir_views": depth[name].n_ir_views, "depth_source": depth[name].source,
                      "color_fx_pct": c["color"]["fx_pct"], "color_cx_px": max(abs(c["color"]["cx_px"]), abs(c["color"]["cy_px"])),

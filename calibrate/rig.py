@@ -1699,17 +1699,16 @@ def _detect_each(board, loaders: Mapping, size: tuple[int, int], cam: str, what:
     return found
 
 
-def _board_spec(given: str | None, session_dir) -> str:
-    """The board of a take: as given, else the one the session recorded (a calibration take
+def _board_spec(given: str | None, ses) -> str:
+    """The board of a take: as given, else the one session ``ses`` recorded (a calibration take
     records it in its capture settings)."""
     if given:
         return given
-    if session_dir is not None:
-        from capture.session import open_session
-        spec = ((open_session(session_dir).manifest or {}).get("capture") or {}).get("calibration_board")
+    if ses is not None:
+        spec = ((ses.manifest or {}).get("capture") or {}).get("calibration_board")
         if spec:
             return spec
-        raise ValueError(f"{session_dir}: the session does not record its calibration board; give --board")
+        raise ValueError(f"{ses.root}: the session does not record its calibration board; give --board")
     raise ValueError("--board is needed: image folders do not say which board they show")
 
 
@@ -1723,15 +1722,17 @@ def rig_command(args) -> int:
     session_dir = getattr(args, "session", None)
     if session_dir is None and len(items) == 1 and "=" not in items[0]:
         session_dir = items[0]
-    board_spec = _board_spec(getattr(args, "board", None), session_dir)
+    ses = None
+    if session_dir is not None:
+        from capture.session import open_session
+        ses = open_session(session_dir)
+    board_spec = _board_spec(getattr(args, "board", None), ses)
     board = parse_board(board_spec)
     serials: dict[str, str] = {}
     given = {k: load_intrinsics_json(v) for k, v in _parse_pairs(getattr(args, "intrinsics", None),
                                                                    "--intrinsics").items()}
     known: dict[str, Intrinsics] = {}
-    if session_dir is not None:
-        from capture.session import open_session
-        ses = open_session(session_dir)
+    if ses is not None:
         loaders, sizes = {}, {}
         raw = ses.has_spool
         for cam in ses.camera_names:
@@ -1802,7 +1803,7 @@ def rig_command(args) -> int:
     refine = getattr(args, "refine_intrinsics", None)
     result = calibrate_rig(obs, intr, board, config=RigConfig(refine_intrinsics=refine), views=single or None)
     biases, depth_cal = None, None
-    if session_dir is not None:
+    if ses is not None:
         from calibrate.depth_bias import format_depth_bias, session_depth_bias
         if raw:
             # the spool's raw depth (and IR) give the depth lens, depth→colour and a bias measured

@@ -127,19 +127,11 @@ def calibrate_rig(out: Path, frames: int, seed: int) -> Path:
     return calib_dir
 
 
-def _depth_lens(d: dict):
-    """A depth lens as ground truth writes it (``Intrinsics.to_dict``) or as calibration.json does."""
-    from capture.device import Intrinsics
-    if "width_px" in d:
-        return Intrinsics.from_dict(d)
-    return Intrinsics(*d["image_size"], np.asarray(d["K"]), np.asarray(d["dist"]))
-
-
 def reregister(capture: Path, calibration: Path) -> None:
     """Finalize the capture again with the calibrated depth lenses and depth→colour, and show
     how far each registration puts depth from the true surface."""
     from capture.finalize import finalize
-    from .truth import registration_surface_error_mm
+    from .truth import depth_lens, registration_surface_error_mm
 
     cal_path = calibration / "calibration.json"
     fin = finalize(capture, calibration=cal_path, progress=False)
@@ -150,7 +142,7 @@ def reregister(capture: Path, calibration: Path) -> None:
           "through each registration — a perfect one gives 0):")
     for cam, t in truth.items():
         c = cal[cam]
-        err = {what: registration_surface_error_mm(capture, cam, _depth_lens(src["depth"]), src["depth_to_color"])
+        err = {what: registration_surface_error_mm(capture, cam, depth_lens(src["depth"]), src["depth_to_color"])
                for what, src in (("factory", t["factory"]), ("calibrated", c), ("perfect", t)) if "depth" in src}
         print(f"  {cam}: " + ", ".join(f"{k} {v:.2f} mm" for k, v in err.items()))
 

@@ -7,9 +7,10 @@ from pathlib import Path
 import numpy as np
 
 from calibrate.camera import invert_pose, rotation_angle_deg
+from capture.device import Intrinsics
 
 __all__ = ["calibration_errors", "truth_calibration", "alignment_errors", "truth_mesh", "lens_errors",
-           "registration_surface_error_mm"]
+           "registration_surface_error_mm", "depth_lens"]
 
 
 def calibration_errors(calibration_json: Path, sim_session: Path) -> dict[str, dict[str, float]]:
@@ -25,12 +26,10 @@ def calibration_errors(calibration_json: Path, sim_session: Path) -> dict[str, d
         t = truth[c["name"]]
         rel_est = np.array(c["world_to_camera"]) @ invert_pose(T_ref_est)      # first camera → this one
         rel_true = np.array(t["world_to_color"]) @ invert_pose(T_ref_true)
-        K, Kt = np.array(c["K"]), np.array(t["color"]["K"])
         out[c["name"]] = {
             "rotation_deg": rotation_angle_deg((rel_est @ invert_pose(rel_true))[:3, :3]),
             "translation_mm": float(np.linalg.norm(invert_pose(rel_est)[:3, 3] - invert_pose(rel_true)[:3, 3]) * 1e3),
-            "fx_pct": float((K[0, 0] / Kt[0, 0] - 1) * 100), "fy_pct": float((K[1, 1] / Kt[1, 1] - 1) * 100),
-            "cx_px": float(K[0, 2] - Kt[0, 2]), "cy_px": float(K[1, 2] - Kt[1, 2])}
+            **_lens_error(c, t["color"])}
     return out
 
 
@@ -125,6 +124,14 @@ def lens_errors(sim_session: Path, calibration_json: Path | None = None) -> dict
                 row["calibrated"]["depth_to_color"] = _transform_error(c["depth_to_color"], t["depth_to_color"])
         out[t["name"]] = row
     return out
+
+
+def depth_lens(d: dict) -> Intrinsics:
+    """A depth lens as ground truth writes it (``Intrinsics.to_dict``) or as calibration.json
+    does (``image_size``, ``K``, ``dist``)."""
+    if "width_px" in d:
+        return Intrinsics.from_dict(d)
+    return Intrinsics(*d["image_size"], np.asarray(d["K"]), np.asarray(d["dist"]))
 
 
 def registration_surface_error_mm(sim_session: Path, cam: str, depth, depth_to_color, n: int = 1,
