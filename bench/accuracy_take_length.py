@@ -26,7 +26,7 @@ from calibrate.depth_rig import session_depth_calibration
 from calibrate.rig import _detect_each, calibrate_rig, write_calibration
 from calibrate.targets import parse_board
 from capture.session import open_session
-from sim.truth import calibration_errors, depth_lens, lens_errors, registration_surface_error_mm
+from sim.truth import calibration_errors, lens_errors, lens_of, registration_surface_error_mm
 
 TARGETS = {"color_fx_pct": 0.05, "color_cx_px": 0.5, "d2c_deg": 0.05, "d2c_mm": 1.0, "pose_deg": 0.05, "pose_mm": 2.0}
 
@@ -63,7 +63,8 @@ def measure(root: Path, n_frames: int, obs: dict, board, spec: str) -> dict:
     cams = []
     for name, e in lens.items():
         f, c = e["factory"], e["calibrated"]
-        reg = registration_surface_error_mm(root, name, depth_lens(cal[name]["depth"]), cal[name]["depth_to_color"])
+        reg = registration_surface_error_mm(root, name, lens_of(cal[name]["depth"]), cal[name]["depth_to_color"],
+                                            color=lens_of(cal[name]))
         cams.append({"camera": name, "colour_views": result.camera(name).n_views,
                      "ir_views": depth[name].n_ir_views, "depth_source": depth[name].source,
                      "color_fx_pct": c["color"]["fx_pct"], "color_cx_px": max(abs(c["color"]["cx_px"]), abs(c["color"]["cy_px"])),

@@ -52,21 +52,23 @@ _S, _O = 18, 19
 _NP = len(PARAM_NAMES)
 
 #: What a factory calibration is good to (1σ), as real units and the issue state it: lenses to
-#: a few tenths of a percent and about 1.5 px, distortion to a few percent of each term,
+#: a few tenths of a percent and about 1.5 px, distortion to a few percent of its displacement,
 #: depth→colour to about 0.1–0.5° and 2–10 mm. A parameter the take cannot pin to a third of
-#: this keeps its factory value. Distortion σ is relative to the coefficient with a floor that
-#: moves a pixel at r = 0.5 by about 0.1 px of a 505 px lens. ``dist_rel`` is per coefficient:
-#: the rational model's terms nearly cancel each other, so independent errors of 5 % move the
-#: depth image's corners by ~10 px, beyond any factory's error, and a kept term's prior that
-#: wide left every depth lens of the demo's 72-frameset take at its factory value; 1 % (1.7 px
-#: median) did best there but then a 3 % error on k1/k2 (tests/test_calib_depth.py) goes into
-#: depth→colour; 2 % passes both (docs/accuracy.md, the calibration take).
-FACTORY_STD = {"f_rel": 0.003, "c_px": 1.5, "dist_rel": 0.02,
+#: this keeps its factory value. The radial distortion's uncertainty is a field, not a
+#: coefficient's: ``dist_rel`` of the factory lens's radial displacement (plus
+#: ``dist_floor_px``) at a few radii out to the image corner (:func:`_radial_modes`). The
+#: rational model's terms nearly cancel each other, so a per-coefficient σ of a few % moves the
+#: depth image's corners by ~10 px, beyond any factory's error, and as a kept term's prior it
+#: left every depth lens of the demo's take at its factory value. Tangential terms: ``dist_rel``
+#: of the coefficient with a floor (``dist_floor``).
+FACTORY_STD = {"f_rel": 0.003, "c_px": 1.5, "dist_rel": 0.02, "dist_floor_px": 0.1,
                "dist_floor": (0.0016, 0.006, 0.0008, 0.0008, 0.025, 0.0016, 0.006, 0.025),
                "rotation_deg": 0.2, "translation_mm": 3.0, "scale": 0.003, "offset_mm": 5.0}
 #: Distortion terms the estimator may free; the rational denominator (k4–k6) nearly cancels the
 #: numerator on the Kinect's depth lens, so the views cannot separate them from k1–k3.
 _DIST_CANDIDATES = [4, 5, 6, 7, 8]
+_RADIAL = [4, 5, 8]                       # k1, k2, k3: the radial field's free terms, in order
+_RADII = (0.4, 0.7, 1.0)                  # where the field is judged, × the image corner's radius
 _OBSERVED = 1 / 3            # σ / factory σ at most this: the take observes the parameter
 _MIN_Z_SPAN_M = 0.5          # below this the bias scale is not separable from its offset
 _MIN_TILT_SPREAD_DEG = 20.0
@@ -163,22 +165,151 @@ def ir_to_gray8(ir: np.ndarray, *, low_pct: float = 1.0, high_pct: float = 99.5,
     return np.round(t * 255.0).astype(np.uint8)
 
 
-def detect_ir(board, ir: np.ndarray, *, upscale: int = 2):
+def detect_ir(board, ir: np.ndarray, *, upscale: int = 2, guess: tuple | None = None):
     """Board corners ``(ids, corners_px)`` in a 16-bit IR image (raw depth geometry), or None.
 
     The IR image is small (640×576): a far board's markers are a few pixels per bit, so the
     detection runs on an upscaled copy and the corners are mapped back (pixel centres at
     integers: x = (x_up + 0.5) / s − 0.5).
+
+    ``guess``: ``(K, dist, depth_from_board)``, where the unit's factory calibration and the
+    board's colour pose put the board. Beyond about 2.5 m the markers cannot be decoded in IR
+    (2 px a bit) while the chessboard corners stay sharp, so the corners not decoded are sought
+    where the guess puts them (:func:`_guided_corners`).
     """
     from calibrate.targets import detect
     g = ir_to_gray8(ir)
     if upscale > 1:
         g = cv2.resize(g, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_CUBIC)
     d = detect(board, g)
-    if d is None or not len(d.ids):
+    if d is not None and len(d.ids):
+        found = (np.asarray(d.ids, np.int64).ravel(),
+                 (np.asarray(d.corners, np.float64).reshape(-1, 2) + 0.5) / upscale - 0.5)
+    else:
+        found = (np.zeros(0, np.int64), np.zeros((0, 2)))
+    if guess is not None:
+        found = _guided_corners(board, np.asarray(ir, np.float32), found, *guess)
+    return found if len(found[0]) else None
+
+
+#: Guided corners: the sub-pixel window's half size as a fraction of the local square size
+#: (a ChArUco marker's corner is 0.19 squares from the chessboard corner: a wider window is
+#: pulled towards it), the furthest a corner may move from its (offset-corrected) guess, and the
+#: homography residual a corner may have against the others of its view.
+_GUIDE_WINDOW_SQ = 0.16
+_GUIDE_MAX_SHIFT_SQ = 0.25
+_GUIDE_MIN_SQUARE_PX = 8.0
+_GUIDE_RESIDUAL_PX = 0.8
+
+
+def _board_shift(board, ir: np.ndarray, X: np.ndarray, uv: np.ndarray, usable: list,
+                 spacing_px: float) -> np.ndarray | None:
+    """The whole-pixel shift that best matches the board's printed pattern, warped to where the
+    guess puts it, to the IR image (normalised correlation over the board's area), or None when
+    the best match is at the search's edge or weak. A far board's chessboard corners are a few
+    px from its markers' corners, so the guess's error cannot be taken out corner by corner; the
+    whole pattern has one best shift. Its markers are too blurred to tell squares apart, so the
+    pattern repeats every two squares: the search stays within 0.45 square (8 px at most), and a
+    guess off by more than that gives no corner rather than corners with their neighbours' ids."""
+    from calibrate.targets import render_board
+    if len(usable) < 6:
         return None
-    c = (np.asarray(d.corners, np.float64).reshape(-1, 2) + 0.5) / upscale - 0.5
-    return np.asarray(d.ids, np.int64).ravel(), c
+    sq_tex = 16
+    tex, _ = render_board(board, sq_tex / board.square_m * 0.0254)
+    margin = sq_tex if board.kind == "checker" else sq_tex // 2
+    Hb, _ = cv2.findHomography(X[usable, :2], uv[usable])
+    if Hb is None:
+        return None
+    A = np.array([[board.square_m / sq_tex, 0, -margin * board.square_m / sq_tex],
+                  [0, board.square_m / sq_tex, -margin * board.square_m / sq_tex], [0, 0, 1.0]])
+    h, w = ir.shape
+    H = Hb @ A
+    tmpl = cv2.warpPerspective(tex.astype(np.float32), H, (w, h), flags=cv2.INTER_AREA)
+    mask = cv2.warpPerspective(np.ones(tex.shape, np.float32), H, (w, h), flags=cv2.INTER_NEAREST) > 0.5
+    mask = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    S = int(min(8, max(2, np.floor(0.45 * spacing_px))))
+    mask[:S], mask[-S:], mask[:, :S], mask[:, -S:] = False, False, False, False
+    vv, uu = np.nonzero(mask)
+    if uu.size < 200:
+        return None
+    t = tmpl[vv, uu] - tmpl[vv, uu].mean()
+    t /= np.linalg.norm(t) + 1e-12
+    scores = np.full((2 * S + 1, 2 * S + 1), -1.0)
+    for dy in range(-S, S + 1):
+        for dx in range(-S, S + 1):
+            i = ir[vv + dy, uu + dx].astype(np.float64)
+            i -= i.mean()
+            scores[dy + S, dx + S] = float(t @ i) / (np.linalg.norm(i) + 1e-12)
+    k = np.unravel_index(np.argmax(scores), scores.shape)
+    best = scores[k]
+    # a clear match: the pattern correlates well, and better than anywhere a square away
+    if best < 0.3 or k[0] in (0, 2 * S) or k[1] in (0, 2 * S):
+        return None
+    return np.array([k[1] - S, k[0] - S], np.float64)
+
+
+def _guided_corners(board, ir: np.ndarray, found: tuple, K: np.ndarray, dist: np.ndarray,
+                    T_db: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``found`` completed by the corners ``cornerSubPix`` finds where the guess puts them.
+
+    The guess is off by the factory's error (a few px); the decoded corners, when there are
+    some, give its offset. A corner is kept when it moved less than a quarter square and lies
+    on the board's plane with the others (a homography in the factory lens's undistorted
+    coordinates, whose error is smooth over one board): a window locked on a marker corner or
+    on noise is off it by a fifth of a square or more.
+    """
+    ids_f, uv_f = found
+    n = board.n_corners
+    ids = np.arange(n)
+    X = board.object_points(ids)
+    R, t = T_db[:3, :3], T_db[:3, 3]
+    P = X @ R.T + t
+    if np.any(P[:, 2] <= 0.1):
+        return found
+    uv = project(P, K, dist)
+    sq = board.square_m
+    spacing = np.minimum(np.linalg.norm(project((X + [sq, 0, 0]) @ R.T + t, K, dist) - uv, axis=1),
+                         np.linalg.norm(project((X + [0, sq, 0]) @ R.T + t, K, dist) - uv, axis=1))
+    h, w = ir.shape
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.01)
+
+    def refine(seeds, idx, half):
+        inside = [(i, half[i]) for i in idx
+                  if half[i] + 2 <= seeds[i, 0] <= w - 3 - half[i] and half[i] + 2 <= seeds[i, 1] <= h - 3 - half[i]]
+        out = {}
+        for i, hw in inside:
+            c = cv2.cornerSubPix(ir, seeds[i].reshape(1, 1, 2).astype(np.float32), (int(hw), int(hw)), (-1, -1), crit)
+            out[i] = c.reshape(2).astype(np.float64)
+        return out
+
+    usable = [i for i in ids if spacing[i] >= _GUIDE_MIN_SQUARE_PX]
+    if len(ids_f) >= 4:
+        uv = uv + np.median(uv_f - uv[ids_f], axis=0)
+    else:
+        shift = _board_shift(board, ir, X, uv, usable, float(np.median(spacing[usable])) if usable else 0.0)
+        if shift is None:
+            return found
+        uv = uv + shift
+    half = np.clip(np.floor(_GUIDE_WINDOW_SQ * spacing), 2, 8).astype(int)
+    decoded = set(ids_f.tolist())
+    fine = refine(uv, [i for i in usable if i not in decoded], half)
+    new_ids = [i for i, c in fine.items() if np.linalg.norm(c - uv[i]) <= _GUIDE_MAX_SHIFT_SQ * spacing[i]]
+    new_uv = [fine[i] for i in new_ids]
+    if not new_ids:
+        return found
+    all_ids = np.r_[ids_f, new_ids].astype(np.int64)
+    all_uv = np.r_[uv_f.reshape(-1, 2), np.array(new_uv)]
+    if len(all_ids) < 6:
+        return found
+    xy = cv2.undistortPoints(all_uv.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    Hm, _ = cv2.findHomography(X[all_ids, :2], xy, cv2.RANSAC, _GUIDE_RESIDUAL_PX / K[0, 0])
+    if Hm is None:
+        return found
+    q = np.c_[X[all_ids, :2], np.ones(len(all_ids))] @ Hm.T
+    res_px = np.linalg.norm(q[:, :2] / q[:, 2:] - xy, axis=1) * K[0, 0]
+    keep = np.r_[np.ones(len(ids_f), bool), res_px[len(ids_f):] <= _GUIDE_RESIDUAL_PX]
+    order = np.argsort(all_ids[keep])
+    return all_ids[keep][order], all_uv[keep][order]
 
 
 # --------------------------------------------------------------------------------------------
@@ -212,6 +343,25 @@ def _prior_std(p0: np.ndarray) -> np.ndarray:
     s[_S] = FACTORY_STD["scale"]
     s[_O] = FACTORY_STD["offset_mm"] * 1e-3
     return s
+
+
+def _radial_modes(K: np.ndarray, dist: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """The radial displacement field at :data:`_RADII` of ``r_max`` (undistorted normalised
+    radius): its derivative (3, 8) in px per unit of each distortion coefficient, and what a
+    factory is good to there (3,) px (:data:`FACTORY_STD`)."""
+    r = r_max * np.array(_RADII)
+    d = np.zeros(8)
+    d[:min(8, dist.size)] = np.ravel(dist)[:8]
+    r2 = r ** 2
+    pw = np.stack([r2, r2 ** 2, r2 ** 3], axis=1)
+    num = 1 + pw @ d[[0, 1, 4]]
+    den = 1 + pw @ d[5:8]
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    M = np.zeros((r.size, 8))
+    M[:, [0, 1, 4]] = f * (r / den)[:, None] * pw
+    M[:, 5:8] = -f * (r * num / den ** 2)[:, None] * pw
+    sigma = FACTORY_STD["dist_rel"] * f * np.abs(r * num / den - r) + FACTORY_STD["dist_floor_px"]
+    return M, sigma
 
 
 class _Problem:
@@ -254,7 +404,10 @@ class _Problem:
         self._rays: dict = {}
 
     def set_sigma(self, sigma: dict) -> None:
-        self.sigma = sigma                      # "ir", "color" px; "depth" frame → m
+        self.sigma = sigma                      # "ir" px (or frame → px), "color" px; "depth" frame → m
+        ir = sigma["ir"]
+        self.sig_ir = (np.array([ir[self.frames[k]] for k in self.f_ir]) if isinstance(ir, dict)
+                       else np.full(self.f_ir.size, float(ir)))[:, None]
         self.sig_p = np.array([sigma["depth"][self.frames[k]] for k in self.f_p]) if self.f_p.size else np.zeros(0)
 
     def depth_to_color(self, p: np.ndarray) -> np.ndarray:
@@ -324,7 +477,7 @@ class _Problem:
 
     def residuals(self, p: np.ndarray) -> np.ndarray:
         r = self.parts(p)
-        return np.concatenate([(r["ir"] / self.sigma["ir"]).ravel(), (r["color"] / self.sigma["color"]).ravel(),
+        return np.concatenate([(r["ir"] / self.sig_ir).ravel(), (r["color"] / self.sigma["color"]).ravel(),
                                (self.zm - (p[_S] * r["z_plane"] + p[_O])) / self.sig_p])
 
 
@@ -517,6 +670,37 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
     refine_boards = bool(col)
     sigma = {"ir": 0.15, "color": 0.1, "depth": dict(sig_depth)}
     prior = _prior_std(p0)
+    # the field is judged out to where the take's IR corners and board depth reach (the NFOV
+    # image's corners lie outside its field of view); beyond, it is the factory's, extrapolated
+    seen = [c for _, c in ir.values()] + [pix for pix, _ in planes.values()]
+    uv_seen = np.concatenate(seen).reshape(-1, 1, 2) if seen else np.array([[[dw / 2, dh / 2]]], np.float64)
+    r_cover = max(float(np.percentile(np.linalg.norm(cv2.undistortPoints(uv_seen, K0, d0).reshape(-1, 2), axis=1),
+                                      95)), 0.1)
+    M_rad, sig_rad = _radial_modes(K0, d0, r_cover)
+    # the field modes: each moves the radial displacement at one radius by its factory σ
+    rad_modes = np.linalg.solve(M_rad[:, [j - 4 for j in _RADIAL]], np.diag(sig_rad))
+
+    def prior_matrix(free_mask: np.ndarray) -> np.ndarray:
+        """The factory prior's rows on the free lens and depth→colour parameters, in units of
+        ``prior``: one per parameter, and the radial terms' through the displacement field."""
+        fi = np.nonzero(free_mask)[0]
+        rows = [np.eye(len(fi))[c] for c, j in enumerate(fi) if j < _S and j not in _RADIAL]
+        rad = [c for c, j in enumerate(fi) if j in _RADIAL]
+        if rad:
+            block = np.zeros((len(sig_rad), len(fi)))
+            block[:, rad] = M_rad[:, fi[rad] - 4] * prior[fi[rad]] / sig_rad[:, None]
+            rows.extend(block)
+        return np.array(rows).reshape(-1, len(fi))
+
+    def field_std(cov_g: np.ndarray, free_mask: np.ndarray) -> np.ndarray:
+        """σ (px) of the radial displacement at the judged radii, from a covariance of the free
+        parameters."""
+        fi = np.nonzero(free_mask)[0]
+        rad = [c for c, j in enumerate(fi) if j in _RADIAL]
+        if not rad:
+            return np.zeros(len(sig_rad))
+        Mf = M_rad[:, fi[rad] - 4]
+        return np.sqrt(np.maximum(np.diag(Mf @ cov_g[np.ix_(rad, rad)] @ Mf.T), 0))
     board_scale = np.tile(np.r_[np.full(3, np.deg2rad(0.05)), np.full(3, 1e-3)], len(frames))
 
     def solve(free_mask: np.ndarray, start: np.ndarray, sigma: dict):
@@ -531,20 +715,20 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
             return q
 
         ng = int(free_mask.sum())
-        # the factory values are a prior (one row per free lens / depth→colour parameter, in units
-        # of what a factory is good to): a take that barely constrains a parameter moves it only
-        # as far as its evidence outweighs the factory's, never to a wild value
-        pri = np.array([j < _S for j in np.nonzero(free_mask)[0]])
+        # the factory values are a prior (in units of what a factory is good to): a take that
+        # barely constrains a parameter moves it only as far as its evidence outweighs the
+        # factory's, never to a wild value
+        Pm = prior_matrix(free_mask)
         off = (full0[idx[:ng]] - p0[idx[:ng]]) / scale[:ng]
 
         def data(x):
             return prob.residuals(full(x))
 
         def fun(x):
-            return np.r_[data(x), (x[:ng] + off)[pri]]
+            return np.r_[data(x), Pm @ (x[:ng] + off)]
 
-        J_prior = np.zeros((int(pri.sum()), idx.size))
-        J_prior[np.arange(int(pri.sum())), np.nonzero(pri)[0]] = 1.0
+        J_prior = np.zeros((Pm.shape[0], idx.size))
+        J_prior[:, :ng] = Pm
 
         def jac(x):
             return np.vstack([_jacobian(data, x, ng, 6 * len(frames) if refine_boards else 0,
@@ -556,7 +740,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         q = full(res.x)
         # σ of the take alone (the prior's rows left out): what decides whether a parameter is
         # observed; from the robustly weighted Gauss–Newton Hessian (least_squares' res.jac)
-        Jd = res.jac[:res.jac.shape[0] - int(pri.sum())]
+        Jd = res.jac[:res.jac.shape[0] - Pm.shape[0]]
         JTJ = Jd.T @ Jd
         w, V = np.linalg.eigh(JTJ)
         good = w > max(w.max(), 1e-300) * 1e-12
@@ -575,7 +759,8 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         (a depth cx error of 2 px turns depth→colour by 0.2°), and the data cannot show it."""
         scale = np.r_[prior[free_mask], board_scale if refine_boards else []]
         idx = np.r_[np.nonzero(free_mask)[0], _NP + np.arange(6 * len(frames)) if refine_boards else []].astype(int)
-        kidx = np.nonzero(kept_mask)[0]
+        # the radial terms' factory error is the field's (its modes below), whichever are kept
+        kidx = [j for j in np.nonzero(kept_mask)[0] if j not in _DIST or j in (6, 7)]
 
         def fun_at(delta_idx, delta):
             qq = q.copy()
@@ -584,13 +769,14 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         r0 = prob.residuals(q)
         J = _jacobian(lambda x: fun_at(idx, x * scale), np.zeros(idx.size), int(free_mask.sum()),
                       6 * len(frames) if refine_boards else 0, prob.row_frame, np.full(idx.size, 1e-4))
-        Jk = np.stack([(fun_at([j], 1e-4 * prior[j]) - r0) / 1e-4 for j in kidx], axis=1) if kidx.size else \
-            np.zeros((r0.size, 0))
+        cols = [(fun_at([j], 1e-4 * prior[j]) - r0) / 1e-4 for j in kidx]
+        cols += [(fun_at(_RADIAL, 1e-3 * m) - r0) / 1e-3 for m in rad_modes.T]
+        Jk = np.stack(cols, axis=1)
         w = 1.0 / (1.0 + (r0 / 3.0) ** 2)            # the Cauchy loss's IRLS weights at f_scale 3
         N = (J * w[:, None]).T @ J
         ng_ = int(free_mask.sum())
-        prior_rows = np.array([j < _S for j in np.nonzero(free_mask)[0]], float)
-        N[np.arange(ng_), np.arange(ng_)] += prior_rows      # the factory prior (unit σ in these units)
+        Pm = prior_matrix(free_mask)
+        N[:ng_, :ng_] += Pm.T @ Pm                     # the factory prior
         cov = np.linalg.pinv(N, rcond=1e-12, hermitian=True)
         dx = -cov @ ((J * w[:, None]).T @ Jk)
         cov = cov + dx @ dx.T
@@ -607,44 +793,70 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         kept_mask[_S] = kept_mask[_S] and bool(planes)
         return kept_mask
 
-    q = p0.copy()
-    for round_ in range(_NP + 1):                  # at most every parameter fixed, one a round
-        prob, q, std_full, cov_g, res = solve(free, q, sigma)
-        if round_ == 0:
-            # the noise levels (σ per residual kind, per view for depth) come from the fit
-            sigma = _renew_sigma(prob, q, sigma)
-            prob, q, std_full, cov_g, res = solve(free, q, sigma)
-        p = q[:_NP]
-        # observed: the take alone pins it to a third of the factory's σ, and with the kept
-        # parameters' factory uncertainty carried in it is still expected to beat the factory
-        # (planes alone fit depth→colour's translation tightly, but through a factory lens that
-        # is itself off: measured, they made it worse than the factory's)
-        std_tot = (total_std(prob, q, free, kept_from(free))[0] if np.isfinite(std_full[:_NP][free]).all()
-                   else np.full(std_full.size, np.inf))
-        r_data = np.where(free, std_full[:_NP] / (prior * _OBSERVED), 0.0)
-        r_tot = np.where(free, std_tot[:_NP] / prior, 0.0)
-        ratio = np.maximum(r_data, r_tot)
-        ratio[[_S, _O]] = 0.0                       # the bias is always estimated when measured
-        over = free & (ratio > 1.0)
+    def ratios(std, cov, free_mask, k: float = 1.0):
+        """Per parameter: σ over ``k`` × the factory's σ, the radial terms by the field they
+        make; and the field's σ at the judged radii."""
+        r = np.where(free_mask, std[:_NP] / (k * prior), 0.0)
+        fs = field_std(cov, free_mask) if cov is not None else np.full(len(sig_rad), np.inf)
+        for j in _RADIAL:
+            if free_mask[j]:
+                r[j] = np.max(fs / (k * sig_rad))
+        r[[_S, _O]] = 0.0                       # the bias is always estimated when measured
+        return r, fs
+
+    def radial_why(j, fs):
+        i = int(np.argmax(fs / sig_rad))
+        return (f"radial distortion field not observed by this take for {PARAM_NAMES[j]} (σ {fs[i]:.2f} px at "
+                f"{_RADII[i]:.0%} of the radius the IR corners reach > the factory's {sig_rad[i]:.2f} px)")
+
+    prob, q, std_full, cov_g, res = solve(free, p0.copy(), sigma)
+    # the noise levels (per residual kind, per view for depth and IR) come from the fit
+    sigma = _renew_sigma(prob, q, sigma)
+    prob, q, std_full, cov_g, res = solve(free, q, sigma)
+    # 1. not observed: the take alone pins it no better than the factory did; with the factory
+    # as the prior it would stay there anyway, so it keeps the factory value. One at a time, the
+    # least observed first: distortion terms are strongly correlated, so fixing one (the
+    # field's highest order, say) often makes the others observable; fixing a parameter never
+    # loosens the others, so this ends
+    while True:
+        finite = np.isfinite(std_full[:_NP][free]).all()
+        r_data, f_data = ratios(std_full, cov_g if finite else None, free)
+        if finite and not (free & (r_data > 1.0)).any():
+            break
+        over = free & ((r_data > 1.0) | ~np.isfinite(std_full[:_NP]))
+        over[[_S, _O]] = False
         if not over.any():
             break
-        # one at a time, the least observed first: distortion terms are strongly correlated, so
-        # fixing one (k3, say) often makes the others observable
-        dist_over = [j for j in _DIST if over[j]]
-        fix = [max(dist_over, key=lambda j: ratio[j])] if dist_over else [int(np.argmax(ratio))]
+        dist_over = [j for j in _DIST if over[j] and j not in _RADIAL] + [j for j in _RADIAL[::-1] if over[j]][:1]
+        j = max(dist_over, key=lambda j: r_data[j]) if dist_over else int(np.argmax(np.where(over, r_data, -1)))
+        free[j] = False
         q = q.copy()
-        for j in fix:
-            free[j] = False
-            q[j] = p0[j]
-            if r_data[j] >= r_tot[j]:
-                why = (f"not observed by this take (σ {_fmt_param(j, std_full[j], p0)} > a third of what the factory "
-                       f"is good to, {_fmt_param(j, prior[j], p0)})")
-            else:
-                why = (f"not better than factory (σ {_fmt_param(j, std_tot[j], p0)} with the kept parameters' factory "
-                       f"uncertainty > the factory's {_fmt_param(j, prior[j], p0)})")
-            kept[PARAM_NAMES[j]] = why
-    else:
+        q[j] = p0[j]
+        kept[PARAM_NAMES[j]] = (radial_why(j, f_data) if j in _RADIAL else
+                                f"not observed by this take (σ {_fmt_param(j, std_full[j], p0)} > what the factory "
+                                f"is good to, {_fmt_param(j, prior[j], p0)})")
         prob, q, std_full, cov_g, res = solve(free, q, sigma)
+    # 2. depth→colour with the kept lens's factory uncertainty carried in is still expected to
+    # beat the factory's (planes alone fit its translation tightly, but through a factory lens
+    # that is itself off: measured, they made it worse than the factory's). Only depth→colour,
+    # the worst first: fixing a lens term here raises every other total σ, and that cascaded
+    # through a lens the take had pinned
+    while np.isfinite(std_full[:_NP][free]).all():
+        std_tot, _ = total_std(prob, q, free, kept_from(free))
+        r_tot = np.where(free, std_tot[:_NP] / prior, 0.0)
+        over = [j for j in _ROT + _TRA if free[j] and r_tot[j] > 1.0]
+        if not over:
+            break
+        j = max(over, key=lambda j: r_tot[j])
+        free[j] = False
+        q = q.copy()
+        q[j] = p0[j]
+        kept[PARAM_NAMES[j]] = (f"not better than factory (σ {_fmt_param(j, std_tot[j], p0)} with the kept "
+                                f"lens's factory uncertainty > the factory's {_fmt_param(j, prior[j], p0)})")
+        prob, q, std_full, cov_g, res = solve(free, q, sigma)
+    # estimated, but short of a third of the factory's σ: the factory prior still carries them
+    weak, _ = ratios(std_full, cov_g, free, _OBSERVED) if np.isfinite(std_full[:_NP][free]).all() else (None, None)
+    weak = [PARAM_NAMES[j] for j in range(_S) if weak is not None and free[j] and weak[j] > 1.0]
     p = q[:_NP]
     free_idx = np.nonzero(free)[0]
     if not np.isfinite(std_full[:_NP][free]).all():
@@ -674,6 +886,10 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
     if len(ir) >= 3 and lens_kept:
         warnings.append(f"depth lens {', '.join(lens_kept)} kept at factory: show the board near the depth image's "
                         "edges and corners, tilted")
+    if weak:
+        warnings.append(f"{', '.join(weak)} observed only to between a third of the factory's σ and the factory's: "
+                        f"estimated with the factory values as a prior; capture ≥ {RECOMMENDED_VIEWS['ir' if ir else 'planes']} "
+                        "views spread over the depth image, tilted and at several distances")
     d2c_kept = [n for n in ("rx", "ry", "rz", "tx", "ty", "tz") if n in kept]
     if d2c_kept:
         warnings.append(f"depth→colour {', '.join(d2c_kept)} kept at factory: "
@@ -714,14 +930,20 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
 
 
 def _renew_sigma(prob: _Problem, q: np.ndarray, sigma: dict) -> dict:
-    """Noise levels from the residuals of the current fit (robust: MAD), depth per view: its
-    noise grows with distance."""
+    """Noise levels from the residuals of the current fit (robust: MAD), depth and IR per view:
+    both grow with distance (IR falls off as 1/r², a far board's corners are found in a dim,
+    noisy image). A view's IR level is shrunk towards the take's, as 24 corners give a rough
+    MAD."""
     r = prob.parts(q)
     e = prob.zm - (q[_S] * r["z_plane"] + q[_O])
     dep = {prob.frames[k]: max(_mad(e[prob.f_p == k]), 5e-4) for k in prob.plane_frames}
     out = {"ir": sigma["ir"], "color": sigma["color"], "depth": dep or sigma["depth"]}
     if r["ir"].size:
-        out["ir"] = max(_mad(r["ir"].ravel()), 0.01)
+        g = max(_mad(r["ir"].ravel()), 0.01)
+        out["ir"] = {}
+        for k in np.unique(prob.f_ir):
+            e_v = r["ir"][prob.f_ir == k].ravel()
+            out["ir"][prob.frames[k]] = max(np.sqrt((e_v.size * _mad(e_v) ** 2 + 20 * g ** 2) / (e_v.size + 20)), 0.01)
     if r["color"].size:
         out["color"] = max(_mad(r["color"].ravel()), 0.005)
     return out

@@ -13,6 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from calibrate.camera import invert_pose
 from calibrate.depth_camera import (PARAM_NAMES, DepthCalibration, detect_ir, estimate_depth_calibration,
                                     format_depth_calibration)
 from capture.device import DepthGeometry
@@ -67,6 +68,7 @@ def session_depth_calibration(ses, result, board, color_obs: Mapping, *, max_vie
         if len(frames) > max_views:
             frames = [frames[i] for i in np.linspace(0, len(frames) - 1, max_views).round().astype(int)]
         raw = _depth_is_raw(ses, cam)
+        cal = infos[cam].factory
         poses, ir, depth, col = {}, {}, {}, {}
         for f in frames:
             poses[f] = result.camera_from_board(cam, f)
@@ -81,12 +83,12 @@ def session_depth_calibration(ses, result, board, color_obs: Mapping, *, max_vie
             if read_ir is not None:
                 img = read_ir(cam, f)
                 if img is not None:
-                    found = detect_ir(board, img)
+                    guess = (cal.depth.K, cal.depth.dist, invert_pose(cal.depth_to_color) @ poses[f])
+                    found = detect_ir(board, img, guess=guess)
                     if found is not None:
                         ir[f] = found
         if read_ir is not None:
             log(f"{cam}: board found in {len(ir)} of {len(frames)} IR frames")
-        cal = infos[cam].factory
         rec = estimate_depth_calibration(cam, cal, board, poses, ir_corners=ir, color_corners=col,
                                          depth=depth, color=result.camera(cam).intrinsics)
         if rec.worse_than_factory:

@@ -131,7 +131,7 @@ def reregister(capture: Path, calibration: Path) -> None:
     """Finalize the capture again with the calibrated depth lenses and depth→colour, and show
     how far each registration puts depth from the true surface."""
     from capture.finalize import finalize
-    from .truth import depth_lens, registration_surface_error_mm
+    from .truth import lens_of, registration_surface_error_mm
 
     cal_path = calibration / "calibration.json"
     fin = finalize(capture, calibration=cal_path, progress=False)
@@ -142,8 +142,12 @@ def reregister(capture: Path, calibration: Path) -> None:
           "through each registration — a perfect one gives 0):")
     for cam, t in truth.items():
         c = cal[cam]
-        err = {what: registration_surface_error_mm(capture, cam, depth_lens(src["depth"]), src["depth_to_color"])
-               for what, src in (("factory", t["factory"]), ("calibrated", c), ("perfect", t)) if "depth" in src}
+        # each registration with the colour lens it registers into (calibration.json's is the
+        # camera entry itself)
+        err = {what: registration_surface_error_mm(capture, cam, lens_of(src["depth"]), src["depth_to_color"],
+                                                   color=lens_of(col))
+               for what, src, col in (("factory", t["factory"], t["factory"]["color"]), ("calibrated", c, c),
+                                      ("perfect", t, t["color"])) if "depth" in src}
         print(f"  {cam}: " + ", ".join(f"{k} {v:.2f} mm" for k, v in err.items()))
 
 

@@ -4,13 +4,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from calibrate.camera import invert_pose, rotation_angle_deg
+from calibrate.camera import invert_pose, project, rotation_angle_deg
 from capture.device import Intrinsics
 
 __all__ = ["calibration_errors", "truth_calibration", "alignment_errors", "truth_mesh", "lens_errors",
-           "registration_surface_error_mm", "depth_lens"]
+           "registration_surface_error_mm", "lens_of"]
 
 
 def calibration_errors(calibration_json: Path, sim_session: Path) -> dict[str, dict[str, float]]:
@@ -126,21 +127,27 @@ def lens_errors(sim_session: Path, calibration_json: Path | None = None) -> dict
     return out
 
 
-def depth_lens(d: dict) -> Intrinsics:
-    """A depth lens as ground truth writes it (``Intrinsics.to_dict``) or as calibration.json
-    does (``image_size``, ``K``, ``dist``)."""
+def lens_of(d: dict) -> Intrinsics:
+    """A lens as ground truth writes it (``Intrinsics.to_dict``) or as calibration.json does
+    (``image_size``, ``K``, ``dist``: a camera's colour lens, or its ``depth`` entry)."""
     if "width_px" in d:
         return Intrinsics.from_dict(d)
     return Intrinsics(*d["image_size"], np.asarray(d["K"]), np.asarray(d["dist"]))
 
 
 def registration_surface_error_mm(sim_session: Path, cam: str, depth, depth_to_color, n: int = 1,
-                                  *, step: int = 2) -> float:
-    """How far a registration puts depth from the true surface: the frame's noise-free true depth
-    (ground truth), back-projected through the depth lens ``depth`` (Intrinsics) and moved by
-    ``depth_to_color`` as the registration does, then placed in the room by the true colour
-    pose; the median distance to the true mesh, mm. A perfect registration gives 0, so
-    sensor noise and the depth bias, which every registration shares, are left out."""
+                                  *, color: Intrinsics | None = None, step: int = 2) -> float:
+    """How far a registration puts depth from the true surface, mm (median).
+
+    The frame's noise-free true depth is registered as finalize registers it: back-projected
+    through the depth lens ``depth`` (Intrinsics), moved by ``depth_to_color`` and projected
+    through the colour lens ``color`` (the true one when None) into the colour image. Each
+    registered pixel is then read as that colour pixel means it: back-projected through the true
+    colour lens at its registered depth and placed in the room by the true colour pose; the
+    median distance to the true mesh. A perfect registration gives 0, so sensor noise and the
+    depth bias, which every registration shares, are left out, and so is an error of the colour
+    lens that depth→colour compensates (the registered depth still lands on the colour pixel
+    that sees its point)."""
     import open3d as o3d
     from .kinect import camera_rays
     from .validate import gt_depth, smooth_mask
@@ -150,7 +157,14 @@ def registration_surface_error_mm(sim_session: Path, cam: str, depth, depth_to_c
     rays, ok = camera_rays(depth)
     sel = np.flatnonzero(ok & smooth_mask(z, 0.03).ravel())[::step]
     P = rays[sel].astype(np.float64) * z.ravel()[sel, None]
-    T = invert_pose(np.asarray(t["world_to_color"])) @ np.asarray(depth_to_color)
+    D2C = np.asarray(depth_to_color)
+    P = P @ D2C[:3, :3].T + D2C[:3, 3]
+    if color is not None:
+        true_color = Intrinsics.from_dict(t["color"])
+        uv = project(P, color.K, color.dist)
+        xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), true_color.K, true_color.dist).reshape(-1, 2)
+        P = np.c_[xy, np.ones(len(xy))] * P[:, 2:3]
+    T = invert_pose(np.asarray(t["world_to_color"]))
     P = P @ T[:3, :3].T + T[:3, 3]
     V, F = truth_mesh(sim_session, n)
     scene = o3d.t.geometry.RaycastingScene()

@@ -184,6 +184,36 @@ def test_ir_to_gray8_stretches_a_dim_far_board_and_detect_ir_finds_its_corners()
     assert np.median(err) < 0.15 and err.max() < 0.6, (np.median(err), err.max())
 
 
+def test_a_board_too_far_for_its_markers_is_found_in_ir_where_the_factory_guess_puts_it():
+    # the board at 3.2 m: 12 px squares, markers at 1.5 px a bit that no decoder reads; the guess
+    # (the factory's lens and depth→colour, off by 2 px and 0.4° / 9 mm) is 3–5 px off
+    from calibrate.camera import invert_pose
+    rng = np.random.default_rng(7)
+    tex, to_tex = _texture(64)
+    T_cb = np.eye(4)
+    T_cb[:3, :3] = Rotation.from_euler("xy", [12, -18], degrees=True).as_matrix()
+    T_cb[:3, 3] = [0.25, 0.1, 3.2]
+    T_db = np.linalg.inv(TRUE_D2C) @ T_cb
+    ir = _render_ir(cv2.GaussianBlur(tex, (0, 0), 3.0), to_tex, T_db).astype(np.float64)
+    ir = np.clip(ir + rng.normal(0, 0.04 * ir.max(), ir.shape), 0, 65535).astype(np.uint16)
+    plain = detect_ir(BOARD, ir)
+    assert plain is None or len(plain[0]) < 6
+    fac = _factory()
+    guess = (fac.depth.K, fac.depth.dist, invert_pose(fac.depth_to_color) @ T_cb)
+    ids, uv = detect_ir(BOARD, ir, guess=guess)
+    truth = _project(T_db, BOARD.object_points(ids), TRUE_DEPTH)
+    off = np.linalg.norm(_project(guess[2], BOARD.object_points(ids), fac.depth) - truth, axis=1)
+    err = np.linalg.norm(uv - truth, axis=1)
+    assert len(ids) >= 30 and np.median(off) > 2.5, (len(ids), np.median(off))
+    assert np.median(err) < 0.3 and err.max() < 1.0, (np.median(err), err.max())
+    # a guess a square off (beyond the search of 0.45 square) matches nothing: no corner rather
+    # than corners paired with their neighbours' ids
+    far = guess[2].copy()
+    far[:3, 3] += far[:3, :3] @ [BOARD.square_m, 0.0, 0.0]
+    wrong = detect_ir(BOARD, ir, guess=guess[:2] + (far,))
+    assert wrong is None or len(wrong[0]) < 6
+
+
 def test_ir_and_planes_recover_lens_depth_to_color_and_bias(full_estimate):
     rec, fac = full_estimate, _factory()
     assert rec.source == "ir" and not rec.worse_than_factory, rec.warnings
