@@ -9,7 +9,8 @@
         the estimator on a sim session's spool without the rig solve (colour poses by solvePnP
         with the true or the reported colour lens), against ground truth
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py ir-corners SESSION
-        the IR board corners of a sim session against the true board poses
+        the IR board corners of a sim session against the true board poses, decoded and
+        found where the factory calibration puts the board seen in colour
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py session SESSION CAL_DIR
         a station-calibrate rig result on a sim session against its ground_truth/cameras.json:
         factory error and calibrated error per camera
@@ -20,14 +21,15 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, "tests")
+import _common  # noqa: F401  (puts the repository on sys.path)
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from sim.truth import transform_error
 
 
 def _d2c_err(T, T_true):
-    dR = np.asarray(T)[:3, :3] @ np.asarray(T_true)[:3, :3].T
-    return (float(np.degrees(np.linalg.norm(Rotation.from_matrix(dR).as_rotvec()))),
-            float(np.linalg.norm(np.asarray(T)[:3, 3] - np.asarray(T_true)[:3, 3]) * 1e3))
+    e = transform_error(T, T_true)
+    return e["deg"], e["mm"]
 
 
 def length(seeds=(101, 102)):
@@ -156,31 +158,57 @@ def direct(ses_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100", colour="tru
 
 
 def ir_corners(ses_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100"):
-    """IR board corners (``detect_ir``) of a sim session against the true board poses and depth lens."""
+    """IR board corners of a sim session against the true board poses and depth lens: those the
+    markers give (``detect_ir``) and those found where the factory calibration puts the board
+    seen in colour (``guess=``, the colour pose from the colour corners and the reported lens,
+    as the calibration assistant does), by board distance."""
+    import cv2
+
     from calibrate.camera import project
-    from calibrate.depth_camera import detect_ir
-    from calibrate.targets import parse_board
+    from calibrate.depth_camera import color_pose, detect_ir, ir_guess
+    from calibrate.targets import detect, parse_board
     from capture.session import open_session
     board = parse_board(board_spec)
     ses = open_session(ses_dir)
     gt = Path(ses_dir) / "ground_truth"
     truth = {c["name"]: c for c in json.loads((gt / "cameras.json").read_text())["cameras"]}
     poses = json.loads((gt / "board.json").read_text())["world_from_board"]
-    print("| camera | frame | corners | board z m | median px | max px |")
-    print("|---|---|---|---|---|---|")
-    for cam in ses.camera_names:
-        t = truth[cam]
+    errs = {}
+    views = {}
+    for info in ses.rig.cameras:
+        cam, t = info.name, truth[info.name]
         W2D, K, dist = (np.asarray(t["world_to_depth"]), np.asarray(t["depth"]["K"]), np.asarray(t["depth"]["dist"]))
         for n in ses.spool_frames(cam):
             ir = ses.read_spool_ir(cam, n)
-            found = None if ir is None else detect_ir(board, ir)
+            color, _ = ses.read_spool(cam, n)
+            d = detect(board, cv2.imdecode(np.frombuffer(color, np.uint8), cv2.IMREAD_COLOR))
+            T_cb = color_pose(board, info.factory.color, d.ids, d.corners) if d is not None else None
+            if ir is None or T_cb is None:
+                continue
+            plain = detect_ir(board, ir)
+            found = detect_ir(board, ir, guess=ir_guess(info.factory, T_cb))
+            T = W2D @ np.asarray(poses[str(n)])
+            band = "near (< 2 m)" if T[2, 3] < 2.0 else "far (≥ 2 m)"
+            views.setdefault(band, [0, 0, 0])
+            views[band][0] += 1
+            views[band][1] += plain is not None and len(plain[0]) >= 6
+            views[band][2] += found is not None and len(found[0]) >= 6
             if found is None:
                 continue
             ids, uv = found
-            T = W2D @ np.asarray(poses[str(n)])
+            decoded = np.isin(ids, plain[0]) if plain is not None else np.zeros(len(ids), bool)
             X = board.object_points(ids)
             e = np.linalg.norm(project(X @ T[:3, :3].T + T[:3, 3], K, dist) - uv, axis=1)
-            print(f"| {cam} | {n} | {len(ids)} | {T[2, 3]:.2f} | {np.median(e):.3f} | {e.max():.2f} |")
+            errs.setdefault((band, "decoded"), []).extend(e[decoded])
+            errs.setdefault((band, "guided"), []).extend(e[~decoded])
+    print("| board | views seen in colour | with ≥ 6 IR corners: decoded / with the guess | corners | how found | median px | p95 px | max px |")
+    print("|---|---|---|---|---|---|---|---|")
+    for (band, how), e in sorted(errs.items()):
+        e = np.asarray(e)
+        if e.size:
+            v = views[band]
+            print(f"| {band} | {v[0]} | {v[1]} / {v[2]} | {e.size} | {how} | {np.median(e):.3f} | "
+                  f"{np.percentile(e, 95):.2f} | {e.max():.2f} |")
 
 
 if __name__ == "__main__":

@@ -16,8 +16,11 @@ Everything is one robust least-squares problem (scipy, Cauchy loss on residuals 
 their own noise), with the board poses refined too when the colour corners are given. Without IR
 frames only the planes remain: depth→colour and the bias, the lens kept at factory.
 
-A parameter is estimated only when the take pins it to a third of what a factory calibration
-is good to (:data:`FACTORY_STD`); the others keep their factory value and the record says why.
+The factory values are the prior (:data:`FACTORY_STD`; the radial distortion's as a displacement
+field). A parameter the take alone pins no better than the factory did keeps its factory value,
+and so does a depth→colour term that, with the kept lens's factory uncertainty carried in, is not
+expected to beat the factory's; the record says why. One observed to less than a third of the
+factory's σ is estimated with a warning.
 A calibrated registration that fits the take's own views worse than the factory one is flagged
 (:attr:`DepthCalibration.worse_than_factory`), so a caller can keep the factory values.
 
@@ -39,7 +42,8 @@ from calibrate.camera import invert_pose, project, rotation_angle_deg
 from calibrate.depth_bias import DepthBias, board_outline
 from capture.device import FactoryCalibration, Intrinsics
 
-__all__ = ["DepthCalibration", "FACTORY_STD", "RECOMMENDED_VIEWS", "ir_to_gray8", "detect_ir", "estimate_depth_calibration",
+__all__ = ["DepthCalibration", "FACTORY_STD", "RECOMMENDED_VIEWS", "ir_to_gray8", "detect_ir", "ir_guess", "color_pose",
+           "estimate_depth_calibration",
            "registration_metrics", "compare_registration", "format_depth_calibration", "PARAM_NAMES"]
 
 #: Names of the camera-level parameters, in the order of the internal parameter vector.
@@ -68,6 +72,7 @@ FACTORY_STD = {"f_rel": 0.003, "c_px": 1.5, "dist_rel": 0.02, "dist_floor_px": 0
 #: numerator on the Kinect's depth lens, so the views cannot separate them from k1–k3.
 _DIST_CANDIDATES = [4, 5, 6, 7, 8]
 _RADIAL = [4, 5, 8]                       # k1, k2, k3: the radial field's free terms, in order
+_TANGENTIAL = [6, 7]
 _RADII = (0.4, 0.7, 1.0)                  # where the field is judged, × the image corner's radius
 _OBSERVED = 1 / 3            # σ / factory σ at most this: the take observes the parameter
 _MIN_Z_SPAN_M = 0.5          # below this the bias scale is not separable from its offset
@@ -190,6 +195,24 @@ def detect_ir(board, ir: np.ndarray, *, upscale: int = 2, guess: tuple | None = 
     if guess is not None:
         found = _guided_corners(board, np.asarray(ir, np.float32), found, *guess)
     return found if len(found[0]) else None
+
+
+def ir_guess(factory: FactoryCalibration, color_from_board: np.ndarray) -> tuple:
+    """The ``guess`` of :func:`detect_ir` for a board at ``color_from_board`` (4×4, metres)."""
+    return factory.depth.K, factory.depth.dist, invert_pose(factory.depth_to_color) @ color_from_board
+
+
+def color_pose(board, color: Intrinsics, ids: np.ndarray, corners_px: np.ndarray) -> np.ndarray | None:
+    """Colour←board from one view's corners (``solvePnP``), or None for fewer than 6."""
+    if len(ids) < 6:
+        return None
+    ok, rvec, tvec = cv2.solvePnP(board.object_points(ids), np.asarray(corners_px, np.float64).reshape(-1, 1, 2),
+                                  color.K, color.dist)
+    if not ok:
+        return None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], np.ravel(tvec)
+    return T
 
 
 #: Guided corners: the sub-pixel window's half size as a fraction of the local square size
@@ -760,7 +783,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         scale = np.r_[prior[free_mask], board_scale if refine_boards else []]
         idx = np.r_[np.nonzero(free_mask)[0], _NP + np.arange(6 * len(frames)) if refine_boards else []].astype(int)
         # the radial terms' factory error is the field's (its modes below), whichever are kept
-        kidx = [j for j in np.nonzero(kept_mask)[0] if j not in _DIST or j in (6, 7)]
+        kidx = [j for j in np.nonzero(kept_mask)[0] if j not in _DIST or j in _TANGENTIAL]
 
         def fun_at(delta_idx, delta):
             qq = q.copy()
@@ -807,7 +830,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
     def radial_why(j, fs):
         i = int(np.argmax(fs / sig_rad))
         return (f"radial distortion field not observed by this take for {PARAM_NAMES[j]} (σ {fs[i]:.2f} px at "
-                f"{_RADII[i]:.0%} of the radius the IR corners reach > the factory's {sig_rad[i]:.2f} px)")
+                f"{_RADII[i]:.0%} of the radius the take's corners and depth reach > the factory's {sig_rad[i]:.2f} px)")
 
     prob, q, std_full, cov_g, res = solve(free, p0.copy(), sigma)
     # the noise levels (per residual kind, per view for depth and IR) come from the fit
@@ -982,8 +1005,8 @@ def _std_record(p: np.ndarray, s: np.ndarray, cov: np.ndarray, free_idx: np.ndar
 
 def registration_metrics(cal: FactoryCalibration, board, color_from_board: Mapping[Hashable, np.ndarray], *,
                          ir_corners: Mapping | None = None, depth: Mapping | None = None,
-                         bias: tuple[float, float] | None = None, max_pixels_per_view: int = 300,
-                         erode_px: int = 4, seed: int = 1) -> dict:
+                         bias: tuple[float, float] | None = None, fit_scale: bool = True,
+                         max_pixels_per_view: int = 300, erode_px: int = 4, seed: int = 1) -> dict:
     """How well a registration (depth lens + depth→colour) fits a take's views.
 
     ``plane_mm``: median distance, in the colour camera, of the board's raw depth pixels
@@ -991,7 +1014,8 @@ def registration_metrics(cal: FactoryCalibration, board, color_from_board: Mappi
     plane of the colour pose — what a registered depth image's error on the board is.
     ``ir_px``: median reprojection error of the board corners in the IR image. ``bias``: (scale,
     offset_mm) to remove; None fits the best one for this registration, so a factory
-    registration is not blamed for a bias it never claimed to know.
+    registration is not blamed for a bias it never claimed to know (its offset alone, scale 1,
+    when not ``fit_scale``: a take whose depth spans too little to separate them).
     """
     outline = board_outline(board.object_points())
     T_dc = invert_pose(cal.depth_to_color)
@@ -1027,13 +1051,14 @@ def registration_metrics(cal: FactoryCalibration, board, color_from_board: Mappi
         if bias is None:
             z = np.concatenate([s[2] for s in samples])
             m = np.concatenate([s[1] for s in samples])
-            A = np.c_[z, np.ones_like(z)]
+            A = np.c_[z, np.ones_like(z)] if fit_scale else np.ones((z.size, 1))
+            y = m if fit_scale else m - z
             w = np.ones_like(z)
             for _ in range(10):                     # Cauchy-weighted line fit
-                coef = np.linalg.lstsq(A * w[:, None], m * w, rcond=None)[0]
-                r = m - A @ coef
+                coef = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
+                r = y - A @ coef
                 w = np.sqrt(1 / (1 + (r / (3 * max(_mad(r), 1e-4))) ** 2))
-            s_, o_ = float(coef[0]), float(coef[1])
+            s_, o_ = (float(coef[0]), float(coef[1])) if fit_scale else (1.0, float(coef[0]))
         else:
             s_, o_ = bias[0], bias[1] * 1e-3
         dists = []
@@ -1052,7 +1077,8 @@ def compare_registration(rec: DepthCalibration, board, color_from_board, *, ir_c
     """Factory against calibrated :func:`registration_metrics` on the same views; flags the
     calibration when it is worse on any metric by more than ``tolerance`` (relative) plus the
     metric's resolution (0.05 mm, 0.01 px)."""
-    fac = registration_metrics(rec.factory, board, color_from_board, ir_corners=ir_corners, depth=depth, **kw)
+    fac = registration_metrics(rec.factory, board, color_from_board, ir_corners=ir_corners, depth=depth,
+                               fit_scale=rec.scale_fitted, **kw)
     cal = registration_metrics(rec.calibration(), board, color_from_board, ir_corners=ir_corners, depth=depth,
                                bias=(rec.scale, rec.offset_mm) if rec.n_plane_views else None, **kw)
     worse = []

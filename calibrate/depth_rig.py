@@ -13,9 +13,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from calibrate.camera import invert_pose
 from calibrate.depth_camera import (PARAM_NAMES, DepthCalibration, detect_ir, estimate_depth_calibration,
-                                    format_depth_calibration)
+                                    format_depth_calibration, ir_guess)
 from capture.device import DepthGeometry
 
 __all__ = ["session_depth_calibration", "keep_factory", "calibration_entry", "format_session_depth"]
@@ -83,8 +82,7 @@ def session_depth_calibration(ses, result, board, color_obs: Mapping, *, max_vie
             if read_ir is not None:
                 img = read_ir(cam, f)
                 if img is not None:
-                    guess = (cal.depth.K, cal.depth.dist, invert_pose(cal.depth_to_color) @ poses[f])
-                    found = detect_ir(board, img, guess=guess)
+                    found = detect_ir(board, img, guess=ir_guess(cal, poses[f]))
                     if found is not None:
                         ir[f] = found
         if read_ir is not None:

@@ -165,7 +165,8 @@ class CalibrationPanel(QWidget):
             self.watcher.stop()
         self.observations = Observations(names)
         self.watcher = BoardWatcher(self.feed, self.board, self.observations,
-                                    min_corners=self.rig_config.min_corners)
+                                    min_corners=self.rig_config.min_corners,
+                                    factory={c.name: c.factory for c in info.cameras})
         self.watcher.collecting = self.collect_check.isChecked()
         self.view_needs = ViewNeeds(self.board, {c.name: c.factory.color for c in info.cameras},
                                     min_views_for_intrinsics=self.rig_config.min_views_for_intrinsics)

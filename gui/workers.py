@@ -506,8 +506,9 @@ class BoardWatcher:
     """
 
     def __init__(self, feed: LiveFeed, board, observations: Observations, *, min_corners: int = 6,
-                 min_motion_px: float = 10.0, display_reduce: int = 4):
+                 min_motion_px: float = 10.0, display_reduce: int = 4, factory: dict | None = None):
         self.feed = feed
+        self.factory = factory or {}    # camera → FactoryCalibration: where to seek a far board in IR
         self.board = board
         self.observations = observations
         self.min_corners = min_corners
@@ -576,7 +577,7 @@ class BoardWatcher:
                 if d is not None and len(d.ids) >= self.min_corners:
                     found[cam] = (d.ids, d.corners)
                     shown[cam] = BoardView(small, 1 / r, d.corners, d.ids)
-                    if ir is not None and self._board_in_ir(ir):
+                    if ir is not None and self._board_in_ir(cam, ir, d):
                         ir_seen.add(cam)
                 else:
                     shown[cam] = BoardView(small, 1 / r, np.zeros((0, 2)), np.zeros(0, int))
@@ -592,14 +593,18 @@ class BoardWatcher:
             if keep:
                 self.observations.add(found, ir_seen)
 
-    def _board_in_ir(self, ir: np.ndarray) -> bool:
-        from calibrate.depth_camera import detect_ir     # the detector the calibration itself uses
+    def _board_in_ir(self, cam: str, ir: np.ndarray, d) -> bool:
+        # the detector the calibration itself uses, guided where the factory calibration puts
+        # the board seen in colour: a far board's markers cannot be read in IR
+        from calibrate.depth_camera import color_pose, detect_ir, ir_guess
 
+        fac = self.factory.get(cam)
+        T = color_pose(self.board, fac.color, d.ids, d.corners) if fac is not None else None
         try:
-            d = detect_ir(self.board, ir)
+            found = detect_ir(self.board, ir, guess=ir_guess(fac, T) if T is not None else None)
         except ValueError:
             return False
-        return d is not None and len(d[0]) >= self.min_corners
+        return found is not None and len(found[0]) >= self.min_corners
 
     def _already_kept(self, found: dict) -> bool:
         for prev in self._kept:

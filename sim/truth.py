@@ -11,7 +11,7 @@ from calibrate.camera import invert_pose, project, rotation_angle_deg
 from capture.device import Intrinsics
 
 __all__ = ["calibration_errors", "truth_calibration", "alignment_errors", "truth_mesh", "lens_errors",
-           "registration_surface_error_mm", "lens_of"]
+           "registration_surface_error_mm", "lens_of", "transform_error"]
 
 
 def calibration_errors(calibration_json: Path, sim_session: Path) -> dict[str, dict[str, float]]:
@@ -98,7 +98,8 @@ def _lens_error(est: dict, true: dict) -> dict[str, float]:
             "cx_px": float(K[0, 2] - Kt[0, 2]), "cy_px": float(K[1, 2] - Kt[1, 2])}
 
 
-def _transform_error(est, true) -> dict[str, float]:
+def transform_error(est, true) -> dict[str, float]:
+    """How far a 4×4 rigid transform is from the true one: rotation ``deg`` and translation ``mm``."""
     D = invert_pose(np.asarray(true)) @ np.asarray(est)
     return {"deg": rotation_angle_deg(D[:3, :3]), "mm": float(np.linalg.norm(D[:3, 3]) * 1e3)}
 
@@ -115,14 +116,14 @@ def lens_errors(sim_session: Path, calibration_json: Path | None = None) -> dict
     for t in truth:
         f = t["factory"]
         row = {"factory": {"color": _lens_error(f["color"], t["color"]), "depth": _lens_error(f["depth"], t["depth"]),
-                           "depth_to_color": _transform_error(f["depth_to_color"], t["depth_to_color"])}}
+                           "depth_to_color": transform_error(f["depth_to_color"], t["depth_to_color"])}}
         c = cal.get(t["name"])
         if c is not None:
             row["calibrated"] = {"color": _lens_error(c, t["color"])}
             if "depth" in c:
                 row["calibrated"]["depth"] = _lens_error(c["depth"], t["depth"])
             if "depth_to_color" in c:
-                row["calibrated"]["depth_to_color"] = _transform_error(c["depth_to_color"], t["depth_to_color"])
+                row["calibrated"]["depth_to_color"] = transform_error(c["depth_to_color"], t["depth_to_color"])
         out[t["name"]] = row
     return out
 

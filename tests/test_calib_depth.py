@@ -271,6 +271,8 @@ def test_few_parallel_views_warn_and_keep_what_they_cannot_observe():
     assert "only 3 IR views" in text and "nearly parallel" in text
     assert rec.views_needed == RECOMMENDED_VIEWS["ir"] - 3
     assert "scale" in rec.kept_factory and rec.scale == 1.0 and not rec.scale_fitted
+    # the factory registration's bias, what keep_factory would write, keeps scale 1 as well
+    assert rec.check["factory"]["bias"][0] == 1.0
     fac = _factory()
     kept = set(rec.kept_factory)
     assert kept & {"k1", "k2", "p1", "p2", "k3"}
