@@ -77,8 +77,11 @@ _RADII = (0.4, 0.7, 1.0)                  # where the field is judged, × the im
 _OBSERVED = 1 / 3            # σ / factory σ at most this: the take observes the parameter
 _MIN_Z_SPAN_M = 0.5          # below this the bias scale is not separable from its offset
 _MIN_TILT_SPREAD_DEG = 20.0
-#: Board views per camera that reach the targets (measured: ``bench/accuracy_depth.py length``).
-RECOMMENDED_VIEWS = {"ir": 18, "planes": 24}
+#: Board views per camera that reach the targets: with IR, depth→colour's (0.05° / 1 mm) from 18
+#: on the independent generator (``bench/accuracy_depth.py length``), and the registered
+#: depth's (0.3 mm above a perfect registration, which also carries the colour lens's error)
+#: from 35 on the simulator's take (``bench/accuracy_take_length.py``, 96 framesets).
+RECOMMENDED_VIEWS = {"ir": 35, "planes": 24}
 
 
 @dataclass

@@ -16,7 +16,7 @@ import numpy as np
 
 DEMO_FRAMES = 6
 DEMO_SEED = 0
-DEMO_CALIB_FRAMES = 72
+DEMO_CALIB_FRAMES = 96
 
 
 def _complete(session: Path, sequence: str, frames: int, seed: int) -> bool:
@@ -159,7 +159,8 @@ def align_rig(out: Path, capture: Path, calibration: Path) -> Path:
 
     align_dir = out / "align"
     mesh = capture / "photogrammetry" / "lab" / "lab.obj"
-    if not (align_dir / "align.json").exists():
+    done = align_dir / "align.json"
+    if not (done.exists() and done.stat().st_mtime > (calibration / "calibration.json").stat().st_mtime):
         if align_main(["apriltag", str(capture), "--mesh", str(mesh), "--calibration", str(calibration / "calibration.json"),
                        "--tag-size", "0.3", "--corners", "both", "--out", str(align_dir)]) != 0:
             raise SystemExit("alignment failed")
