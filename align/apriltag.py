@@ -96,6 +96,7 @@ class AlignResult:
 def session_views(session, calibration: dict, *, frames: int, depth_bias: bool = True) -> list[CameraView]:
     """``frames`` evenly spread camera-frames of every camera, as the tag stage reads them."""
     from calibrate.depth_bias import apply_depth_bias, calibration_depth_bias
+    from capture.session import depth_relpath
     Ks = session.rgbd_intrinsics()
     biases = calibration_depth_bias(calibration) if depth_bias else {}
     views = []
@@ -107,10 +108,9 @@ def session_views(session, calibration: dict, *, frames: int, depth_bias: bool =
         bias = biases.get(cam)
         for n in pick:
             grey = cv2.cvtColor(session.read_rgb(cam, n), cv2.COLOR_BGR2GRAY)
-            try:
-                depth = session.read_depth(cam, n)
-            except (OSError, ValueError):
-                depth = None
+            # No depth PNG makes a colour-only view; one that is there but broken is an error.
+            has_depth = (session.root / depth_relpath(cam, n)).is_file()
+            depth = session.read_depth(cam, n) if has_depth else None
             if depth is not None and bias is not None:
                 depth = apply_depth_bias(depth, *bias)
             views.append(CameraView(cam, n, grey, depth, Ks[cam]))

@@ -283,6 +283,7 @@ def session_depth_bias(session, result, board_points: np.ndarray, *, max_views: 
     the K used. Cameras with no depth at the board instants are left out. At most ``max_views``
     instants per camera are read, spread evenly.
     """
+    from capture.session import depth_relpath
     out: dict[str, DepthBias] = {}
     for cam in result.names:
         if cam not in session.cameras:
@@ -293,10 +294,9 @@ def session_depth_bias(session, result, board_points: np.ndarray, *, max_views: 
             frames = [frames[i] for i in np.linspace(0, len(frames) - 1, max_views).round().astype(int)]
         depth = {}
         for f in frames:
-            try:
+            # A frame without a depth PNG is skipped; a broken one is an error, not "no depth".
+            if (session.root / depth_relpath(cam, f)).is_file():
                 depth[f] = session.read_depth(cam, f)
-            except (OSError, ValueError):
-                continue                                  # no depth PNG for this frame
         if depth:
             out[cam] = depth_bias_from_rig(result, cam, depth, session.cameras[cam].optimal.K, board_points, **kw)
     return out

@@ -27,12 +27,19 @@ def _camera_index(name: str, where: object) -> int:
 def _atomic_write_bytes(path: Path, data: bytes, *, fsync: bool) -> None:
     # Rename is atomic on POSIX, so a reader (or the journal) never sees a partial file.
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        if fsync:
-            os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.filename is not None:
+            raise
+        # A write or fsync on a full disk names no file: name the one being written.
+        raise type(e)(e.errno, e.strerror, str(path)) from e
 
 
 def load_json(path: Path) -> object:

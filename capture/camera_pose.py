@@ -25,6 +25,7 @@ import numpy as np
 
 from capture._io import SessionError, _atomic_write_bytes, _camera_index, load_json
 from capture.device import Intrinsics
+from capture.integrity import check_camera_matrix, check_finite, check_rigid, load_npy
 
 __all__ = ["CameraPose", "write_camera_pose", "read_camera_pose", "CONFIG_SCALE"]
 
@@ -254,8 +255,12 @@ def read_camera_pose(camera_pose_dir: str | os.PathLike, *, scene: str | None = 
                 for key in _DIST_KEYS]
         w, h = (int(s) for s in sizes[k])
         serials.append(serial)
-        intrinsics.append(Intrinsics(w, h, _K_matrix(*(v * factor for v in raw)), np.array(dist)))
-        optimal.append(Intrinsics(w, h, _K_matrix(*(v * factor for v in raw_opt)), np.zeros(8)))
+        K = check_camera_matrix(_K_matrix(*(v * factor for v in raw)), (w, h), f"{config_path}: {where}.intrinsics")
+        K_opt = check_camera_matrix(_K_matrix(*(v * factor for v in raw_opt)), (w, h),
+                                    f"{config_path}: {where}.optimal_intrinsics")
+        check_finite(dist, None, f"{config_path}: {where}.distortion")
+        intrinsics.append(Intrinsics(w, h, K, np.array(dist)))
+        optimal.append(Intrinsics(w, h, K_opt, np.zeros(8)))
 
     extrinsics_path = camera_pose_dir / "extrinsics" / f"extrinsics_{scene}.npy"
     poses = _read_extrinsics(extrinsics_path, n) if extrinsics_path.exists() else None
@@ -263,22 +268,16 @@ def read_camera_pose(camera_pose_dir: str | os.PathLike, *, scene: str | None = 
 
 
 def _read_extrinsics(path: Path, n_cameras: int) -> np.ndarray:
-    try:
-        poses = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as e:
-        raise SessionError(f"{path}: not a readable .npy file ({e})") from None
+    poses = load_npy(path, "extrinsics")
     if poses.ndim != 3 or poses.shape[1:] != (4, 4):
         raise SessionError(f"{path}: shape {poses.shape}, expected (N, 4, 4) world→camera poses")
     if poses.shape[0] != n_cameras:
         raise SessionError(f"{path}: {poses.shape[0]} poses for {n_cameras} cameras")
     if not np.issubdtype(poses.dtype, np.floating):
         raise SessionError(f"{path}: dtype {poses.dtype}, expected float poses")
-    poses = poses.astype(np.float64)
-    if not np.all(np.isfinite(poses)):
-        raise SessionError(f"{path}: poses contain NaN or infinity")
-    if not np.allclose(poses[:, 3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise SessionError(f"{path}: last row of each pose must be [0, 0, 0, 1]")
-    return poses
+    for k, T in enumerate(poses):
+        check_rigid(T, f"{path}: pose {k}")
+    return poses.astype(np.float64)
 
 
 def _peek_camera_count(config_path: Path) -> int:

@@ -5,6 +5,7 @@ import argparse
 import json
 import sys
 
+from ._io import SessionError
 from .cliutil import run
 
 
@@ -17,6 +18,8 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("session")
     i.add_argument("--camera-pose", default=None, help="camera_pose folder (for a published scene)")
     i.add_argument("--scene", default=None, help="which scene's camera files, when there are several")
+    i.add_argument("--deep", action="store_true",
+                   help="also decode every spool and rgbd/ file and check every journal camera (slow)")
 
     r = sub.add_parser("record", help="record a session at line rate (MJPEG colour + raw depth spool, journal)",
                        description="Record framesets from the rig into a new session: the colour camera's MJPEG "
@@ -38,8 +41,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     v = sub.add_parser("recover", help="make a crashed recording consistent and finalizable",
-                       description="After a crash (kill -9, power loss) during record: cut a partial journal "
-                                   "line, remove partial spool files, verify every journaled file, mark the "
+                       description="After a crash (kill -9, power loss) during record, or a damaged journal: "
+                                   "cut a partial journal line, move garbled lines to frames.jsonl.damaged, "
+                                   "remove partial spool files, give back a journal line to every frameset "
+                                   "whose spool files are whole, verify every journaled file, mark the "
                                    "session recorded. Idempotent.")
     v.add_argument("session")
 
@@ -78,18 +83,18 @@ def _parser() -> argparse.ArgumentParser:
 def _rig(args):
     if args.rig == "sim":
         if not args.source:
-            raise ValueError("--rig sim needs --source SESSION (a session to replay, e.g. from station-sim make)")
+            raise SessionError("--rig sim needs --source SESSION (a session to replay, e.g. from station-sim make)")
         from sim.replay import ReplayRig, parse_fault
         from .session import open_session
         source = open_session(args.source)
         if args.ir and not any(source.spool_ir_frames(c) for c in source.camera_names):
-            raise ValueError(f"{args.source}: --ir, but this session has no IR frames to replay "
+            raise SessionError(f"{args.source}: --ir, but this session has no IR frames to replay "
                              "(make one with `station-sim make … --ir`)")
         fps = source.rig.fps if source.rig is not None else 30.0
         return ReplayRig(args.source, realtime=True, length=max(1, round(args.seconds * fps)),
                          faults=[parse_fault(f) for f in args.fault])
     if args.fault:
-        raise ValueError("--fault is for --rig sim")
+        raise SessionError("--fault is for --rig sim")
     from .kinect import rig_from_config
     return rig_from_config(args.config)
 
@@ -108,24 +113,35 @@ def _record(args) -> int:
     return 0
 
 
+def _report(command: str, problems: list[str]) -> int:
+    """Partial failures: one stderr line each, and exit status 2 when there are any."""
+    for p in problems:
+        print(f"station-capture {command}: {p}", file=sys.stderr)
+    return 2 if problems else 0
+
+
 def _recover(args) -> int:
     from .record import recover
     res = recover(args.session)
     print(json.dumps({"session": str(res.session), "framesets": res.framesets, "camera_frames": res.camera_frames,
                       "removed_partial_files": res.removed_partial_files,
-                      "journal_truncated": res.journal_truncated, "unreadable": res.unreadable}, indent=1))
-    return 1 if res.unreadable else 0
+                      "journal_truncated": res.journal_truncated, "damaged_lines": res.damaged_lines,
+                      "rejournaled": res.rejournaled, "unreadable": res.unreadable,
+                      "problems": res.problems}, indent=1))
+    return _report("recover", res.unreadable + res.problems)
 
 
 def _finalize(args) -> int:
     from .finalize import finalize
     if args.calibration is not None and args.factory:
-        raise ValueError("finalize: --calibration and --factory exclude each other")
+        raise SessionError("finalize: --calibration and --factory exclude each other")
     res = finalize(args.session, workers=args.workers, drop_spool=args.drop_spool,
                    png_compression=args.png_compression, progress=not args.quiet,
                    calibration=args.calibration, factory=args.factory)
     for note in res.notes:
         print(f"station-capture finalize: {note}", file=sys.stderr)
+    for m in res.missing:
+        print(f"station-capture finalize: {m.camera} frame {m.n} not written: {m.why}", file=sys.stderr)
     print(json.dumps({"session": str(res.session), "framesets": res.framesets, "written": res.written,
                       "skipped": res.skipped, "missing": [m.to_dict() for m in res.missing],
                       "finalized": res.finalized, "spool_dropped": res.spool_dropped,
@@ -134,7 +150,10 @@ def _finalize(args) -> int:
                       "written_per_camera": res.written_per_camera, "notes": res.notes,
                       "seconds": round(res.elapsed_s, 2), "framesets_per_s": round(res.framesets_per_s, 2)},
                      indent=1))
-    return 0 if res.finalized else 1
+    if not res.finalized:
+        print(f"station-capture finalize: {len(res.missing)} camera-frame(s) not written; the session stays "
+              "'recorded' (docs/reliability.md says what to do for each reason)", file=sys.stderr)
+    return 0 if res.finalized else 2
 
 
 def _import_mkv(args) -> int:
@@ -153,6 +172,12 @@ def _info(args) -> int:
     from .session import open_session
     s = open_session(args.session, camera_pose_dir=args.camera_pose, scene=args.scene)
     journal = s.journal() if s.manifest is not None else []
+    problems = []
+    if s.manifest is not None:
+        from .reconcile import account, deep_problems
+        problems += account(s).problems
+        if args.deep:
+            problems += deep_problems(s)
     summary = {
         "session": str(s.root), "name": s.name, "station_session": s.manifest is not None,
         "state": (s.manifest or {}).get("state"), "cameras": {}, "framesets_journaled": len(journal),
@@ -164,9 +189,10 @@ def _info(args) -> int:
                                    "ir_frames": len(s.spool_ir_frames(cam)),
                                    "calibration": str(c.source), "posed": c.world_to_camera is not None,
                                    "fx_px": round(float(c.optimal.K[0, 0]), 3)}
+    summary["problems"] = problems
     json.dump(summary, sys.stdout, indent=1)
     print()
-    return 0
+    return _report("info", problems)
 
 
 def main(argv: list[str] | None = None) -> int:

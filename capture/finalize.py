@@ -63,6 +63,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import shutil
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -76,8 +77,10 @@ from capture.device import Intrinsics
 from capture.finalize_calibration import (CameraGeometry, calibration_geometry, factory_geometry,
                                           geometry_digest)
 from capture.register import register_depth, undistort_color
-from capture.session import (JOURNAL_NAME, MANIFEST_NAME, Session, _jpeg_problem,
-                             _package_version, depth_relpath, open_session, rgb_relpath)
+from capture.integrity import decode_jpeg, png_problem
+from capture.reconcile import account
+from capture.session import (JOURNAL_NAME, MANIFEST_NAME, Session, _package_version, depth_relpath,
+                             open_session, rgb_relpath)
 
 __all__ = ["finalize", "FinalizeResult", "MissingFrame", "FINALIZE_NAME", "DEFAULT_PNG"]
 
@@ -98,8 +101,9 @@ _FILTERS = {"NONE": cv2.IMWRITE_PNG_FILTER_NONE, "SUB": cv2.IMWRITE_PNG_FILTER_S
             "UP": cv2.IMWRITE_PNG_FILTER_UP, "AVG": cv2.IMWRITE_PNG_FILTER_AVG,
             "PAETH": cv2.IMWRITE_PNG_FILTER_PAETH}
 _REGISTER = {"max_gap_mm": 50.0, "max_gap_rel": 0.03}   # register_depth's defaults, recorded
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+#: Upper bounds of a PNG's bytes per pixel (1080p, facts.md "PNG encoding": level 0 RGB
+#: 6.2 MB and depth 4.1 MB, level 1 RGB 3.6 MB and depth 1.5 MB), for the free-space check.
+_PNG_BYTES_PER_PX = {"rgb": (3.0, 1.8), "depth": (2.0, 0.75)}
 
 
 @dataclass(frozen=True)
@@ -258,7 +262,9 @@ def _finalize_one(task: tuple[str, int, tuple[str, ...]]) -> tuple[str, int, str
         return cam, n, _W["init_error"]
     try:
         return cam, n, _make_frame(cam, n, kinds)
-    except (SessionError, ValueError, OSError, cv2.error) as e:
+    except SessionError as e:
+        return cam, n, str(e)
+    except (OSError, cv2.error) as e:
         return cam, n, f"{type(e).__name__}: {e}"
 
 
@@ -274,11 +280,7 @@ def _make_frame(cam: str, n: int, kinds: tuple[str, ...] = ("rgb", "depth")) -> 
     if depth is None:
         return "no depth in the spool"
     if isinstance(color, bytes):
-        if why := _jpeg_problem(color):
-            return why
-        img = cv2.imdecode(np.frombuffer(color, np.uint8), cv2.IMREAD_COLOR)
-        if img is None:
-            return "colour JPEG could not be decoded"
+        img = decode_jpeg(color, str(root / "spool" / cam / f"{n}_color.jpg"))
     else:
         img = color
     if img.shape[:2] != (g.lens.height_px, g.lens.width_px):
@@ -320,20 +322,15 @@ def _verify_one(task: tuple[str, int, int, int]) -> tuple[str, int, str | None]:
 # --------------------------------------------------------------------------------------------
 
 def _png_complete(path: Path, w: int, h: int, bit_depth: int, color_type: int) -> bool:
-    """Whether ``path`` looks like a whole PNG of the expected size and type (no decode)."""
+    """Whether ``path`` is a whole PNG (every chunk's CRC, IEND last) of the expected size and
+    type; read, not decoded."""
     try:
-        size = path.stat().st_size
-        if size < 8 + 25 + 12:
-            return False
-        with open(path, "rb") as f:
-            head = f.read(26)
-            f.seek(size - 12)
-            tail = f.read(12)
+        data = path.read_bytes()
     except OSError:
         return False
-    return (head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR"
-            and int.from_bytes(head[16:20], "big") == w and int.from_bytes(head[20:24], "big") == h
-            and head[24] == bit_depth and head[25] == color_type and tail == _IEND)
+    return (png_problem(data) is None and data[12:16] == b"IHDR"
+            and int.from_bytes(data[16:20], "big") == w and int.from_bytes(data[20:24], "big") == h
+            and data[24] == bit_depth and data[25] == color_type)
 
 
 def _incomplete(root: Path, cam: str, n: int, w: int, h: int) -> tuple[str, ...]:
@@ -415,6 +412,32 @@ def _plan(session: Session) -> tuple[list[dict], list[tuple[str, int, str | None
                        if not files.get(kind) or not (session.root / files[kind]).is_file()]
             usable.append((cam, n, "spool file missing: " + ", ".join(lacking) if lacking else None))
     return journal, usable, unusable, absent
+
+
+def _unaccounted(session: Session) -> tuple[list[MissingFrame], list[str]]:
+    """Framesets that session.json or the spool know of and the journal does not (a deleted or
+    garbled line): each camera of them missing, so the session is not called finalized."""
+    acc = account(session)
+    out = []
+    for n, files in acc.unjournaled.items():
+        for cam in sorted({rel.split("/")[1] for rel in files}, key=lambda c: _camera_index(c, "spool")):
+            out.append(MissingFrame(cam, n, "not in frames.jsonl though its spool files are: "
+                                            "run `station-capture recover`"))
+    for n in acc.lost:
+        out += [MissingFrame(cam, n, "frameset lost: no journal line, no spool files") for cam in session.camera_names]
+    return out, acc.problems
+
+
+def _check_free_space(root: Path, make: list, sizes: dict, png: dict) -> None:
+    """Refuse to start when the PNGs to write would not fit (a full disk half-way is worse)."""
+    need = 0.0
+    for cam, n, kinds in make:
+        w, h = sizes[cam]
+        need += w * h * sum(_PNG_BYTES_PER_PX[k][png[k]["compression"] > 0] for k in kinds)
+    free = shutil.disk_usage(root).free
+    if need > free:
+        raise SessionError(f"{root}: finalizing {len(make)} camera-frame(s) needs about {need / 1e9:.2f} GB "
+                           f"and only {free / 1e9:.2f} GB are free (free space, or finalize fewer frames)")
 
 
 def _key(cam: str, n: int) -> tuple[int, int]:
@@ -626,6 +649,8 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
     old_digests = _previous_camera_digests(previous)
     changed = [c for c in session.camera_names if old_digests.get(c) != cam_digests[c]]
     journal, usable, unusable, absent = _plan(session)
+    unaccounted, problems = _unaccounted(session)
+    notes += problems
     journaled = sorted([(c, n) for c, n, _ in usable] + [(m.camera, m.n) for m in unusable],
                        key=lambda f: _key(*f))
     if changed:
@@ -638,6 +663,9 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
         _remove_stale(root, [(c, n) for c, n, why in usable if why is None and c in changed])
     for tmp in root.glob("rgbd/*/*/.*.tmp"):
         tmp.unlink()            # partial PNGs of an interrupted run
+    for cam in session.camera_names:   # rgbd/ may have been deleted to regenerate it
+        for sub in ("rgb", "trans_depth"):
+            (root / "rgbd" / cam / sub).mkdir(parents=True, exist_ok=True)
 
     cal_record = None
     if cal_path is not None:
@@ -648,7 +676,7 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
         sources = {c: cal_record["path"] for c in session.camera_names}
         _update_manifest(root, calibration=cal_record)
     sizes = {c: geometry[c].size for c in session.camera_names}
-    skipped, make, missing = 0, [], list(unusable)
+    skipped, make, missing = 0, [], list(unusable) + unaccounted
     for cam, n, spool_why in usable:
         kinds = _incomplete(root, cam, n, *sizes[cam]) if cam not in changed else ("rgb", "depth")
         if not kinds:
@@ -668,6 +696,7 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
         "software": {"station": _package_version(), "opencv": cv2.__version__, "numpy": np.__version__},
         "framesets": len(journal), "camera_frames": len(journaled),
     })
+    _check_free_space(root, make, sizes, png)
     _write_json(state_path, record)
 
     jobs = max(len(make), len(journaled) if drop_spool else 0, 1)
@@ -712,7 +741,7 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
 
     record.update({
         "state": "complete" if complete else "incomplete",
-        "written": len(journaled) - len(missing),
+        "written": len(journaled) - len(missing) + len(unaccounted),
         "missing": [m.to_dict() for m in missing],
         "absent_at_capture": [m.to_dict() for m in _sorted_missing(absent)],
         "spool_dropped": dropped or bool(previous and not changed and previous.get("spool_dropped")),

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from capture._io import SessionError, load_json
+from capture.integrity import check_camera_matrix, check_finite, check_rigid
 from capture.device import FactoryCalibration, Intrinsics
 
 __all__ = ["CameraGeometry", "factory_geometry", "calibration_geometry", "geometry_digest",
@@ -99,15 +100,7 @@ def geometry_digest(geometry: dict[str, CameraGeometry]) -> str:
 # --------------------------------------------------------------------------------------------
 
 def _array(value, shape: tuple[int, ...] | None, path: Path, where: str) -> np.ndarray:
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise SessionError(f"{path}: {where} is not an array of numbers") from None
-    if shape is not None and a.shape != shape:
-        raise SessionError(f"{path}: {where} must be {'×'.join(map(str, shape))}, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise SessionError(f"{path}: {where} holds NaN or infinity")
-    return a
+    return check_finite(value, shape, f"{path}: {where}")
 
 
 def _size(value, path: Path, where: str) -> tuple[int, int]:
@@ -122,7 +115,7 @@ def _lens(entry: dict, path: Path, where: str) -> Intrinsics:
         if key not in entry:
             raise SessionError(f"{path}: missing key {where}.{key}")
     w, h = _size(entry["image_size"], path, f"{where}.image_size")
-    K = _pinhole(entry["K"], path, f"{where}.K")
+    K = _pinhole(entry["K"], path, f"{where}.K", (w, h))
     dist = _array(entry["dist"], None, path, f"{where}.dist").ravel()
     if dist.size not in _DIST_SIZES:
         raise SessionError(f"{path}: {where}.dist has {dist.size} coefficients (OpenCV takes "
@@ -130,21 +123,12 @@ def _lens(entry: dict, path: Path, where: str) -> Intrinsics:
     return Intrinsics(w, h, K, dist)
 
 
-def _pinhole(value, path: Path, where: str) -> np.ndarray:
-    K = _array(value, (3, 3), path, where)
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
-        raise SessionError(f"{path}: {where} is not a camera matrix (fx, fy > 0, last row 0 0 1)")
-    return K
+def _pinhole(value, path: Path, where: str, size_px: tuple[int, int] | None = None) -> np.ndarray:
+    return check_camera_matrix(value, size_px, f"{path}: {where}")
 
 
 def _rigid(value, path: Path, where: str) -> np.ndarray:
-    T = _array(value, (4, 4), path, where)
-    R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) \
-            or np.linalg.det(R) < 0:
-        raise SessionError(f"{path}: {where} is not a rigid transform (rotation, translation in metres, "
-                           "last row 0 0 0 1)")
-    return T
+    return check_rigid(value, f"{path}: {where}")
 
 
 def _entries(doc, path: Path, session) -> dict[str, dict]:
@@ -190,7 +174,7 @@ def calibration_geometry(path: str | Path, session, rgbd_now: dict[str, CameraGe
                                f"session recorded {factory.color.width_px}×{factory.color.height_px} px")
         if "K_optimal" not in c:
             raise SessionError(f"{path}: missing key {where}.K_optimal")
-        K_opt = _pinhole(c["K_optimal"], path, f"{where}.K_optimal")
+        K_opt = _pinhole(c["K_optimal"], path, f"{where}.K_optimal", lens.size)
         pose = c.get("world_to_camera")
         pose = None if pose is None else _rigid(pose, path, f"{where}.world_to_camera")
         # "factory" (the unit's own values, copied) or what measured them: "ir", "planes", …

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from .device import FrameSet, Rig, RigInfo
 from .health import check_sync
+from ._io import SessionError
 from .session import SessionWriter, _read_journal, _read_manifest, _rig_from_manifest, open_session
 
 __all__ = ["record", "recover", "RecordResult", "RecoverResult", "planned_bytes", "DiskFull",
@@ -215,12 +216,22 @@ class RecoverResult:
     unreadable: list[str]
     removed_partial_files: int
     journal_truncated: bool
+    damaged_lines: list[str] = field(default_factory=list)
+    rejournaled: list[int] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
 
 
 def recover(session_dir) -> RecoverResult:
-    """Make a crashed recording consistent: cut a partial last journal line, remove spool
-    files no journal line refers to (partial temp files), verify every journaled spool file,
-    and mark the session "recorded". Idempotent."""
+    """Make a crashed or damaged recording consistent: cut a partial last journal line, move
+    lines that are not frameset records to ``frames.jsonl.damaged``, remove spool files no
+    journal line refers to (partial temp files), give every frameset the spool or session.json
+    knows of and the journal does not a journal line (its cameras whose spool files are whole;
+    the others, and framesets with nothing left, listed as missing with why), verify every
+    journaled spool file, and mark the session "recorded". Idempotent.
+
+    ``problems`` says what was found damaged or lost (the command prints them and exits 2);
+    ``unreadable`` the journaled spool files that do not read."""
+    from .reconcile import account, quarantine_bad_lines, rejournal
     root = Path(session_dir)
     manifest_path = root / "session.json"
     manifest = _read_manifest(manifest_path)
@@ -229,9 +240,22 @@ def recover(session_dir) -> RecoverResult:
     raw = journal_path.read_bytes() if journal_path.exists() else b""
     truncated = bool(raw) and not raw.endswith(b"\n")
     n_tmp = len(list(root.glob("spool/*/.*.tmp")))
+    for tmp in root.glob("spool/*/.*.tmp"):
+        tmp.unlink()
+    damaged = quarantine_bad_lines(journal_path)
+    problems = [f"{journal_path}: moved to frames.jsonl.damaged: {d.split(': ', 1)[-1]}" for d in damaged]
+    session = open_session(root)
+    acc = account(session, live=False)
+    added, left_out = rejournal(session, acc)
+    problems += [p for p in acc.problems if "run `station-capture recover`" not in p]
+    problems += [f"frameset {n}: re-journaled from its spool files" for n in added if n in acc.unjournaled]
+    problems += left_out
+    counted = manifest.get("frames_journaled") if isinstance(manifest.get("frames_journaled"), int) else 0
     writer = SessionWriter(root, rig, name=manifest.get("name", root.name), scene=manifest.get("scene", "session"),
                            capture_settings=manifest.get("capture", {}), resume=True)
     writer.manifest.setdefault("stop_reason", "crashed during recording; recovered")
+    # Never count fewer framesets than the manifest did: that count is what shows one was lost.
+    writer._next_n = max(writer._next_n, counted + 1)
     writer.close()
     session = open_session(root)
     records = _read_journal(journal_path)
@@ -241,8 +265,8 @@ def recover(session_dir) -> RecoverResult:
             try:
                 color, depth = session.read_spool(cam, r["index"])
                 session.read_spool_ir(cam, r["index"])
-            except (OSError, ValueError) as e:
+            except SessionError as e:
                 unreadable.append(f"frameset {r['index']} {cam}: {e}")
                 continue
             n_frames += color is not None
-    return RecoverResult(root, len(records), n_frames, unreadable, n_tmp, truncated)
+    return RecoverResult(root, len(records), n_frames, unreadable, n_tmp, truncated, damaged, added, problems)

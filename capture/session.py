@@ -64,6 +64,7 @@ from capture.device import (CameraFrame, DepthGeometry, FrameSet, Intrinsics, Ri
 # SessionError and the camera_pose API live in their own modules; re-exported here.
 from capture._io import (_CAM_RE, SessionError, _atomic_write_bytes, _camera_index,
                          load_json)
+from capture.integrity import check_camera_matrix, check_finite, check_rigid, load_npy
 from capture.camera_pose import (CONFIG_SCALE, CameraPose, _config_paths, _peek_camera_count,
                                  _pick_scene, read_camera_pose, write_camera_pose)
 
@@ -189,6 +190,13 @@ def _rig_from_manifest(manifest: dict, path: Path) -> RigInfo:
         raise SessionError(f"{path}: rig is missing key {e.args[0]!r}") from None
     except (TypeError, ValueError) as e:
         raise SessionError(f"{path}: rig is malformed ({e})") from None
+    for c in rig.cameras:
+        where = f"{path}: rig camera {c.name} factory_calibration"
+        for kind in ("color", "depth"):
+            lens = getattr(c.factory, kind)
+            check_camera_matrix(lens.K, lens.size, f"{where}.{kind}.K")
+            check_finite(lens.dist, None, f"{where}.{kind}.dist")
+        check_rigid(c.factory.depth_to_color, f"{where}.depth_to_color")
     names = [c.name for c in rig.cameras]
     if not names or len(set(names)) != len(names):
         raise SessionError(f"{path}: rig camera names must be distinct and non-empty, got {names}")
@@ -246,10 +254,11 @@ def _read_calibration(path: Path, names: Sequence[str]) -> dict[str, SessionCame
             pose = None if pose is None else np.asarray(pose, dtype=np.float64)
         except (TypeError, ValueError) as e:
             raise SessionError(f"{path}: {where} has a malformed value ({e})") from None
-        if K.shape != (3, 3) or K_opt.shape != (3, 3):
-            raise SessionError(f"{path}: {where}.K and K_optimal must be 3×3")
-        if pose is not None and pose.shape != (4, 4):
-            raise SessionError(f"{path}: {where}.world_to_camera must be 4×4, got {pose.shape}")
+        K = check_camera_matrix(K, (w, h), f"{path}: {where}.K")
+        K_opt = check_camera_matrix(K_opt, (w, h), f"{path}: {where}.K_optimal")
+        check_finite(dist, None, f"{path}: {where}.dist")
+        if pose is not None:
+            pose = check_rigid(pose, f"{path}: {where}.world_to_camera")
         by_name[str(c["name"])] = SessionCamera(
             str(c["name"]), str(c["serial"]), Intrinsics(w, h, K, dist),
             Intrinsics(w, h, K_opt, np.zeros(8)), pose, str(path))
@@ -493,10 +502,7 @@ class Session:
             color = _imread(png)
         depth = None
         if depth_path.exists():
-            try:
-                depth = np.load(depth_path, allow_pickle=False)
-            except (OSError, ValueError, EOFError) as e:
-                raise SessionError(f"{depth_path}: not a readable .npy file ({e})") from None
+            depth = load_npy(depth_path, "depth")
             if depth.dtype != np.uint16 or depth.ndim != 2:
                 raise SessionError(f"{depth_path}: {depth.dtype} {depth.shape}, expected a 2-D "
                                    "uint16 depth image")
@@ -515,10 +521,7 @@ class Session:
             if self._ir_journaled(cam, int(n)):
                 raise SessionError(f"{path}: the journal lists this IR file but it is missing")
             return None
-        try:
-            ir = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as e:
-            raise SessionError(f"{path}: not a readable .npy file ({e})") from None
+        ir = load_npy(path, "IR")
         if ir.dtype != np.uint16 or ir.ndim != 2:
             raise SessionError(f"{path}: {ir.dtype} {ir.shape}, expected a 2-D uint16 IR image")
         if self.rig is not None:

@@ -43,6 +43,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     r.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="run frames as tasks of this Dask scheduler (workers must see the same files)")
+    r.add_argument("--allow-missing-cameras", action="store_true",
+                   help="make a frame without a camera whose input file is damaged (recorded in process.json) "
+                        "instead of failing the frame")
     r.add_argument("--no-progress", action="store_true")
     v = sub.add_parser("views", help="camera pose variants: original, shifted, interpolated, random",
                        description="Writes camera_pose/cam_views/<scene>/ with the SceneHub4D names, plus JSON.")
@@ -191,10 +194,13 @@ def _metrics(args):
 
 def open_from_args(args):
     """The session of a sub-command's arguments (the metrics ones have fewer options)."""
+    from .run import check_scene
     from .scene import open_scene
-    return open_scene(args.session, calibration=getattr(args, "calibration", None),
-                      camera_pose=getattr(args, "camera_pose", None), scene=getattr(args, "scene", None),
-                      depth_bias=not getattr(args, "no_depth_bias", False))
+    scene = open_scene(args.session, calibration=getattr(args, "calibration", None),
+                       camera_pose=getattr(args, "camera_pose", None), scene=getattr(args, "scene", None),
+                       depth_bias=not getattr(args, "no_depth_bias", False))
+    check_scene(scene)
+    return scene
 
 
 def _run(args):
@@ -205,17 +211,24 @@ def _run(args):
     outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
     cfg = with_overrides(preset(args.preset), voxel_m=args.voxel, tsdf_voxel_m=args.tsdf_voxel,
                          depth_max_m=args.depth_max, sh_degree=args.sh_degree)
+    if args.workers is not None and args.workers < 1:
+        raise ProcessError(f"--workers {args.workers}: must be ≥ 1")
     report = run_frames(scene, frames, outputs, args.out or scene.root, cfg, workers=args.workers,
-                        scheduler=args.scheduler, progress=not args.no_progress)
-    missing = {r["frame"]: r["missing_cameras"] for r in report.records if r.get("missing_cameras")}
+                        scheduler=args.scheduler, progress=not args.no_progress,
+                        allow_missing=args.allow_missing_cameras)
     print(f"{len(frames)} frames: {report.made} outputs made, {report.skipped} already complete, "
-          f"in {report.elapsed_s:.1f} s ({report.workers or 'dask'} workers) → {report.record_path.parent}")
-    for n, cams in missing.items():
-        print(f"  frame {n}: without {', '.join(f'{c} ({why})' for c, why in cams.items())}")
+          f"{len(report.errors)} failed, in {report.elapsed_s:.1f} s ({report.workers or 'dask'} workers) "
+          f"→ {report.record_path.parent}")
+    # Partial failures and what a frame was made without go to stderr, where they are seen.
     for r in report.records:
+        if r.get("missing_cameras") and not r.get("error"):
+            print(f"station-process run: frame {r['frame']} made without "
+                  f"{', '.join(f'{c} ({why})' for c, why in r['missing_cameras'].items())}", file=sys.stderr)
         for w in r.get("warnings", []):
-            print(f"  frame {r['frame']}: {w}")
-    return 0
+            print(f"station-process run: frame {r['frame']}: {w}", file=sys.stderr)
+    for n, why in report.errors.items():
+        print(f"station-process run: frame {n} failed: {why}", file=sys.stderr)
+    return 2 if report.errors else 0
 
 
 def _views(args):

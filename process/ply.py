@@ -8,12 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_ply", "read_ply", "point_fields"]
+__all__ = ["write_ply", "read_ply", "ply_problem", "point_fields"]
 
 _TYPES = {np.dtype(np.float32): "float", np.dtype(np.float64): "double", np.dtype(np.uint8): "uchar",
           np.dtype(np.int32): "int", np.dtype(np.uint32): "uint", np.dtype(np.int16): "short",
           np.dtype(np.uint16): "ushort"}
-_NUMPY = {v: k for k, v in _TYPES.items()} | {"float32": np.dtype(np.float32), "uint8": np.dtype(np.uint8)}
+_NUMPY = {v: k for k, v in _TYPES.items()} | {"float32": np.dtype(np.float32), "uint8": np.dtype(np.uint8),
+                                              "char": np.dtype(np.int8), "float64": np.dtype(np.float64),
+                                              "int32": np.dtype(np.int32), "uint32": np.dtype(np.uint32),
+                                              "int16": np.dtype(np.int16), "uint16": np.dtype(np.uint16),
+                                              "int8": np.dtype(np.int8)}
 
 
 def point_fields(points: np.ndarray, colors: np.ndarray | None = None, normals: np.ndarray | None = None) -> dict:
@@ -59,32 +63,92 @@ def write_ply(path: str | os.PathLike, fields: Mapping[str, np.ndarray], faces: 
     return path
 
 
-def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The vertex properties of a binary little-endian PLY written by :func:`write_ply` (or any
-    such PLY with one vertex element first)."""
-    path = Path(path)
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise ValueError(f"{path}: not a PLY file")
-        props, n, fmt = [], None, None
-        while True:
-            line = f.readline()
-            if not line:
-                raise ValueError(f"{path}: header has no end_header")
-            words = line.decode("ascii", "replace").split()
-            if not words:
+_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+          "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+_FORMATS = ("binary_little_endian", "binary_big_endian", "ascii")
+
+
+def _header(f, path: Path) -> tuple[str, list[tuple[str, int, list[tuple[str, str, str | None]]]]]:
+    """(format, [(element, count, [(property, type, list count type or None)])]) of a PLY
+    header; a :class:`ProcessError` naming the file when it is not one."""
+    from .scene import ProcessError
+    if f.readline().strip() != b"ply":
+        raise ProcessError(f"{path}: not a PLY file (it does not start with 'ply')")
+    fmt, elements = None, []
+    for _ in range(10_000):
+        line = f.readline()
+        if not line:
+            raise ProcessError(f"{path}: not a whole PLY file (the header has no end_header)")
+        words = line.decode("ascii", "replace").split()
+        try:
+            if not words or words[0] in ("comment", "obj_info"):
                 continue
             if words[0] == "format":
                 fmt = words[1]
             elif words[0] == "element":
-                if n is not None:
-                    break
-                n = int(words[2])
-            elif words[0] == "property" and n is not None:
-                props.append((words[2], _NUMPY[words[1]].newbyteorder("<")))
+                elements.append((words[1], int(words[2]), []))
+            elif words[0] == "property" and elements:
+                types = words[2:4] if words[1] == "list" else words[1:2]
+                if any(t not in _SIZES for t in types):
+                    raise ValueError(types)
+                if words[1] == "list":
+                    elements[-1][2].append((words[4], words[3], words[2]))
+                else:
+                    elements[-1][2].append((words[2], words[1], None))
             elif words[0] == "end_header":
                 break
+            else:
+                raise ValueError(words[0])
+        except (IndexError, KeyError, ValueError):
+            raise ProcessError(f"{path}: damaged PLY header line {line[:60]!r}") from None
+    else:
+        raise ProcessError(f"{path}: not a PLY file (no end_header in its first 10000 lines)")
+    if fmt not in _FORMATS:
+        raise ProcessError(f"{path}: PLY format {fmt!r} is not one of {', '.join(_FORMATS)}")
+    return fmt, elements
+
+
+def ply_problem(path: str | os.PathLike) -> str | None:
+    """Why ``path`` is not a whole PLY (header, and for binary files a body as long as the header
+    says: exact for fixed-size elements, triangles for lists), or None."""
+    from .scene import ProcessError
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            fmt, elements = _header(f, path)
+            body = path.stat().st_size - f.tell()
+    except ProcessError as e:
+        return str(e).removeprefix(f"{path}: ")
+    if fmt == "ascii":
+        return None
+    need = 0
+    for _, count, props in elements:
+        # A list (the faces) is taken as triangles: what the station and Open3D write.
+        need += count * sum(_SIZES[t] * (3 if lc else 1) + (_SIZES[lc] if lc else 0) for _, t, lc in props)
+    if body < need:
+        return f"truncated: the header promises {need} bytes of data, the file has {body}"
+    if body > need and not any(lc for _, _, props in elements for _, _, lc in props):
+        return f"{body - need} bytes beyond what the header describes"
+    return None
+
+
+def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The vertex properties of a binary little-endian PLY written by :func:`write_ply` (or any
+    such PLY with one vertex element first); a :class:`ProcessError` naming the file when it
+    is not a whole one."""
+    from .scene import ProcessError
+    path = Path(path)
+    with open(path, "rb") as f:
+        fmt, elements = _header(f, path)
         if fmt != "binary_little_endian":
-            raise ValueError(f"{path}: format {fmt}, only binary_little_endian is read")
-        data = np.frombuffer(f.read(np.dtype(props).itemsize * n), np.dtype(props), count=n)
-    return {k: data[k].astype(data[k].dtype.newbyteorder("=")) for k, _ in props}
+            raise ProcessError(f"{path}: format {fmt}, only binary_little_endian is read")
+        if not elements or any(lc for _, _, lc in elements[0][2]):
+            raise ProcessError(f"{path}: the first element must hold fixed-size vertex properties")
+        name, n, props = elements[0]
+        dtype = np.dtype([(k, _NUMPY[t].newbyteorder("<")) for k, t, _ in props])
+        raw = f.read(dtype.itemsize * n)
+    if len(raw) < dtype.itemsize * n:
+        raise ProcessError(f"{path}: truncated: the header promises {n} {name} records "
+                           f"({dtype.itemsize * n} bytes), the file has {len(raw)}")
+    data = np.frombuffer(raw, dtype, count=n)
+    return {k: data[k].astype(data[k].dtype.newbyteorder("=")) for k, _, _ in props}

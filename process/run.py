@@ -9,24 +9,42 @@ Output tree (the SceneHub4D geometry layout) under OUT (default: the session)::
     camera_pose/cam_views/<scene>/…                                             (pose variants)
     geometry/<scene>/<session>/process.json                                      (what was made, how)
 
-Every file is written under a temporary name and renamed, so an output that exists is
-complete and a re-run skips it; a frame whose outputs all exist costs nothing.
+Resume: ``process.json`` records, for each output of each frame, the digest of what made it
+(the digests of the frame's colour and depth PNGs of every camera, their K, pose and depth bias,
+and the output's settings) and the size of each of its files. A re-run keeps an output only
+when that digest is today's and its files are all there at their sizes (PLYs as long as their
+headers say); anything else is removed from the record and from disk first, then re-made, so
+``process.json`` never vouches for a file it does not describe, even after a kill -9. Records
+of frames outside ``--frames`` stay while their files are whole.
+
+A damaged input (a PNG that fails its CRC or does not decode, one image of a camera's pair
+missing) fails its frame, with the file and why, unless ``allow_missing`` (the CLI's
+``--allow-missing-cameras``): then the frame is made without that camera and the record says
+so; once the file is repaired its digest changes and the frame is re-made. A camera with
+neither image for a frame was absent at capture: the frame is made without it, as noted.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from capture.integrity import digest
+
 from .ptcl import PtclConfig, fuse
 from .scene import ProcessError, Scene
 
-__all__ = ["OUTPUTS", "ProcessConfig", "PRESETS", "output_paths", "process_frame", "run", "RunReport"]
+__all__ = ["OUTPUTS", "ProcessConfig", "PRESETS", "output_paths", "output_files", "frame_inputs", "process_frame",
+           "run", "RunReport", "check_config", "check_scene"]
 
 OUTPUTS = ("ptcl", "mesh", "splat", "views")
+#: process.json's format: 2 added each output's digest of inputs and parameters.
+FORMAT_VERSION = 2
 PER_FRAME = ("ptcl", "mesh", "splat")
 
 
@@ -103,20 +121,115 @@ def output_paths(out_root: Path, scene: Scene, n: int) -> dict[str, Path]:
             "splat": g / "3dgs" / "point_cloud" / "iteration_0" / f"point_cloud_{n}.ply"}
 
 
-def process_frame(scene: Scene, n: int, outputs: Sequence[str], config: ProcessConfig, out_root: str) -> dict:
-    """Make the requested, not yet complete per-frame outputs of frame ``n``; returns its record."""
+def output_files(out_root: Path, scene: Scene, n: int, output: str) -> list[Path]:
+    """Every file output ``output`` of frame ``n`` consists of, as it is on disk now."""
+    g = geometry_root(out_root, scene)
+    if output == "ptcl":
+        files = [g / "ptcl" / f"{n}.ply"]
+    elif output == "mesh":
+        files = [g / "mesh" / f"{n}{suffix}" for suffix in (".obj", ".mtl", ".png", ".ply")]
+    else:
+        files = [output_paths(out_root, scene, n)["splat"], g / "3dgs" / f"transforms_{n}.json"]
+        files += sorted(p for p in (g / "3dgs" / f"colmap_{n}").rglob("*") if p.is_file())
+    return [p for p in files if p.is_file()]
+
+
+def frame_inputs(scene: Scene, n: int) -> tuple[dict, dict[str, str]]:
+    """What frame ``n``'s outputs are made from: per camera the digests of its two PNGs (None:
+    absent), K, pose and depth bias; and the cameras whose files are there but damaged, with
+    the file and why."""
+    from capture.integrity import png_problem
+    from capture.session import depth_relpath, rgb_relpath
+    cams, damaged = {}, {}
+    for cam in scene.cameras:
+        entry: dict = {}
+        for kind, rel in (("rgb", rgb_relpath(cam, n)), ("depth", depth_relpath(cam, n))):
+            path = scene.root / rel
+            try:
+                data = path.read_bytes()
+            except FileNotFoundError:
+                entry[kind] = None
+                continue
+            entry[kind] = hashlib.sha256(data).hexdigest()
+            if why := png_problem(data):
+                damaged.setdefault(cam, f"{path}: {why}")
+        if (entry["rgb"] is None) != (entry["depth"] is None):
+            lacking = "rgb" if entry["rgb"] is None else "depth"
+            damaged.setdefault(cam, f"{scene.root / (rgb_relpath if lacking == 'rgb' else depth_relpath)(cam, n)}: "
+                                    f"missing, though the frame's other image is there")
+        cams[cam] = {**entry, "K": scene.K[cam], "world_to_camera": scene.world_to_camera[cam],
+                     "depth_bias": scene.depth_bias.get(cam)}
+    return cams, damaged
+
+
+def output_params(cfg: ProcessConfig, output: str) -> dict:
+    """The settings output ``output`` is made with (the splats start from the fused cloud)."""
+    if output == "ptcl":
+        return {"ptcl": asdict(cfg.ptcl)}
+    if output == "mesh":
+        return {"mesh": asdict(cfg.mesh_config)}
+    return {"ptcl": asdict(cfg.ptcl), "splat": asdict(cfg.splat_config)}
+
+
+@dataclass
+class FrameJob:
+    """One frame's work: the outputs to make, each output's digest of inputs and parameters
+    (and of the parameters alone), and the cameras whose input files are damaged."""
+    frame: int
+    todo: list[str]
+    digests: dict[str, str]
+    params: dict[str, str]
+    damaged: dict[str, str]
+
+
+def process_frame(scene: Scene, job: FrameJob, config: ProcessConfig, out_root: str,
+                  allow_missing: bool = False) -> dict:
+    """Make the outputs ``job.todo`` of one frame; returns its record (``error`` set, nothing
+    made, when an input is damaged and ``allow_missing`` is off, or nothing can be made)."""
     import cv2
     cv2.setNumThreads(1)           # the frames already run in parallel
     t0 = time.perf_counter()
+    n, todo = job.frame, list(job.todo)
     paths = output_paths(Path(out_root), scene, n)
-    todo = [o for o in outputs if o in PER_FRAME and not paths[o].exists()]
-    rec: dict = {"frame": n, "made": {}, "skipped": [o for o in outputs if o in PER_FRAME and o not in todo]}
+    rec: dict = {"frame": n, "made": {}, "skipped": [], "outputs": {}}
     if not todo:
         return rec
     views, missing = scene.views(n)
+    damaged = dict(job.damaged)
+    for cam, why in missing.items():
+        if cam not in damaged and any(v is not None for k, v in _camera_files(scene, cam, n).items()):
+            damaged[cam] = why       # there but unreadable: damage, not a camera that was absent
+    views = [v for v in views if v.camera not in damaged]
+    missing = {c: (f"damaged: {damaged[c]}" if c in damaged else why)
+               for c, why in {**missing, **damaged}.items()}
     rec["missing_cameras"] = missing
+    if damaged and not allow_missing:
+        rec["error"] = "; ".join(f"{c}: {why}" for c, why in damaged.items()) + \
+            " (repair or remove the file, or pass --allow-missing-cameras)"
+        return rec
     if not views:
-        raise ProcessError(f"frame {n}: no camera has a usable colour and depth image ({missing})")
+        rec["error"] = f"frame {n}: no camera has a usable colour and depth image ({missing})"
+        return rec
+    try:
+        _make(scene, n, todo, views, config, Path(out_root), paths, rec)
+    except ProcessError as e:
+        rec["error"] = str(e)
+    for o in rec["made"]:
+        rec["outputs"][o] = {"digest": job.digests[o], "params": job.params[o],
+                             "files": _sizes(Path(out_root), output_files(Path(out_root), scene, n, o)),
+                             "missing_cameras": missing, "warnings": rec.get("warnings", [])}
+    rec["time_s"] = time.perf_counter() - t0
+    return rec
+
+
+def _camera_files(scene: Scene, cam: str, n: int) -> dict[str, Path | None]:
+    from capture.session import depth_relpath, rgb_relpath
+    return {k: p if p.is_file() else None
+            for k, p in (("rgb", scene.root / rgb_relpath(cam, n)), ("depth", scene.root / depth_relpath(cam, n)))}
+
+
+def _make(scene: Scene, n: int, todo: list[str], views, config: ProcessConfig, out_root: Path, paths: dict,
+          rec: dict) -> None:
     cloud = None
     if "ptcl" in todo or "splat" in todo:
         t = time.perf_counter()
@@ -135,10 +248,30 @@ def process_frame(scene: Scene, n: int, outputs: Sequence[str], config: ProcessC
         from capture.session import rgb_relpath
         # The session's own PNGs, hard-linked into the COLMAP model rather than re-encoded.
         images = {v.camera: scene.root / rgb_relpath(v.camera, n) for v in views}
-        rec["made"]["splat"] = make_splat(views, cloud, config.splat_config, geometry_root(Path(out_root), scene), n,
+        rec["made"]["splat"] = make_splat(views, cloud, config.splat_config, geometry_root(out_root, scene), n,
                                           image_paths=images)
-    rec["time_s"] = time.perf_counter() - t0
-    return rec
+
+
+def _sizes(out_root: Path, files: list[Path]) -> dict[str, int]:
+    return {p.relative_to(out_root).as_posix(): p.stat().st_size for p in files}
+
+
+def _whole(out_root: Path, entry: dict | None, digest_now: str) -> bool:
+    """Whether a recorded output was made from today's inputs and parameters and its files are
+    all there, of the recorded sizes, PLYs as long as their headers say."""
+    from .ply import ply_problem
+    if not isinstance(entry, dict) or entry.get("digest") != digest_now or not entry.get("files"):
+        return False
+    for rel, size in entry["files"].items():
+        path = out_root / rel
+        try:
+            if path.stat().st_size != size:
+                return False
+        except OSError:
+            return False
+        if path.suffix == ".ply" and ply_problem(path):
+            return False
+    return True
 
 
 @dataclass
@@ -160,18 +293,37 @@ class RunReport:
     def skipped(self) -> int:
         return sum(len(r["skipped"]) for r in self.records)
 
+    @property
+    def errors(self) -> dict[int, str]:
+        return {r["frame"]: r["error"] for r in self.records if r.get("error")}
+
 
 def _pool_job(args):
     return process_frame(*args)
 
 
+def _previous(path: Path) -> dict:
+    """The process.json already there (empty when none, or from before the digests)."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(doc, dict) or doc.get("format_version") != FORMAT_VERSION:
+        return {}
+    return doc
+
+
 def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, config: ProcessConfig | None = None,
-        *, workers: int | None = None, scheduler: str | None = None, progress: bool = True) -> RunReport:
+        *, workers: int | None = None, scheduler: str | None = None, progress: bool = True,
+        allow_missing: bool = False) -> RunReport:
     """Process ``frames`` of ``scene`` (see the module's docstring). ``scheduler``: a Dask
     scheduler address (``tcp://host:port``) or a ``distributed.Client``; frames then run as
-    its tasks."""
+    its tasks. ``allow_missing``: make a frame without the cameras whose input files are
+    damaged (recorded, with the file and why) instead of failing that frame."""
     from tqdm import tqdm
     cfg = config or ProcessConfig()
+    check_config(cfg)
+    check_scene(scene)
     unknown = [o for o in outputs if o not in OUTPUTS]
     if unknown:
         raise ProcessError(f"--outputs: unknown {unknown} (choose from {', '.join(OUTPUTS)})")
@@ -182,64 +334,152 @@ def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, c
         from .views import make_views
         views_rec = make_views(scene, cfg.n_random_views, cfg.views_seed, out_root)
     per_frame = [o for o in outputs if o in PER_FRAME]
-    records: list[dict] = []
-    jobs = [n for n in frames if per_frame and any(not p.exists() for o, p in output_paths(out_root, scene, n).items()
-                                                  if o in per_frame)]
-    records += [{"frame": n, "made": {}, "skipped": list(per_frame)} for n in frames if n not in jobs]
+    record_path = geometry_root(out_root, scene) / "process.json"
+    previous = _previous(record_path)
+    described = _described(out_root, previous, frames)
+    params = {o: output_params(cfg, o) for o in per_frame}
+    params_digest = {o: digest(params[o]) for o in per_frame}
+    configs = {**(previous.get("configs") or {}), **{params_digest[o]: params[o] for o in per_frame}}
+    records: dict[int, dict] = {}
+    jobs: list[FrameJob] = []
+    for n in frames:
+        inputs, damaged = frame_inputs(scene, n) if per_frame else ({}, {})
+        digests = {o: digest({"output": o, "inputs": inputs, "params": params[o]}) for o in per_frame}
+        old = (described.get(n) or {}).get("outputs") or {}
+        kept = {o: old[o] for o in per_frame if _whole(out_root, old.get(o), digests[o])}
+        todo = [o for o in per_frame if o not in kept]
+        for o in todo:
+            for path in output_files(out_root, scene, n, o):
+                path.unlink()
+        # Outputs about to be re-made leave the record first: a run killed half-way must not
+        # leave process.json vouching for files it no longer describes.
+        others = {o: e for o, e in old.items() if o not in per_frame}
+        records[n] = _frame_record(n, {**others, **kept}, skipped=list(kept))
+        if todo:
+            jobs.append(FrameJob(n, todo, digests, {o: params_digest[o] for o in per_frame}, damaged))
+    for n, rec in described.items():
+        records.setdefault(n, rec)
+    state = {"t": 0.0}
+
+    def save(final: bool) -> None:
+        if final or time.monotonic() - state["t"] > 2.0:
+            _write_record(record_path, scene, cfg, outputs, sorted(records.values(), key=lambda r: r["frame"]),
+                          configs, views_rec, time.perf_counter() - t0, n_workers, scheduler, final)
+            state["t"] = time.monotonic()
+
+    def finished(rec: dict) -> None:
+        base = records[rec["frame"]]
+        outputs_now = {**base["outputs"], **rec["outputs"]}
+        records[rec["frame"]] = {**_frame_record(rec["frame"], outputs_now, skipped=base["skipped"]),
+                                 "made": rec["made"], **({"error": rec["error"]} if rec.get("error") else {}),
+                                 **({"time_s": rec["time_s"]} if "time_s" in rec else {})}
+        if rec.get("error") and rec.get("missing_cameras"):
+            records[rec["frame"]]["missing_cameras"] = rec["missing_cameras"]
+        bar.update()
+        save(False)
+
     n_workers = 1
+    save(True)
     bar = tqdm(total=len(jobs), desc="process", unit="frame", disable=not progress)
     try:
         if jobs and scheduler is not None:
-            records += _run_dask(scene, jobs, per_frame, cfg, out_root, scheduler, bar)
             n_workers = 0
+            _run_dask(scene, jobs, cfg, out_root, scheduler, allow_missing, finished)
         elif jobs:
             n_workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-            args = [(scene, n, per_frame, cfg, str(out_root)) for n in jobs]
+            args = [(scene, job, cfg, str(out_root), allow_missing) for job in jobs]
             if n_workers == 1:
                 for a in args:
-                    records.append(process_frame(*a))
-                    bar.update()
+                    finished(process_frame(*a))
             else:
                 import multiprocessing as mp
                 with mp.get_context("spawn").Pool(n_workers) as pool:
                     for rec in pool.imap_unordered(_pool_job, args):
-                        records.append(rec)
-                        bar.update()
+                        finished(rec)
     finally:
         bar.close()
-    records.sort(key=lambda r: r["frame"])
-    report = RunReport(list(frames), list(outputs), records, views_rec, time.perf_counter() - t0, n_workers,
-                       None if scheduler is None else str(scheduler), geometry_root(out_root, scene) / "process.json")
-    _write_record(report, scene, cfg)
+        save(True)
+    wanted = set(frames)
+    report = RunReport(list(frames), list(outputs), [records[n] for n in sorted(records) if n in wanted], views_rec,
+                       time.perf_counter() - t0, n_workers, None if scheduler is None else str(scheduler), record_path)
     return report
 
 
-def _run_dask(scene, jobs, outputs, cfg, out_root, scheduler, bar) -> list[dict]:
+def _frame_record(n: int, outputs: dict[str, dict], *, skipped: list[str]) -> dict:
+    """A frame's entry in process.json: its outputs, and the cameras any of them was made
+    without (with why) and their warnings, from the runs that made them."""
+    rec: dict = {"frame": n, "made": {}, "skipped": list(skipped), "outputs": outputs}
+    missing = {c: why for e in outputs.values() for c, why in (e.get("missing_cameras") or {}).items()}
+    warnings = sorted({w for e in outputs.values() for w in e.get("warnings") or []})
+    if missing:
+        rec["missing_cameras"] = missing
+    if warnings:
+        rec["warnings"] = warnings
+    return rec
+
+
+def _described(out_root: Path, previous: dict, frames: Sequence[int]) -> dict[int, dict]:
+    """The earlier records whose outputs are still there whole (frames of other runs stay
+    described; what is gone is dropped)."""
+    out = {}
+    for rec in previous.get("records") or []:
+        if not isinstance(rec, dict) or not isinstance(rec.get("outputs"), dict):
+            continue
+        outputs = {o: e for o, e in rec["outputs"].items() if _whole(out_root, e, e.get("digest"))}
+        if outputs or rec["frame"] in frames:
+            out[rec["frame"]] = _frame_record(rec["frame"], outputs, skipped=[])
+    return out
+
+
+def _run_dask(scene, jobs, cfg, out_root, scheduler, allow_missing, finished) -> None:
     from distributed import Client, as_completed
     client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
     try:
-        futures = client.map(process_frame, [scene] * len(jobs), jobs, [outputs] * len(jobs), [cfg] * len(jobs),
-                             [str(out_root)] * len(jobs), pure=False)
-        out = []
+        futures = client.map(process_frame, [scene] * len(jobs), jobs, [cfg] * len(jobs),
+                             [str(out_root)] * len(jobs), [allow_missing] * len(jobs), pure=False)
         for fut in as_completed(futures):
-            out.append(fut.result())
-            bar.update()
-        return out
+            finished(fut.result())
     finally:
         if client is not scheduler:
             client.close()
 
 
-def _write_record(report: RunReport, scene: Scene, cfg: ProcessConfig) -> None:
-    path = report.record_path
+def _write_record(path: Path, scene: Scene, cfg: ProcessConfig, outputs, records: list[dict], configs: dict,
+                  views, elapsed_s: float, workers: int, scheduler, final: bool) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"format": "station-process", "format_version": 1, "session": str(scene.root), "poses": scene.pose_source,
+    errors = [r["frame"] for r in records if r.get("error")]
+    doc = {"format": "station-process", "format_version": FORMAT_VERSION, "session": str(scene.root),
+           "state": ("incomplete" if errors else "complete") if final else "running",
+           "poses": scene.pose_source,
            "depth_bias_removed": {c: {"scale": b[0], "offset_mm": b[1]} for c, b in scene.depth_bias.items()},
-           "frames": report.frames, "outputs": report.outputs, "config": cfg.to_dict(report.outputs),
-           "elapsed_s": report.elapsed_s, "workers": report.workers, "scheduler": report.scheduler,
-           "views": report.views, "records": report.records}
+           "frames": [r["frame"] for r in records], "outputs": list(outputs), "config": cfg.to_dict(outputs),
+           "configs": configs, "elapsed_s": elapsed_s, "workers": workers,
+           "scheduler": None if scheduler is None else str(scheduler), "views": views,
+           "frames_failed": errors, "records": records}
     from capture._io import _atomic_write_bytes
     _atomic_write_bytes(path, (json.dumps(doc, indent=1, default=_jsonable) + "\n").encode("utf-8"), fsync=False)
+
+
+def check_scene(scene: Scene) -> None:
+    """Every camera's K and world→camera pose usable (finite, a real rotation): a broken
+    calibration gives NaN or mirrored clouds, never an error, unless stopped here."""
+    from capture.integrity import check_camera_matrix, check_rigid
+    for cam in scene.cameras:
+        check_camera_matrix(scene.K[cam], None, f"{scene.pose_source}: {cam} K")
+        check_rigid(scene.world_to_camera[cam], f"{scene.pose_source}: {cam} world_to_camera")
+
+
+def check_config(cfg: ProcessConfig) -> None:
+    """Numeric settings that would make nonsense (a negative voxel keeps ~240 points a frame)."""
+    checks = [("--voxel", cfg.ptcl.voxel_m, True), ("--depth-max", getattr(cfg.ptcl, "depth_max_m", None), False)]
+    if cfg.mesh is not None:
+        checks += [("--tsdf-voxel", getattr(cfg.mesh, "voxel_m", None), False),
+                   ("--depth-max", getattr(cfg.mesh, "depth_max_m", None), False)]
+    for option, value, zero_ok in checks:
+        if value is not None and not (math.isfinite(value) and (value > 0 or (zero_ok and value == 0))):
+            raise ProcessError(f"{option} {value:g}: must be {'≥ 0' if zero_ok else '> 0'}")
+    if cfg.n_random_views < 0:
+        raise ProcessError(f"--n-random {cfg.n_random_views}: must be ≥ 0")
 
 
 def _jsonable(x):

@@ -139,7 +139,7 @@ def test_corrupt_colour_and_missing_spool_are_recorded_not_skipped(tmp_path, mak
 
     assert [(m.camera, m.n) for m in r.missing] == [("cam0", 3), ("cam1", 2)]
     assert "spool file missing" in r.missing[0].why and "depth" in r.missing[0].why
-    assert "could not be decoded" in r.missing[1].why
+    assert str(jpg) in r.missing[1].why and "does not decode" in r.missing[1].why
     assert r.written == 4 and not r.finalized and _state(made.path) == "recorded"
     assert not (made.path / rgb_relpath("cam1", 2)).exists()
     rec = json.loads((made.path / FINALIZE_NAME).read_text())
@@ -156,19 +156,16 @@ def test_corrupt_colour_and_missing_spool_are_recorded_not_skipped(tmp_path, mak
 def test_drop_spool_after_verifying_every_png(tmp_path, make_session):
     made = make_session(tmp_path, dataset=False)
     finalize(made.path, workers=1, progress=False)
-    # A PNG with a damaged IDAT still looks complete (header, IEND) but does not decode:
-    # the re-read before dropping must catch it and keep the spool.
+    # A PNG with a damaged IDAT still looks complete (header, IEND) but fails its CRC: a resume
+    # re-makes it from the spool instead of keeping it, then the drop goes ahead.
     bad = made.path / rgb_relpath("cam0", 2)
-    data = bytearray(bad.read_bytes())
+    good = bad.read_bytes()
+    data = bytearray(good)
     data[len(data) // 2] ^= 0xFF
     bad.write_bytes(bytes(data))
     r = finalize(made.path, workers=1, progress=False, drop_spool=True)
-    assert r.skipped == 6 and not r.spool_dropped and "cam0 frame 2" in r.spool_kept_why
-    assert (made.path / "spool").is_dir()
-
-    bad.unlink()                     # re-made from the spool, then the drop goes ahead
-    r = finalize(made.path, workers=1, progress=False, drop_spool=True)
-    assert (r.written, r.spool_dropped, r.finalized) == (1, True, True)
+    assert (r.skipped, r.written, r.spool_dropped, r.finalized) == (5, 1, True, True)
+    assert bad.read_bytes() == good
     assert not (made.path / "spool").exists()
     assert not open_session(made.path).has_spool
     assert json.loads((made.path / FINALIZE_NAME).read_text())["spool_dropped"] is True

@@ -46,6 +46,9 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         return Mesh(tm.vertices, tm.triangles, None, tm if tm.textures else None, path)
     if ext == ".ply":
         import open3d as o3d
+        from ..ply import ply_problem
+        if why := ply_problem(path):            # Open3D reads a damaged PLY as an empty one
+            raise ValueError(f"{path}: {why}")
         m = o3d.io.read_triangle_mesh(str(path))
         tris = np.asarray(m.triangles, np.int64)
         if not len(tris):
