@@ -3,8 +3,8 @@
 - A bad input or environment is one line on stderr and exit status 2: our own error classes
   (any exception class defined in the station's packages: ``SessionError``, ``ProcessError``,
   ``AlignError``, ``DeviceError``, ``DiskFull``, …), an
-  ``OSError`` that names the file it concerns, and a ``ValueError``/``KeyError`` that our code
-  raises on purpose (a ``raise`` statement in the station's own packages: the many checks of
+  ``OSError`` that names the file it concerns, and a ``ValueError``/``KeyError``/``OSError`` that
+  our code raises on purpose (a ``raise`` statement in the station's own packages: the many checks of
   command-line values written before the error classes existed).
 - Anything else is a bug: the traceback is kept, a line says it is a bug to report, exit 1. A
   ``ValueError`` from a library (``json`` refusing NaN, ``numpy`` refusing a file) is a bug too:
@@ -46,9 +46,9 @@ def is_expected(e: BaseException) -> bool:
     """Whether ``e`` is a user-facing error (one line, exit 2) rather than a bug."""
     if any(c.__module__.split(".")[0] in _PACKAGES for c in type(e).__mro__):
         return True
-    if isinstance(e, OSError):
-        return e.filename is not None
-    if isinstance(e, (ValueError, KeyError)):
+    if isinstance(e, OSError) and e.filename is not None:
+        return True
+    if isinstance(e, (ValueError, KeyError, OSError)):
         return _raised_by_us(e)
     return False
 

@@ -59,7 +59,6 @@ level 1 takes 96 ms for 1.85 MB) and plain level 1 for depth (29 ms, 0.25 MB; RL
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -77,7 +76,7 @@ from capture.device import Intrinsics
 from capture.finalize_calibration import (CameraGeometry, calibration_geometry, factory_geometry,
                                           geometry_digest)
 from capture.register import register_depth, undistort_color
-from capture.integrity import decode_jpeg, png_problem
+from capture.integrity import decode_jpeg, digest as _digest, file_digest as _file_digest, png_problem
 from capture.reconcile import account
 from capture.session import (JOURNAL_NAME, MANIFEST_NAME, Session, _package_version, depth_relpath,
                              open_session, rgb_relpath)
@@ -227,11 +226,6 @@ def _previous_camera_digests(previous: dict | None) -> dict[str, str]:
         return _camera_digests(previous["params"])
     except (KeyError, TypeError, AttributeError):
         return {}
-
-
-def _digest(params: dict) -> str:
-    canon = json.dumps(params, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(canon.encode()).hexdigest()
 
 
 # --------------------------------------------------------------------------------------------
@@ -484,10 +478,6 @@ def _drop_spool(session: Session, journal: list[dict]) -> None:
 # --------------------------------------------------------------------------------------------
 # the entry point
 # --------------------------------------------------------------------------------------------
-
-def _file_digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
 
 def _calibration_to_use(session: Session, calibration, factory: bool) -> Path | None:
     """The calibration.json this run uses: the one given, else the one session.json says made

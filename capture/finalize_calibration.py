@@ -17,15 +17,13 @@ wrong (the command lines turn it into exit status 2).
 """
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from capture._io import SessionError, load_json
-from capture.integrity import check_camera_matrix, check_finite, check_rigid
+from capture.integrity import check_camera_matrix, check_finite, check_rigid, digest
 from capture.device import FactoryCalibration, Intrinsics
 
 __all__ = ["CameraGeometry", "factory_geometry", "calibration_geometry", "geometry_digest",
@@ -91,8 +89,7 @@ def geometry_digest(geometry: dict[str, CameraGeometry]) -> str:
                  "K_optimal": np.asarray(g.K_optimal).tolist(), "depth": g.registration.depth.to_dict(),
                  "depth_to_color": g.registration.depth_to_color.tolist()}
            for cam, g in sorted(geometry.items())}
-    canon = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(canon.encode()).hexdigest()
+    return digest(doc)
 
 
 # --------------------------------------------------------------------------------------------

@@ -25,7 +25,7 @@ import numpy as np
 
 from capture._io import SessionError
 
-__all__ = ["check_camera_matrix", "check_rigid", "check_finite", "decode_jpeg", "png_problem",
+__all__ = ["check_camera_matrix", "check_rigid", "check_finite", "jpeg_problem", "decode_jpeg", "png_problem",
            "load_npy", "file_digest", "digest", "positive", "NPY_MAGIC"]
 
 NPY_MAGIC = b"\x93NUMPY"
@@ -104,14 +104,23 @@ def positive(value: float, option: str, *, zero_ok: bool = False) -> float:
 _STDERR_LOCK = threading.Lock()
 
 
+def jpeg_problem(data: bytes) -> str | None:
+    """Why ``data`` is not a complete JPEG, or None. Cheap (no decode): a frame cut short by the
+    USB transfer loses its end-of-image marker."""
+    if len(data) < 4 or data[:2] != b"\xff\xd8":
+        return "colour is not a JPEG (no start-of-image marker)"
+    # Some MJPEG sources pad the buffer, so the marker need only be near the end.
+    if b"\xff\xd9" not in data[-1024:]:
+        return "colour JPEG is truncated (no end-of-image marker)"
+    return None
+
+
 def decode_jpeg(data: bytes, where: str) -> np.ndarray:
     """Decode a JPEG to BGR; a :class:`SessionError` when it is cut short, does not decode, or
     libjpeg warns while decoding it (damaged entropy-coded data decodes to grey blocks)."""
     import cv2
-    if len(data) < 4 or data[:2] != b"\xff\xd8":
-        raise SessionError(f"{where}: colour is not a JPEG (no start-of-image marker)")
-    if b"\xff\xd9" not in data[-1024:]:
-        raise SessionError(f"{where}: colour JPEG is truncated (no end-of-image marker)")
+    if why := jpeg_problem(data):
+        raise SessionError(f"{where}: {why}")
     with _STDERR_LOCK, tempfile.TemporaryFile() as captured:
         sys.stderr.flush()
         saved = os.dup(2)

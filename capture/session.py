@@ -64,7 +64,7 @@ from capture.device import (CameraFrame, DepthGeometry, FrameSet, Intrinsics, Ri
 # SessionError and the camera_pose API live in their own modules; re-exported here.
 from capture._io import (_CAM_RE, SessionError, _atomic_write_bytes, _camera_index,
                          load_json)
-from capture.integrity import check_camera_matrix, check_finite, check_rigid, load_npy
+from capture.integrity import check_camera_matrix, check_finite, check_rigid, jpeg_problem, load_npy
 from capture.camera_pose import (CONFIG_SCALE, CameraPose, _config_paths, _peek_camera_count,
                                  _pick_scene, read_camera_pose, write_camera_pose)
 
@@ -611,17 +611,6 @@ def open_session(path: str | os.PathLike, *, camera_pose_dir: str | os.PathLike 
 # writing
 # --------------------------------------------------------------------------------------------
 
-def _jpeg_problem(data: bytes) -> str | None:
-    """Why ``data`` is not a complete JPEG, or None. Cheap (no decode): a frame cut short by the
-    USB transfer loses its end-of-image marker."""
-    if len(data) < 4 or data[:2] != b"\xff\xd8":
-        return "colour is not a JPEG (no start-of-image marker)"
-    # Some MJPEG sources pad the buffer, so the marker need only be near the end.
-    if b"\xff\xd9" not in data[-1024:]:
-        return "colour JPEG is truncated (no end-of-image marker)"
-    return None
-
-
 class SessionWriter:
     """Writes a station session: manifest, spool, journal and dataset frames.
 
@@ -820,7 +809,7 @@ class SessionWriter:
             problems.append("no colour image")
         elif frame.color_is_encoded:
             data = bytes(frame.color)
-            if not frame.error and (why := _jpeg_problem(data)):
+            if not frame.error and (why := jpeg_problem(data)):
                 problems.append(why)
             files["color"] = _spool_color_relpath(cam, n, "jpg")
         else:

@@ -308,6 +308,44 @@ FAULTS = [
 ]
 
 
+#: What the command does, per (fault, command): the table's middle column.
+DOES = {
+    ("journal-line-deleted", "station-capture info"): "reports the frameset and its spool files",
+    ("journal-line-deleted", "station-capture finalize"): "writes the rest, lists the frameset's cameras as "
+                                                          "missing, keeps the session 'recorded'",
+    ("journal-line-deleted", "station-capture recover"): "gives the frameset its journal line back from its "
+                                                         "whole spool files, says so",
+    ("journal-garbage-line", "station-capture info"): "refuses, naming the line",
+    ("journal-garbage-line", "station-capture recover"): "moves the line aside, re-journals frameset 3 from its spool",
+    ("manifest-count", "station-capture info"): "reports the frameset as lost",
+    ("manifest-count", "station-capture finalize"): "writes the rest, keeps the session 'recorded'",
+    ("manifest-garbage", "station-capture info"): "refuses, naming the file",
+    ("factory-K-nan", "station-capture finalize"): "refuses before writing anything, naming camera and key",
+    ("jpeg-damaged", "station-capture finalize"): "writes the rest, lists the camera-frame as missing with "
+                                                  "libjpeg's warning",
+    ("jpeg-damaged", "station-capture info --deep"): "reports the file",
+    ("jpeg-truncated", "station-capture finalize"): "as for a damaged JPEG",
+    ("npy-garbage", "station-capture finalize"): "writes the rest, lists the camera-frame as missing",
+    ("npy-garbage", "station-capture recover"): "lists the journaled file as unreadable",
+    ("npy-truncated", "station-capture finalize"): "writes the rest, lists the camera-frame as missing",
+    ("png-truncated", "station-process run"): "makes the other frames, records frame 2 as failed with the file",
+    ("png-truncated", "station-process run --allow-missing-cameras"): "makes frame 2 without cam1, records why",
+    ("png-truncated", "station-capture info --deep"): "reports the file",
+    ("png-bit-flip", "station-process run"): "makes the other frames, records frame 2 as failed with the file",
+    ("rgbd-deleted", "station-capture finalize"): "creates the folders, writes every PNG again (same bytes)",
+    ("full-disk", "station-capture finalize"): "refuses before writing, with the space needed and free",
+    ("pose-nan", "station-capture info"): "refuses, naming file, camera and key",
+    ("pose-nan", "station-process run"): "refuses before making anything",
+    ("pose-mirrored", "station-process run"): "refuses before making anything",
+    ("pose-scaled", "station-capture info"): "refuses, naming file, camera and key",
+    ("pose-zero", "station-process run"): "refuses before making anything",
+    ("voxel-negative", "station-process run"): "refuses",
+    ("ply-truncated", "station-process run"): "re-makes that output only (its size no longer matches)",
+    ("ply-garbage", "station-process metrics gcs"): "refuses, naming the file",
+    ("bug", "station-capture finalize"): "prints the traceback and that it is a bug",
+}
+
+
 class _Dummy:
     path = Path("SESSION")
     camera_names = ["cam0"]
@@ -425,6 +463,34 @@ def test_hole_3_a_corrupt_input_image_fails_its_frame_and_a_repair_remakes_it(tm
     assert rc == 0 and "1 outputs made, 2 already complete" in out
     assert len(read_ply(_ptcl(made, 2))["x"]) > without
     assert "missing_cameras" not in json.loads(doc_path.read_text())["records"][1]
+
+
+def test_a_run_killed_half_way_leaves_a_record_of_only_what_is_there(tmp_path, capsys, monkeypatch):
+    """process.json describes the files beside it even when a run with new settings dies after
+    its first frame: the outputs it was about to re-make have left disk and record first."""
+    import process.run as run_module
+    from process.ply import read_ply
+    made = _session(tmp_path)
+    assert _run(_process(made), capsys)[0] == 0
+    real_make, made_frames = run_module._make, []
+
+    def dies_on_frame_2(scene, n, *args):
+        if n == 2:
+            raise KeyboardInterrupt               # what kill -9 leaves, less the last record write
+        made_frames.append(n)
+        return real_make(scene, n, *args)
+    monkeypatch.setattr(run_module, "_make", dies_on_frame_2)
+    assert _run(_process(made, "--voxel", "0"), capsys)[0] == 130
+    doc = json.loads(next((made.path / "out").rglob("process.json")).read_text())
+    on_disk = {p.relative_to(made.path / "out").as_posix(): p.stat().st_size
+               for p in (made.path / "out").rglob("ptcl/*.ply")}
+    described = {rel: size for r in doc["records"] for e in r["outputs"].values() for rel, size in e["files"].items()}
+    assert made_frames == [1] and described == on_disk and len(on_disk) == 1
+    assert doc["configs"][doc["records"][0]["outputs"]["ptcl"]["params"]]["ptcl"]["voxel_m"] is None
+    monkeypatch.undo()
+    rc, out, err = _run(_process(made, "--voxel", "0"), capsys)
+    assert rc == 0 and "2 outputs made, 1 already complete" in out
+    assert len(read_ply(_ptcl(made, 2))["x"]) > 0
 
 
 @pytest.mark.parametrize("pose", [_nan, _zero, _mirrored, _scaled])
@@ -560,11 +626,11 @@ def test_decoders_see_what_opencv_lets_through():
 # --------------------------------------------------------------------------------------------
 
 def fault_table() -> str:
-    rows = ["| fault | file | damage | command | exit | stderr says | what a user does next |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| fault | file | damage | command | what it does | exit | stderr says | what a user does next |",
+            "|---|---|---|---|---|---|---|---|"]
     for f in FAULTS:
         rows.append(f"| {f.id} | {f.file}{'' if f.finalized else ' (before finalize)'} | {f.what} | "
-                    f"`{_command_name(f)}` | {f.rc} | "
+                    f"`{_command_name(f)}` | {DOES[f.id, _command_name(f)]} | {f.rc} | "
                     f"{('`' + f.says.replace('|', '/') + '`') if f.says else '—'} | {f.then} |")
     return "\n".join(rows) + "\n"
 
