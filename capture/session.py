@@ -30,14 +30,16 @@ station's own files::
                           unknown), "depth_geometry", "files": {"color": relpath | null,
                           "depth": relpath | null, "ir": relpath (only when IR was
                           recorded)}, "error": why (only if unusable)}, …},
-     "missing": {"cam2": why}}
+     "missing": {"cam2": why},
+     "recovered": why (only on a line ``recover`` re-made from the spool; its timestamps are null)}
 
 Frame numbers ``n`` start at 1, are not zero-padded and are sorted numerically. A published
 scene has only ``rgbd/`` (and perhaps ``camera_pose/``); readers never need the station files.
 
 Crash safety: a spool file is written under a temporary name and renamed before the journal
 line that references it is appended, so the journal never points at a partial file; a crash
-can leave at most a truncated last journal line, which :meth:`Session.journal` ignores.
+can leave at most a truncated last journal line, which :meth:`Session.journal` ignores. Journal,
+manifest and spool are accounted for against each other by :mod:`capture.reconcile`.
 
 Every problem with a file on disk raises :class:`SessionError` whose one-line message starts
 with the offending path and says what is wrong.

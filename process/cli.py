@@ -30,7 +30,10 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     r = sub.add_parser("run", help="make the outputs of every frame (resumable, parallel)",
                        description="Writes the SceneHub4D geometry layout under OUT (default: the session). "
-                                   "Complete outputs are skipped, so an interrupted run resumes.")
+                                   "An output is kept while the digest of its inputs and settings recorded in "
+                                   "process.json is unchanged and its files are whole, so an interrupted run "
+                                   "resumes and a changed one re-makes what changed. A damaged input fails its "
+                                   "frame (exit 2) unless --allow-missing-cameras.")
     _scene_args(r)
     r.add_argument("--frames", default=None, help="e.g. 1-100 or 1,5,9 (default: all)")
     r.add_argument("--outputs", default="ptcl,mesh,splat,views", help="comma-separated: ptcl, mesh, splat, views")
