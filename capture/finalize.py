@@ -64,6 +64,7 @@ import multiprocessing as mp
 import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -667,8 +668,12 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
         _update_manifest(root, calibration=cal_record)
     sizes = {c: geometry[c].size for c in session.camera_names}
     skipped, make, missing = 0, [], list(unusable) + unaccounted
-    for cam, n, spool_why in usable:
-        kinds = _incomplete(root, cam, n, *sizes[cam]) if cam not in changed else ("rgb", "depth")
+    # Checking a kept PNG reads it whole (CRCs): ~6 ms a 1080p pair, so on threads (zlib and
+    # file reads release the GIL).
+    with ThreadPoolExecutor(max_workers=int(workers) if workers else _default_workers()) as threads:
+        incomplete = list(threads.map(lambda f: _incomplete(root, f[0], f[1], *sizes[f[0]])
+                                      if f[0] not in changed else ("rgb", "depth"), usable))
+    for (cam, n, spool_why), kinds in zip(usable, incomplete):
         if not kinds:
             skipped += 1
         elif spool_why:

@@ -121,6 +121,8 @@ def decode_jpeg(data: bytes, where: str) -> np.ndarray:
     import cv2
     if why := jpeg_problem(data):
         raise SessionError(f"{where}: {why}")
+    # fd 2 is the process's: whatever is written there during the decode is taken as libjpeg's.
+    # Finalize's workers decode one frame at a time on one thread, so nothing else writes then.
     with _STDERR_LOCK, tempfile.TemporaryFile() as captured:
         sys.stderr.flush()
         saved = os.dup(2)
