@@ -218,20 +218,28 @@ def _bug(made, monkeypatch) -> None:
 
 
 @dataclass(frozen=True)
-class Fault:
-    """One row of docs/reliability.md: damage ``file`` with ``inject``; ``command`` then exits
-    ``rc`` with ``says`` on stderr; ``then`` is what a user does next."""
+class Damage:
+    """What is done to a session: ``inject`` damages ``file`` (``before`` runs first, e.g. to
+    make the outputs; ``patched``: inject takes (made, monkeypatch))."""
     id: str
     file: str
     what: str
     inject: Callable
+    before: Callable | None = None
+    patched: bool = False
+    finalized: bool = True                   # damage a finalized session (else one just recorded)
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One row of docs/reliability.md: after ``damage``, ``command`` does ``does``, exits ``rc``
+    with ``says`` on stderr; ``then`` is what a user does next."""
+    damage: Damage
     command: Callable
     rc: int
     says: str
+    does: str
     then: str
-    before: Callable | None = None          # run before the damage (e.g. make the outputs)
-    patched: bool = False                    # inject takes (made, monkeypatch)
-    finalized: bool = True                   # damage a finalized session (else one just recorded)
 
 
 _FIN = lambda made: capture("finalize", str(made.path), "--workers", "1", "--quiet")  # noqa: E731
@@ -242,108 +250,81 @@ _PROC = _process
 _PROC_ALLOW = lambda made: _process(made, "--allow-missing-cameras")                 # noqa: E731
 _GCS = lambda made: ["process", "metrics", "gcs", str(_ptcl(made, 2))]               # noqa: E731
 
+LINE_DELETED = Damage("journal-line-deleted", "frames.jsonl", "a line in the middle deleted", _delete_journal_line)
+GARBAGE_LINE = Damage("journal-garbage-line", "frames.jsonl", "last line complete but garbage",
+                      _garbage_last_journal_line)
+COUNT = Damage("manifest-count", "session.json", "counts a frameset the journal and spool lack", _manifest_counts_more)
+MANIFEST = Damage("manifest-garbage", "session.json", "not JSON", _manifest_garbage)
+FACTORY_NAN = Damage("factory-K-nan", "session.json", "NaN in a factory colour K", _factory_K_nan)
+JPEG_CUT = Damage("jpeg-damaged", "spool MJPEG", "entropy data cut, end marker kept", _jpeg_cut_inside, finalized=False)
+JPEG_SHORT = Damage("jpeg-truncated", "spool MJPEG", "last 300 bytes cut", _jpeg_truncated, finalized=False)
+NPY_GARBAGE = Damage("npy-garbage", "spool depth .npy", "overwritten with random bytes", _npy_garbage, finalized=False)
+NPY_SHORT = Damage("npy-truncated", "spool depth .npy", "last 100 bytes cut", _npy_truncated, finalized=False)
+PNG_SHORT = Damage("png-truncated", "rgbd/ depth PNG", "last 40 bytes cut", _png_truncated)
+PNG_FLIP = Damage("png-bit-flip", "rgbd/ colour PNG", "one bit flipped in the image data", _png_bit_flip)
+RGBD_GONE = Damage("rgbd-deleted", "rgbd/", "the whole folder deleted", _rgbd_deleted)
+DISK_FULL = Damage("full-disk", "the disk", "no room for the PNGs", _full_disk, patched=True)
+POSE_NAN = Damage("pose-nan", "calibration.json", "NaN in a world_to_camera", _with_pose(_nan))
+POSE_MIRROR = Damage("pose-mirrored", "calibration.json", "a rotation with det −1", _with_pose(_mirrored))
+POSE_SCALED = Damage("pose-scaled", "calibration.json", "a rotation scaled by 1.01", _with_pose(_scaled))
+POSE_ZERO = Damage("pose-zero", "calibration.json", "an all-zero rotation", _with_pose(_zero))
+VOXEL = Damage("voxel-negative", "the command line", "--voxel -1", lambda made: None)
+PLY_SHORT = Damage("ply-truncated", "output PLY", "last 24 bytes cut", _ply_truncated, before=_processed)
+PLY_GARBAGE = Damage("ply-garbage", "output PLY", "overwritten with garbage", _ply_garbage, before=_processed)
+BUG = Damage("bug", "(our code)", "a library refuses a value we let through", _bug, patched=True)
+
+_RECOVER = "`station-capture recover`, then finalize again"
+_LOST = "nothing to repair: the camera-frame stays missing, the session 'recorded'"
+_REMAKE = "`station-capture finalize` re-makes it (it checks every kept PNG's CRCs)"
+_RECALIBRATE = "re-export or re-run the calibration"
+_FAILED = "makes the other frames, records frame 2 as failed with the file"
+_PARTIAL = "writes the rest, lists the camera-frame as missing"
+_NAMED = "refuses, naming file, camera and key"
+_UNMADE = "refuses before making anything"
 FAULTS = [
-    Fault("journal-line-deleted", "frames.jsonl", "a line in the middle deleted", _delete_journal_line, _INFO, 2,
-          "frameset 2 has no journal line but its spool files are on disk", "`station-capture recover`"),
-    Fault("journal-line-deleted", "frames.jsonl", "a line in the middle deleted", _delete_journal_line, _FIN, 2,
-          "cam0 frame 2 not written: not in frames.jsonl", "`station-capture recover`, then finalize again"),
-    Fault("journal-line-deleted", "frames.jsonl", "a line in the middle deleted", _delete_journal_line, _REC, 2,
-          "frameset 2: re-journaled from its spool files", "finalize again (the frameset is back)"),
-    Fault("journal-garbage-line", "frames.jsonl", "last line complete but garbage", _garbage_last_journal_line,
-          _INFO, 2, "line 3 is not valid JSON", "`station-capture recover`"),
-    Fault("journal-garbage-line", "frames.jsonl", "last line complete but garbage", _garbage_last_journal_line,
-          _REC, 2, "moved to frames.jsonl.damaged", "finalize again (frameset 3 re-journaled from its spool)"),
-    Fault("manifest-count", "session.json", "counts a frameset the journal and spool lack", _manifest_counts_more,
-          _INFO, 2, "frameset 4 has no journal line and no spool files", "`station-capture recover` records it as lost"),
-    Fault("manifest-count", "session.json", "counts a frameset the journal and spool lack", _manifest_counts_more,
-          _FIN, 2, "frameset lost", "`station-capture recover`, then finalize again"),
-    Fault("manifest-garbage", "session.json", "not JSON", _manifest_garbage, _INFO, 2, "session.json: invalid JSON",
+    Fault(LINE_DELETED, _INFO, 2, "frameset 2 has no journal line but its spool files are on disk",
+          "reports the frameset and its spool files", "`station-capture recover`"),
+    Fault(LINE_DELETED, _FIN, 2, "cam0 frame 2 not written: not in frames.jsonl",
+          "writes the rest, lists the frameset's cameras as missing, keeps the session 'recorded'", _RECOVER),
+    Fault(LINE_DELETED, _REC, 2, "frameset 2: re-journaled from its spool files",
+          "gives the frameset its journal line back from its whole spool files", "finalize again"),
+    Fault(GARBAGE_LINE, _INFO, 2, "line 3 is not valid JSON", "refuses, naming the line", "`station-capture recover`"),
+    Fault(GARBAGE_LINE, _REC, 2, "moved to frames.jsonl.damaged",
+          "moves the line aside, re-journals frameset 3 from its spool", "finalize again"),
+    Fault(COUNT, _INFO, 2, "frameset 4 has no journal line and no spool files", "reports the frameset as lost",
+          "`station-capture recover` records it as lost"),
+    Fault(COUNT, _FIN, 2, "frameset lost", "writes the rest, keeps the session 'recorded'", _RECOVER),
+    Fault(MANIFEST, _INFO, 2, "session.json: invalid JSON", "refuses, naming the file",
           "restore session.json from a backup (the journal and spool are intact)"),
-    Fault("factory-K-nan", "session.json", "NaN in a factory colour K", _factory_K_nan, _FIN, 2,
-          "factory_calibration.color.K holds NaN", "restore session.json (the rig's factory calibration)"),
-    Fault("jpeg-damaged", "spool MJPEG", "entropy data cut, end marker kept", _jpeg_cut_inside, _FIN, 2,
-          "colour JPEG is damaged (libjpeg", "nothing to repair: the frame stays missing, the session 'recorded'",
-          finalized=False),
-    Fault("jpeg-damaged", "spool MJPEG", "entropy data cut, end marker kept", _jpeg_cut_inside, _DEEP, 2,
-          "2_color.jpg: colour JPEG is damaged", "as above"),
-    Fault("jpeg-truncated", "spool MJPEG", "last 300 bytes cut", _jpeg_truncated, _FIN, 2,
-          "colour JPEG is truncated", "as above", finalized=False),
-    Fault("npy-garbage", "spool depth .npy", "overwritten with random bytes", _npy_garbage, _FIN, 2,
-          "not a .npy file (no NumPy header)", "as above", finalized=False),
-    Fault("npy-garbage", "spool depth .npy", "overwritten with random bytes", _npy_garbage, _REC, 2,
-          "not a .npy file (no NumPy header)", "as above"),
-    Fault("npy-truncated", "spool depth .npy", "last 100 bytes cut", _npy_truncated, _FIN, 2,
-          "depth .npy is truncated or damaged", "as above", finalized=False),
-    Fault("png-truncated", "rgbd/ depth PNG", "last 40 bytes cut", _png_truncated, _PROC, 2,
-          "2_depth.png: truncated", "`station-capture finalize` re-makes it (it checks every PNG's CRC), "
-          "or `--allow-missing-cameras`"),
-    Fault("png-truncated", "rgbd/ depth PNG", "last 40 bytes cut", _png_truncated, _PROC_ALLOW, 0,
-          "frame 2 made without cam1 (damaged:", "repair the file; the next run re-makes frame 2"),
-    Fault("png-truncated", "rgbd/ depth PNG", "last 40 bytes cut", _png_truncated, _DEEP, 2,
-          "2_depth.png: truncated", "`station-capture finalize` re-makes it"),
-    Fault("png-bit-flip", "rgbd/ colour PNG", "one bit flipped in the image data", _png_bit_flip, _PROC, 2,
-          "2.png: CRC error", "`station-capture finalize` re-makes it"),
-    Fault("rgbd-deleted", "rgbd/", "the whole folder deleted", _rgbd_deleted, _FIN, 0, "",
-          "nothing: finalize re-makes it from the spool"),
-    Fault("full-disk", "the disk", "no room for the PNGs", _full_disk, _FIN, 2, "and only 0.00 GB are free",
-          "free space, then finalize again", patched=True),
-    Fault("pose-nan", "calibration.json", "NaN in a world_to_camera", _with_pose(_nan), _INFO, 2,
-          "world_to_camera holds NaN", "re-export or re-run the calibration"),
-    Fault("pose-nan", "calibration.json", "NaN in a world_to_camera", _with_pose(_nan), _PROC, 2,
-          "world_to_camera holds NaN", "as above"),
-    Fault("pose-mirrored", "calibration.json", "a rotation with det −1", _with_pose(_mirrored), _PROC, 2,
-          "determinant −1", "as above"),
-    Fault("pose-scaled", "calibration.json", "a rotation scaled by 1.01", _with_pose(_scaled), _INFO, 2,
-          "rotation is not orthonormal", "as above"),
-    Fault("pose-zero", "calibration.json", "an all-zero rotation", _with_pose(_zero), _PROC, 2,
-          "rotation is not orthonormal", "as above"),
-    Fault("voxel-negative", "the command line", "--voxel -1", lambda made: None,
-          lambda made: _process(made, "--voxel", "-1"), 2, "--voxel -1: must be ≥ 0", "a voxel ≥ 0 (0: none)"),
-    Fault("ply-truncated", "output PLY", "last 24 bytes cut", _ply_truncated, _PROC, 0, "",
-          "nothing: the run re-makes it", before=_processed),
-    Fault("ply-garbage", "output PLY", "overwritten with garbage", _ply_garbage, _GCS, 2, "not a PLY file",
-          "re-run `station-process run` (it re-makes it)", before=_processed),
-    Fault("bug", "(our code)", "a library refuses a value we let through", _bug, _FIN, 1,
-          "this is a bug in the station", "report it with the traceback", patched=True),
+    Fault(FACTORY_NAN, _FIN, 2, "factory_calibration.color.K holds NaN", _NAMED + ", before writing anything",
+          "restore session.json (the rig's factory calibration)"),
+    Fault(JPEG_CUT, _FIN, 2, "colour JPEG is damaged (libjpeg", _PARTIAL + ", with libjpeg's warning", _LOST),
+    Fault(JPEG_CUT, _DEEP, 2, "2_color.jpg: colour JPEG is damaged", "reports the file", _LOST),
+    Fault(JPEG_SHORT, _FIN, 2, "colour JPEG is truncated", _PARTIAL, _LOST),
+    Fault(NPY_GARBAGE, _FIN, 2, "not a .npy file (no NumPy header)", _PARTIAL, _LOST),
+    Fault(NPY_GARBAGE, _REC, 2, "not a .npy file (no NumPy header)", "lists the journaled file as unreadable", _LOST),
+    Fault(NPY_SHORT, _FIN, 2, "depth .npy is truncated or damaged", _PARTIAL, _LOST),
+    Fault(PNG_SHORT, _PROC, 2, "2_depth.png: truncated", _FAILED, _REMAKE + ", or `--allow-missing-cameras`"),
+    Fault(PNG_SHORT, _PROC_ALLOW, 0, "frame 2 made without cam1 (damaged:", "makes frame 2 without cam1, records why",
+          "repair the file; the next run re-makes frame 2"),
+    Fault(PNG_SHORT, _DEEP, 2, "2_depth.png: truncated", "reports the file", _REMAKE),
+    Fault(PNG_FLIP, _PROC, 2, "2.png: CRC error", _FAILED, _REMAKE),
+    Fault(RGBD_GONE, _FIN, 0, "", "creates the folders, writes every PNG again (same bytes)", "nothing"),
+    Fault(DISK_FULL, _FIN, 2, "and only 0.00 GB are free", "refuses before writing, with the space needed and free",
+          "free space, then finalize again"),
+    Fault(POSE_NAN, _INFO, 2, "world_to_camera holds NaN", _NAMED, _RECALIBRATE),
+    Fault(POSE_NAN, _PROC, 2, "world_to_camera holds NaN", _UNMADE, _RECALIBRATE),
+    Fault(POSE_MIRROR, _PROC, 2, "determinant −1", _UNMADE, _RECALIBRATE),
+    Fault(POSE_SCALED, _INFO, 2, "rotation is not orthonormal", _NAMED, _RECALIBRATE),
+    Fault(POSE_ZERO, _PROC, 2, "rotation is not orthonormal", _UNMADE, _RECALIBRATE),
+    Fault(VOXEL, lambda made: _process(made, "--voxel", "-1"), 2, "--voxel -1: must be ≥ 0", "refuses",
+          "a voxel ≥ 0 (0: none)"),
+    Fault(PLY_SHORT, _PROC, 0, "", "re-makes that output only (its size no longer matches)", "nothing"),
+    Fault(PLY_GARBAGE, _GCS, 2, "not a PLY file", "refuses, naming the file",
+          "re-run `station-process run` (it re-makes it)"),
+    Fault(BUG, _FIN, 1, "this is a bug in the station", "prints the traceback and that it is a bug",
+          "report it with the traceback"),
 ]
-
-
-#: What the command does, per (fault, command): the table's middle column.
-DOES = {
-    ("journal-line-deleted", "station-capture info"): "reports the frameset and its spool files",
-    ("journal-line-deleted", "station-capture finalize"): "writes the rest, lists the frameset's cameras as "
-                                                          "missing, keeps the session 'recorded'",
-    ("journal-line-deleted", "station-capture recover"): "gives the frameset its journal line back from its "
-                                                         "whole spool files, says so",
-    ("journal-garbage-line", "station-capture info"): "refuses, naming the line",
-    ("journal-garbage-line", "station-capture recover"): "moves the line aside, re-journals frameset 3 from its spool",
-    ("manifest-count", "station-capture info"): "reports the frameset as lost",
-    ("manifest-count", "station-capture finalize"): "writes the rest, keeps the session 'recorded'",
-    ("manifest-garbage", "station-capture info"): "refuses, naming the file",
-    ("factory-K-nan", "station-capture finalize"): "refuses before writing anything, naming camera and key",
-    ("jpeg-damaged", "station-capture finalize"): "writes the rest, lists the camera-frame as missing with "
-                                                  "libjpeg's warning",
-    ("jpeg-damaged", "station-capture info --deep"): "reports the file",
-    ("jpeg-truncated", "station-capture finalize"): "as for a damaged JPEG",
-    ("npy-garbage", "station-capture finalize"): "writes the rest, lists the camera-frame as missing",
-    ("npy-garbage", "station-capture recover"): "lists the journaled file as unreadable",
-    ("npy-truncated", "station-capture finalize"): "writes the rest, lists the camera-frame as missing",
-    ("png-truncated", "station-process run"): "makes the other frames, records frame 2 as failed with the file",
-    ("png-truncated", "station-process run --allow-missing-cameras"): "makes frame 2 without cam1, records why",
-    ("png-truncated", "station-capture info --deep"): "reports the file",
-    ("png-bit-flip", "station-process run"): "makes the other frames, records frame 2 as failed with the file",
-    ("rgbd-deleted", "station-capture finalize"): "creates the folders, writes every PNG again (same bytes)",
-    ("full-disk", "station-capture finalize"): "refuses before writing, with the space needed and free",
-    ("pose-nan", "station-capture info"): "refuses, naming file, camera and key",
-    ("pose-nan", "station-process run"): "refuses before making anything",
-    ("pose-mirrored", "station-process run"): "refuses before making anything",
-    ("pose-scaled", "station-capture info"): "refuses, naming file, camera and key",
-    ("pose-zero", "station-process run"): "refuses before making anything",
-    ("voxel-negative", "station-process run"): "refuses",
-    ("ply-truncated", "station-process run"): "re-makes that output only (its size no longer matches)",
-    ("ply-garbage", "station-process metrics gcs"): "refuses, naming the file",
-    ("bug", "station-capture finalize"): "prints the traceback and that it is a bug",
-}
 
 
 class _Dummy:
@@ -361,15 +342,16 @@ def _command_name(f: Fault) -> str:
         (" --allow-missing-cameras" if "--allow-missing-cameras" in argv else "")
 
 
-@pytest.mark.parametrize("fault", FAULTS, ids=[f"{f.id}:{_command_name(f).split()[1]}" for f in FAULTS])
+@pytest.mark.parametrize("fault", FAULTS, ids=[f"{f.damage.id}:{_command_name(f).split()[1]}" for f in FAULTS])
 def test_fault(fault, tmp_path, capsys, monkeypatch):
-    made = _session(tmp_path, finalized=fault.finalized)
-    if fault.before is not None:
-        fault.before(made)
-    if fault.patched:
-        fault.inject(made, monkeypatch)
+    d = fault.damage
+    made = _session(tmp_path, finalized=d.finalized)
+    if d.before is not None:
+        d.before(made)
+    if d.patched:
+        d.inject(made, monkeypatch)
     else:
-        fault.inject(made)
+        d.inject(made)
     rc, out, err = _run(fault.command(made), capsys)
     assert rc == fault.rc, err
     assert fault.says in err, err
@@ -629,8 +611,9 @@ def fault_table() -> str:
     rows = ["| fault | file | damage | command | what it does | exit | stderr says | what a user does next |",
             "|---|---|---|---|---|---|---|---|"]
     for f in FAULTS:
-        rows.append(f"| {f.id} | {f.file}{'' if f.finalized else ' (before finalize)'} | {f.what} | "
-                    f"`{_command_name(f)}` | {DOES[f.id, _command_name(f)]} | {f.rc} | "
+        d = f.damage
+        rows.append(f"| {d.id} | {d.file}{'' if d.finalized else ' (before finalize)'} | {d.what} | "
+                    f"`{_command_name(f)}` | {f.does} | {f.rc} | "
                     f"{('`' + f.says.replace('|', '/') + '`') if f.says else '—'} | {f.then} |")
     return "\n".join(rows) + "\n"
 
