@@ -19,6 +19,7 @@ from pathlib import Path
 from .device import FrameSet, Rig, RigInfo
 from .health import check_sync
 from ._io import SessionError
+from .integrity import jpeg_problem
 from .session import SessionWriter, _read_journal, _read_manifest, _rig_from_manifest, open_session
 
 __all__ = ["record", "recover", "RecordResult", "RecoverResult", "planned_bytes", "DiskFull",
@@ -267,6 +268,11 @@ def recover(session_dir) -> RecoverResult:
                 session.read_spool_ir(cam, r["index"])
             except SessionError as e:
                 unreadable.append(f"frameset {r['index']} {cam}: {e}")
+                continue
+            # Cheap (no decode): a JPEG cut short after the journal vouched for it; `info --deep`
+            # decodes every one.
+            if isinstance(color, bytes) and not entry.get("error") and (why := jpeg_problem(color)):
+                unreadable.append(f"frameset {r['index']} {cam}: {root / 'spool' / cam}/{r['index']}_color.jpg: {why}")
                 continue
             n_frames += color is not None
     return RecoverResult(root, len(records), n_frames, unreadable, n_tmp, truncated, damaged, added, problems)

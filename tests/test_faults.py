@@ -301,6 +301,7 @@ FAULTS = [
     Fault(JPEG_CUT, _FIN, 2, "colour JPEG is damaged (libjpeg", _PARTIAL + ", with libjpeg's warning", _LOST),
     Fault(JPEG_CUT, _DEEP, 2, "2_color.jpg: colour JPEG is damaged", "reports the file", _LOST),
     Fault(JPEG_SHORT, _FIN, 2, "colour JPEG is truncated", _PARTIAL, _LOST),
+    Fault(JPEG_SHORT, _REC, 2, "colour JPEG is truncated", "lists the journaled file as unreadable", _LOST),
     Fault(NPY_GARBAGE, _FIN, 2, "not a .npy file (no NumPy header)", _PARTIAL, _LOST),
     Fault(NPY_GARBAGE, _REC, 2, "not a .npy file (no NumPy header)", "lists the journaled file as unreadable", _LOST),
     Fault(NPY_SHORT, _FIN, 2, "depth .npy is truncated or damaged", _PARTIAL, _LOST),
