@@ -143,8 +143,8 @@ def frame_inputs(scene: Scene, n: int) -> tuple[dict, dict[str, str]]:
     cams, damaged = {}, {}
     for cam in scene.cameras:
         entry: dict = {}
-        for kind, rel in (("rgb", rgb_relpath(cam, n)), ("depth", depth_relpath(cam, n))):
-            path = scene.root / rel
+        paths = {"rgb": scene.root / rgb_relpath(cam, n), "depth": scene.root / depth_relpath(cam, n)}
+        for kind, path in paths.items():
             try:
                 data = path.read_bytes()
             except FileNotFoundError:
@@ -155,8 +155,7 @@ def frame_inputs(scene: Scene, n: int) -> tuple[dict, dict[str, str]]:
                 damaged.setdefault(cam, f"{path}: {why}")
         if (entry["rgb"] is None) != (entry["depth"] is None):
             lacking = "rgb" if entry["rgb"] is None else "depth"
-            damaged.setdefault(cam, f"{scene.root / (rgb_relpath if lacking == 'rgb' else depth_relpath)(cam, n)}: "
-                                    f"missing, though the frame's other image is there")
+            damaged.setdefault(cam, f"{paths[lacking]}: missing, though the frame's other image is there")
         cams[cam] = {**entry, "K": scene.K[cam], "world_to_camera": scene.world_to_camera[cam],
                      "depth_bias": scene.depth_bias.get(cam)}
     return cams, damaged
@@ -197,7 +196,7 @@ def process_frame(scene: Scene, job: FrameJob, config: ProcessConfig, out_root: 
     views, missing = scene.views(n)
     damaged = dict(job.damaged)
     for cam, why in missing.items():
-        if cam not in damaged and any(v is not None for k, v in _camera_files(scene, cam, n).items()):
+        if cam not in damaged and _has_files(scene, cam, n):
             damaged[cam] = why       # there but unreadable: damage, not a camera that was absent
     views = [v for v in views if v.camera not in damaged]
     missing = {c: (f"damaged: {damaged[c]}" if c in damaged else why)
@@ -222,10 +221,9 @@ def process_frame(scene: Scene, job: FrameJob, config: ProcessConfig, out_root: 
     return rec
 
 
-def _camera_files(scene: Scene, cam: str, n: int) -> dict[str, Path | None]:
+def _has_files(scene: Scene, cam: str, n: int) -> bool:
     from capture.session import depth_relpath, rgb_relpath
-    return {k: p if p.is_file() else None
-            for k, p in (("rgb", scene.root / rgb_relpath(cam, n)), ("depth", scene.root / depth_relpath(cam, n)))}
+    return (scene.root / rgb_relpath(cam, n)).is_file() or (scene.root / depth_relpath(cam, n)).is_file()
 
 
 def _make(scene: Scene, n: int, todo: list[str], views, config: ProcessConfig, out_root: Path, paths: dict,
