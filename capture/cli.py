@@ -172,12 +172,10 @@ def _info(args) -> int:
     from .session import open_session
     s = open_session(args.session, camera_pose_dir=args.camera_pose, scene=args.scene)
     journal = s.journal() if s.manifest is not None else []
-    problems = []
-    if s.manifest is not None:
-        from .reconcile import account, deep_problems
-        problems += account(s).problems
-        if args.deep:
-            problems += deep_problems(s)
+    from .reconcile import account, deep_problems
+    problems = account(s).problems if s.manifest is not None else []
+    if args.deep:
+        problems += deep_problems(s)
     summary = {
         "session": str(s.root), "name": s.name, "station_session": s.manifest is not None,
         "state": (s.manifest or {}).get("state"), "cameras": {}, "framesets_journaled": len(journal),

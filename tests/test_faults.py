@@ -572,6 +572,14 @@ def test_hole_8_messages_name_the_file_and_the_cause(tmp_path, capsys, monkeypat
     assert _run(_FIN(made), capsys)[0] == 0
 
 
+def test_deep_info_checks_a_published_scene_too(tmp_path, capsys):
+    made = build_session(tmp_path, station=False)
+    assert _run(_DEEP(made), capsys)[0] == 0
+    _png_bit_flip(made)
+    rc, out, err = _run(_DEEP(made), capsys)
+    assert rc == 2 and f"{made.path / 'rgbd/cam0/rgb/2.png'}: CRC error" in err
+
+
 def test_a_write_on_a_full_disk_names_its_file(tmp_path, monkeypatch):
     import errno
     from capture._io import _atomic_write_bytes
