@@ -59,7 +59,8 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("compress", help="compression benchmark (Section 5): Draco meshes against H.265 depth",
                        description="Bitrate against multi-view SSIM, Chamfer and RMSE of every pipeline point "
                                    "(docs/accuracy.md, Compression). Writes compress.json, compress.md and "
-                                   "fig9_compression.png under --out.")
+                                   "fig9_compression.png under --out; a re-run into the same --out makes only "
+                                   "the points whose inputs or settings changed.")
     _scene_args(c)
     d = CompressConfig()
 
@@ -243,8 +244,8 @@ def _views(args):
 
 
 def _compress(args):
-    from .compress.benchmark import run_benchmark
-    from .compress.report import table_markdown, write_report
+    from .compress.report import table_markdown
+    from .compress.resume import compress_into
     from .metrics.cli import jsonable
     from .scene import parse_frames
     scene = open_from_args(args)
@@ -258,13 +259,14 @@ def _compress(args):
                          colour_qp=None if colour_qp is None else colour_qp[0], holes=args.holes,
                          x265_preset=args.x265_preset, voxel_m=args.voxel or None, mesh_voxel_m=args.mesh_voxel,
                          eval_frames=args.eval_frames, render_scale=args.scale, n_random=args.n_random, seed=args.seed)
-    doc = run_benchmark(scene, frames, cfg, progress=not args.no_progress)
-    files = write_report(doc, args.out)
+    doc = compress_into(scene, frames, cfg, args.out, progress=not args.no_progress)
+    files = doc["files"]
     if args.json:
         print(json.dumps(jsonable(doc), indent=1, allow_nan=False))
     else:
         print(f"{scene.name}: {len(frames)} frames coded, distortion on frames {doc['eval_frames']}, "
-              f"{doc['elapsed_s']:.0f} s")
+              f"{doc['elapsed_s']:.0f} s; {len(doc['made'])} points made, {len(doc['kept'])} kept "
+              "(their inputs and settings unchanged)")
         print(table_markdown(doc))
         for note in doc["notes"]:
             print(f"note: {note}")

@@ -25,7 +25,6 @@ neither image for a frame was absent at capture: the frame is made without it, a
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -36,6 +35,7 @@ from pathlib import Path
 
 from capture.integrity import digest
 
+from .digests import file_sizes, frame_inputs, read_record, whole
 from .ptcl import PtclConfig, fuse
 from .scene import ProcessError, Scene
 
@@ -134,33 +134,6 @@ def output_files(out_root: Path, scene: Scene, n: int, output: str) -> list[Path
     return [p for p in files if p.is_file()]
 
 
-def frame_inputs(scene: Scene, n: int) -> tuple[dict, dict[str, str]]:
-    """What frame ``n``'s outputs are made from: per camera the digests of its two PNGs (None:
-    absent), K, pose and depth bias; and the cameras whose files are there but damaged, with
-    the file and why."""
-    from capture.integrity import png_problem
-    from capture.session import depth_relpath, rgb_relpath
-    cams, damaged = {}, {}
-    for cam in scene.cameras:
-        entry: dict = {}
-        paths = {"rgb": scene.root / rgb_relpath(cam, n), "depth": scene.root / depth_relpath(cam, n)}
-        for kind, path in paths.items():
-            try:
-                data = path.read_bytes()
-            except FileNotFoundError:
-                entry[kind] = None
-                continue
-            entry[kind] = hashlib.sha256(data).hexdigest()
-            if why := png_problem(data):
-                damaged.setdefault(cam, f"{path}: {why}")
-        if (entry["rgb"] is None) != (entry["depth"] is None):
-            lacking = "rgb" if entry["rgb"] is None else "depth"
-            damaged.setdefault(cam, f"{paths[lacking]}: missing, though the frame's other image is there")
-        cams[cam] = {**entry, "K": scene.K[cam], "world_to_camera": scene.world_to_camera[cam],
-                     "depth_bias": scene.depth_bias.get(cam)}
-    return cams, damaged
-
-
 def output_params(cfg: ProcessConfig, output: str) -> dict:
     """The settings output ``output`` is made with (the splats start from the fused cloud)."""
     if output == "ptcl":
@@ -215,7 +188,7 @@ def process_frame(scene: Scene, job: FrameJob, config: ProcessConfig, out_root: 
         rec["error"] = str(e)
     for o in rec["made"]:
         rec["outputs"][o] = {"digest": job.digests[o], "params": job.params[o],
-                             "files": _sizes(Path(out_root), output_files(Path(out_root), scene, n, o)),
+                             "files": file_sizes(Path(out_root), output_files(Path(out_root), scene, n, o)),
                              "missing_cameras": missing, "warnings": rec.get("warnings", [])}
     rec["time_s"] = time.perf_counter() - t0
     return rec
@@ -250,28 +223,6 @@ def _make(scene: Scene, n: int, todo: list[str], views, config: ProcessConfig, o
                                           image_paths=images)
 
 
-def _sizes(out_root: Path, files: list[Path]) -> dict[str, int]:
-    return {p.relative_to(out_root).as_posix(): p.stat().st_size for p in files}
-
-
-def _whole(out_root: Path, entry: dict | None, digest_now: str) -> bool:
-    """Whether a recorded output was made from today's inputs and parameters and its files are
-    all there, of the recorded sizes, PLYs as long as their headers say."""
-    from .ply import ply_problem
-    if not isinstance(entry, dict) or entry.get("digest") != digest_now or not entry.get("files"):
-        return False
-    for rel, size in entry["files"].items():
-        path = out_root / rel
-        try:
-            if path.stat().st_size != size:
-                return False
-        except OSError:
-            return False
-        if path.suffix == ".ply" and ply_problem(path):
-            return False
-    return True
-
-
 @dataclass
 class RunReport:
     frames: list[int]
@@ -300,17 +251,6 @@ def _pool_job(args):
     return process_frame(*args)
 
 
-def _previous(path: Path) -> dict:
-    """The process.json already there (empty when none, or from before the digests)."""
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-    if not isinstance(doc, dict) or doc.get("format_version") != FORMAT_VERSION:
-        return {}
-    return doc
-
-
 def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, config: ProcessConfig | None = None,
         *, workers: int | None = None, scheduler: str | None = None, progress: bool = True,
         allow_missing: bool = False) -> RunReport:
@@ -333,7 +273,7 @@ def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, c
         views_rec = make_views(scene, cfg.n_random_views, cfg.views_seed, out_root)
     per_frame = [o for o in outputs if o in PER_FRAME]
     record_path = geometry_root(out_root, scene) / "process.json"
-    previous = _previous(record_path)
+    previous = read_record(record_path, FORMAT_VERSION, "records")
     described = _described(out_root, previous, frames)
     params = {o: output_params(cfg, o) for o in per_frame}
     params_digest = {o: digest(params[o]) for o in per_frame}
@@ -344,7 +284,7 @@ def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, c
         inputs, damaged = frame_inputs(scene, n) if per_frame else ({}, {})
         digests = {o: digest({"output": o, "inputs": inputs, "params": params[o]}) for o in per_frame}
         old = (described.get(n) or {}).get("outputs") or {}
-        kept = {o: old[o] for o in per_frame if _whole(out_root, old.get(o), digests[o])}
+        kept = {o: old[o] for o in per_frame if whole(out_root, old.get(o), digests[o])}
         todo = [o for o in per_frame if o not in kept]
         for o in todo:
             for path in output_files(out_root, scene, n, o):
@@ -423,7 +363,7 @@ def _described(out_root: Path, previous: dict, frames: Sequence[int]) -> dict[in
     for rec in previous.get("records") or []:
         if not isinstance(rec, dict) or not isinstance(rec.get("outputs"), dict):
             continue
-        outputs = {o: e for o, e in rec["outputs"].items() if _whole(out_root, e, e.get("digest"))}
+        outputs = {o: e for o, e in rec["outputs"].items() if whole(out_root, e, e.get("digest"))}
         if outputs or rec["frame"] in frames:
             out[rec["frame"]] = _frame_record(rec["frame"], outputs, skipped=[])
     return out

@@ -250,6 +250,19 @@ _PROC = _process
 _PROC_ALLOW = lambda made: _process(made, "--allow-missing-cameras")                 # noqa: E731
 _GCS = lambda made: ["process", "metrics", "gcs", str(_ptcl(made, 2))]               # noqa: E731
 
+
+def _compress(made, *extra) -> list[str]:
+    """The cheapest benchmark that still has a lossy point: 8-bit H.265 at QP 45 and the two
+    lossless coders, colour kept lossless, distortion on frame 1 only, renders of 32×24 px."""
+    return ["process", "compress", str(made.path), "--pipelines", "h265-y,lossless", "--qps", "45",
+            "--colour-qp", "lossless", "--eval-frames", "1", "--voxel", "0.05", "--scale", "0.5", "--n-random", "2",
+            "--no-progress", "--out", str(made.path / "compress"), *extra]
+
+
+def _describe(made, *extra) -> list[str]:
+    return ["process", "metrics", "describe", str(made.path), "--no-gcs-ssim", "--geometry", str(made.path / "out"),
+            "--out", str(made.path / "describe"), *extra]
+
 LINE_DELETED = Damage("journal-line-deleted", "frames.jsonl", "a line in the middle deleted", _delete_journal_line)
 GARBAGE_LINE = Damage("journal-garbage-line", "frames.jsonl", "last line complete but garbage",
                       _garbage_last_journal_line)
@@ -272,6 +285,29 @@ VOXEL = Damage("voxel-negative", "the command line", "--voxel -1", lambda made: 
 PLY_SHORT = Damage("ply-truncated", "output PLY", "last 24 bytes cut", _ply_truncated, before=_processed)
 PLY_GARBAGE = Damage("ply-garbage", "output PLY", "overwritten with garbage", _ply_garbage, before=_processed)
 BUG = Damage("bug", "(our code)", "a library refuses a value we let through", _bug, patched=True)
+
+
+def _compressed(made) -> None:
+    from process.cli import main
+    assert main(_compress(made)[1:]) == 0
+
+
+def _described(made) -> None:
+    from process.cli import main
+    _processed(made)
+    assert main(_describe(made)[1:]) == 0
+
+
+def _cut_in_half(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[:path.stat().st_size // 2])
+
+
+COMPRESS_JSON = Damage("compress-json-truncated", "compress.json", "cut in half",
+                       lambda made: _cut_in_half(made.path / "compress" / "compress.json"), before=_compressed)
+COMPRESS_PLOT = Damage("compress-plot-truncated", "fig9_compression.png", "cut in half",
+                       lambda made: _cut_in_half(made.path / "compress" / "fig9_compression.png"), before=_compressed)
+DESCRIBE_TABLE = Damage("describe-table-truncated", "table4.md", "cut in half",
+                        lambda made: _cut_in_half(made.path / "describe" / "table4.md"), before=_described)
 
 _RECOVER = "`station-capture recover`, then finalize again"
 _LOST = "nothing to repair: the camera-frame stays missing, the session 'recorded'"
@@ -323,6 +359,11 @@ FAULTS = [
     Fault(PLY_SHORT, _PROC, 0, "", "re-makes that output only (its size no longer matches)", "nothing"),
     Fault(PLY_GARBAGE, _GCS, 2, "not a PLY file", "refuses, naming the file",
           "re-run `station-process run` (it re-makes it)"),
+    Fault(PNG_FLIP, _compress, 2, "2.png: CRC error", "refuses before coding anything", _REMAKE),
+    Fault(PNG_FLIP, _describe, 2, "2.png: CRC error", "refuses before computing anything", _REMAKE),
+    Fault(COMPRESS_JSON, _compress, 0, "", "makes every point again (nothing in the record to keep)", "nothing"),
+    Fault(COMPRESS_PLOT, _compress, 0, "", "keeps every point, draws the plot and table again", "nothing"),
+    Fault(DESCRIBE_TABLE, _describe, 0, "", "keeps the rows, writes the table and plots again", "nothing"),
     Fault(BUG, _FIN, 1, "this is a bug in the station", "prints the traceback and that it is a bug",
           "report it with the traceback"),
 ]
@@ -338,7 +379,7 @@ def _command_name(f: Fault) -> str:
         argv = f.command(_Dummy())
     except StopIteration:                       # needs outputs on disk: the metrics command
         return "station-process metrics gcs"
-    name = f"station-{argv[0]} {argv[1]}"
+    name = f"station-{argv[0]} {argv[1]}" + (f" {argv[2]}" if argv[1] == "metrics" else "")
     return name + (" --deep" if "--deep" in argv else "") + \
         (" --allow-missing-cameras" if "--allow-missing-cameras" in argv else "")
 
@@ -610,6 +651,134 @@ def test_decoders_see_what_opencv_lets_through():
     flipped[len(png) // 2] ^= 1
     assert "CRC error in its IDAT chunk" in png_problem(bytes(flipped))
     assert "truncated" in png_problem(png[:-100])
+
+
+# --------------------------------------------------------------------------------------------
+# metrics and compression resume: every point and row records what made it
+# --------------------------------------------------------------------------------------------
+
+def _counting(monkeypatch, target: str) -> list:
+    """Wrap the function ``target`` (module.attr) so that each call is counted in the list."""
+    import importlib
+    module, name = target.rsplit(".", 1)
+    real, calls = getattr(importlib.import_module(module), name), []
+
+    def counted(*a, **kw):
+        calls.append(a)
+        return real(*a, **kw)
+    monkeypatch.setattr(target, counted)
+    return calls
+
+
+def _points(made) -> dict[tuple[str, str], dict]:
+    doc = json.loads((made.path / "compress" / "compress.json").read_text())
+    return {(p["pipeline"], p["setting"]): p for p in doc["points"]}
+
+
+def _noisy_png(path: Path, seed: int) -> None:
+    """Re-write a colour PNG whole, with other pixels (another digest, still a valid image)."""
+    img = cv2.imread(str(path))
+    img[::2] = np.random.default_rng(seed).integers(0, 256, img[::2].shape, dtype=np.uint8)
+    cv2.imwrite(str(path), img)
+
+
+def test_compress_resume_makes_only_the_points_whose_inputs_or_settings_changed(tmp_path, capsys, monkeypatch):
+    from capture.integrity import png_problem
+    made = _session(tmp_path)
+    measured = _counting(monkeypatch, "process.compress.benchmark._distortion")   # one per point and eval frame
+    coded = _counting(monkeypatch, "process.compress.benchmark._code_camera")
+    out = made.path / "compress"
+    assert _run(_compress(made), capsys)[0] == 0
+    first = _points(made)
+    assert set(first) == {("h265-y", "QP 45"), ("lossless", "PNG 16-bit"), ("lossless", "delta + zstd 3")}
+    assert len(measured) == 2 and len(coded) == 2            # the two lossless coders decode alike: one measure
+    mtimes = {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.suffix in (".md", ".png")}
+
+    # unchanged: nothing coded or measured, the plot and the table untouched
+    measured.clear(), coded.clear()
+    rc, out_text, _ = _run(_compress(made), capsys)
+    assert rc == 0 and not measured and not coded and _points(made) == first
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir() if p.suffix in (".md", ".png")} == mtimes
+
+    # one more QP: only its point is made, the others are kept as they were
+    rc, _, _ = _run(_compress(made, "--qps", "45,35"), capsys)
+    points = _points(made)
+    assert rc == 0 and len(measured) == 1 and measured[0] and set(points) == set(first) | {("h265-y", "QP 35")}
+    assert all(points[k] == first[k] for k in first)
+    assert "| QP 35 |" in (out / "compress.md").read_text()
+
+    # a changed parameter re-makes every point that depends on it
+    measured.clear()
+    assert _run(_compress(made, "--voxel", "0.04"), capsys)[0] == 0
+    assert len(measured) == 2 and all(_points(made)[k]["digest"] != first[k]["digest"] for k in first)
+
+    # a changed input file (frame 2, not measured but coded: every bitrate) re-makes every point
+    assert _run(_compress(made), capsys)[0] == 0
+    back = _points(made)
+    assert {k: p["digest"] for k, p in back.items()} == {k: p["digest"] for k, p in first.items()}
+    measured.clear()
+    _noisy_png(made.path / "rgbd" / "cam0" / "rgb" / "2.png", seed=5)
+    assert _run(_compress(made), capsys)[0] == 0
+    changed = _points(made)
+    assert len(measured) == 2 and changed[("lossless", "PNG 16-bit")]["colour_mbps"] > first[("lossless", "PNG 16-bit")]["colour_mbps"]
+
+    # a kept plot cut short is drawn again; the points stay
+    plot = out / "fig9_compression.png"
+    plot.write_bytes(plot.read_bytes()[:200])
+    measured.clear()
+    assert _run(_compress(made), capsys)[0] == 0
+    assert not measured and png_problem(plot.read_bytes()) is None and _points(made) == changed
+    doc = json.loads((out / "compress.json").read_text())
+    assert doc["report"]["files"]["fig9_compression.png"] == plot.stat().st_size
+
+    # a compress.json cut short describes nothing: every point is made again
+    _cut_in_half(out / "compress.json")
+    assert _run(_compress(made), capsys)[0] == 0 and len(measured) == 2
+
+
+def test_compress_refuses_a_damaged_input_and_keeps_its_record(tmp_path, capsys):
+    made = _session(tmp_path)
+    _compressed(made)
+    record = (made.path / "compress" / "compress.json").read_bytes()
+    _png_bit_flip(made)
+    rc, _, err = _run(_compress(made, "--qps", "35"), capsys)
+    assert rc == 2 and err.count("\n") == 1 and f"{made.path / 'rgbd/cam0/rgb/2.png'}: CRC error" in err
+    assert (made.path / "compress" / "compress.json").read_bytes() == record
+
+
+def test_describe_resume_remakes_a_row_only_when_its_inputs_or_settings_change(tmp_path, capsys, monkeypatch):
+    from capture.integrity import png_problem
+    made = _session(tmp_path)
+    _processed(made)
+    rows = _counting(monkeypatch, "process.metrics.dataset.session_row")
+    out = made.path / "describe"
+    assert _run(_describe(made), capsys)[0] == 0 and len(rows) == 1
+    table = out / "table4.md"
+    first, mtime = json.loads((out / "describe.json").read_text())["rows"][0], table.stat().st_mtime_ns
+
+    rows.clear()
+    assert _run(_describe(made), capsys)[0] == 0
+    assert not rows and table.stat().st_mtime_ns == mtime
+    assert json.loads((out / "describe.json").read_text())["rows"][0] == first
+
+    # another setting, then another input file (the point clouds it takes V-TI from)
+    assert _run(_describe(made, "--frames", "1-2"), capsys)[0] == 0 and len(rows) == 1
+    assert json.loads((out / "describe.json").read_text())["rows"][0]["frames"] == 2
+    rows.clear()
+    assert _run(_describe(made), capsys)[0] == 0 and len(rows) == 1
+    again = json.loads((out / "describe.json").read_text())["rows"][0]
+    assert again.pop("elapsed_s") > 0 and again == {k: v for k, v in first.items() if k != "elapsed_s"}
+    assert _run(_process(made, "--voxel", "0.02"), capsys)[0] == 0
+    rows.clear()
+    assert _run(_describe(made), capsys)[0] == 0 and len(rows) == 1
+    assert json.loads((out / "describe.json").read_text())["rows"][0]["vti_mm"] != first["vti_mm"]
+
+    # a kept plot cut short is drawn again, the row kept
+    plot = out / "si_ti.png"
+    plot.write_bytes(plot.read_bytes()[:100])
+    rows.clear()
+    assert _run(_describe(made), capsys)[0] == 0
+    assert not rows and png_problem(plot.read_bytes()) is None
 
 
 # --------------------------------------------------------------------------------------------

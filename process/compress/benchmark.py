@@ -54,7 +54,8 @@ from ..scene import ProcessError, Scene, View
 from . import packing as pk
 from .mesh import DECIMATION_PCT, DRACO_BITS
 
-__all__ = ["PIPELINES", "CompressConfig", "eval_frames", "pareto_front", "run_benchmark"]
+__all__ = ["PIPELINES", "CompressConfig", "eval_frames", "pareto_front", "run_benchmark", "mark_pareto",
+           "planned_points", "point_params", "restricted", "available"]
 
 PIPELINES = ("draco", "h265-y", "h265-y12", "h265-yuv", "lossless")
 VIDEO_PIPELINES = ("h265-y", "h265-y12", "h265-yuv")
@@ -346,14 +347,10 @@ def run_benchmark(scene: Scene, frames: Sequence[int], config: CompressConfig | 
     """Every point of every pipeline over ``frames`` of ``scene``: JSON-ready (module docstring)."""
     from tqdm import tqdm
     from ..metrics.dataset import render_camera, session_poses
-    from .video import main12_available
     cfg = config or CompressConfig()
     cfg.check()
     frames = list(frames)
-    notes = []
-    if "h265-y12" in cfg.pipelines and not main12_available():
-        cfg = replace(cfg, pipelines=tuple(p for p in cfg.pipelines if p != "h265-y12"))
-        notes.append("h265-y12 left out: this libx265 build takes no 12-bit (Main12) input")
+    cfg, notes = available(cfg)
     evals = eval_frames(frames, cfg.eval_frames)
     keep = set(evals)
     n_video = sum(p in cfg.pipelines for p in VIDEO_PIPELINES)
@@ -450,10 +447,71 @@ def _points(per_frame, colour, depth, per_camera, n_frames: int, cfg: CompressCo
             "ssim": _mean(r["ssim"] for r in rows), "chamfer_m": _mean(r["chamfer_m"] for r in rows),
             "rmse_m": _mean(r["rmse_m"] for r in rows), "chamfer_m2": _mean(r["chamfer_m2"] for r in rows),
             "encode_s_per_frameset": enc, "decode_s_per_frameset": dec, "per_frame": rows})
+    return mark_pareto(points)
+
+
+def mark_pareto(points: list[dict]) -> list[dict]:
+    """Flag each Draco point on the SSIM and the Chamfer Pareto front of its decimation level
+    (a front of the points together, so set again whenever one of them is re-made)."""
+    def value(x):
+        return float("nan") if x is None else x
     for r in {p.get("reduction_pct") for p in points if p["pipeline"] == "draco"}:
         group = [p for p in points if p["pipeline"] == "draco" and p["reduction_pct"] == r]
-        rate = [p["bitrate_mbps"] for p in group]
+        rate = [value(p["bitrate_mbps"]) for p in group]
         for key, metric, better in (("pareto_ssim", "ssim", True), ("pareto_chamfer", "chamfer_m", False)):
-            for p, on in zip(group, pareto_front(rate, [p[metric] for p in group], higher_is_better=better)):
+            for p, on in zip(group, pareto_front(rate, [value(p[metric]) for p in group], higher_is_better=better)):
                 p[key] = bool(on)
     return points
+
+
+def planned_points(cfg: CompressConfig) -> dict[tuple[str, str], dict]:
+    """(pipeline, setting) of every point ``cfg`` asks for → what sets that point apart
+    (the setting strings are the ones :func:`run_benchmark` gives its points)."""
+    from .lossless import ZSTD_LEVEL
+    out: dict[tuple[str, str], dict] = {}
+    for p in cfg.pipelines:
+        if p in VIDEO_PIPELINES:
+            out |= {(p, f"QP {q}"): {"qp": q} for q in cfg.qps}
+        elif p == "lossless":
+            out |= {(p, codec): {"codec": codec} for codec in ("PNG 16-bit", f"delta + zstd {ZSTD_LEVEL}")}
+        elif p == "draco":
+            out |= {(p, f"{r:g} % q{b}"): {"reduction_pct": r, "quantization_bits": b}
+                    for r in cfg.decimation_pct for b in cfg.draco_bits}
+    return out
+
+
+def point_params(cfg: CompressConfig, pipeline: str, point: dict) -> dict:
+    """Every setting a point of ``pipeline`` depends on: the colour streams and the
+    distortion measurement, which all points share, and its pipeline's own."""
+    shared = ["colour_qp", "fps", "eval_frames", "render_scale", "n_random", "seed", "samples"]
+    own = {"h265-y": ["x265_preset", "holes", "voxel_m"], "h265-y12": ["x265_preset", "holes", "voxel_m"],
+           "h265-yuv": ["x265_preset", "holes", "voxel_m", "yuv_bits"], "lossless": ["voxel_m"],
+           "draco": ["mesh_voxel_m", "decimation_timeout_s"]}[pipeline]
+    if cfg.colour_qp is not None:
+        shared.append("x265_preset")
+    c = asdict(cfg)
+    return {"pipeline": pipeline, **point, **{k: c[k] for k in sorted(set(shared + own))}}
+
+
+def restricted(cfg: CompressConfig, keys) -> CompressConfig:
+    """``cfg`` narrowed to the pipelines and settings of the points ``keys`` (a Draco ladder
+    is a product of reductions and bits, so some points beside them may be made too)."""
+    plan = planned_points(cfg)
+    keys = [k for k in keys if k in plan]
+
+    def chosen(field_name: str, pipelines, default):
+        vals = {plan[k][field_name] for k in keys if k[0] in pipelines}
+        return tuple(v for v in default if v in vals) or default
+    return replace(cfg, pipelines=tuple(p for p in cfg.pipelines if any(k[0] == p for k in keys)),
+                   qps=chosen("qp", VIDEO_PIPELINES, cfg.qps),
+                   draco_bits=chosen("quantization_bits", ("draco",), cfg.draco_bits),
+                   decimation_pct=chosen("reduction_pct", ("draco",), cfg.decimation_pct))
+
+
+def available(cfg: CompressConfig) -> tuple[CompressConfig, list[str]]:
+    """``cfg`` without the pipelines this machine's codecs cannot run, and a note for each."""
+    from .video import main12_available
+    if "h265-y12" in cfg.pipelines and not main12_available():
+        return (replace(cfg, pipelines=tuple(p for p in cfg.pipelines if p != "h265-y12")),
+                ["h265-y12 left out: this libx265 build takes no 12-bit (Main12) input"])
+    return cfg, []

@@ -25,7 +25,9 @@ def curves(points: list[dict], metric: str) -> dict[str, tuple[list[float], list
     for name, ps in groups.items():
         ps = sorted(ps, key=lambda p: p["bitrate_mbps"])
         scale = 1e3 if metric != "ssim" else 1.0
-        out[name] = ([p["bitrate_mbps"] for p in ps], [p[metric] * scale for p in ps])
+        # a point read back from compress.json has None where it was NaN
+        out[name] = ([p["bitrate_mbps"] for p in ps],
+                     [float("nan") if p[metric] is None else p[metric] * scale for p in ps])
     return out
 
 
@@ -57,19 +59,32 @@ def table_markdown(doc: dict) -> str:
     return "\n".join(rows)
 
 
-def write_report(doc: dict, out_dir) -> dict[str, str]:
+def write_report(doc: dict, out_dir, previous: dict | None = None) -> dict[str, str]:
     """``fig9_compression.png``, ``compress.md`` and, last (so that it means the run is
-    complete), ``compress.json`` under ``out_dir``; returns their paths."""
+    complete), ``compress.json`` under ``out_dir``; returns their paths. The plot and the table
+    are kept when ``previous`` (the compress.json there before) records them made from the same
+    points and they are whole; before they are re-written, compress.json stops describing them,
+    so that it never vouches for a file it did not make, even after a kill -9."""
     import json
     from pathlib import Path
     from capture._io import _atomic_write_bytes
+    from capture.integrity import digest
+    from ..digests import keep_or_remake
     from ..metrics.cli import jsonable
     from ..metrics.plots import write_png
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"plot": str(write_png(out / "fig9_compression.png", figure(doc))), "table": str(out / "compress.md"),
+    paths = {"plot": str(out / "fig9_compression.png"), "table": str(out / "compress.md"),
              "json": str(out / "compress.json")}
-    (out / "compress.md").write_text(table_markdown(doc) + "\n", encoding="utf-8")
     doc["files"] = paths
-    _atomic_write_bytes(out / "compress.json", json.dumps(jsonable(doc), indent=1, allow_nan=False).encode(), fsync=False)
+
+    def save(doc: dict) -> None:
+        _atomic_write_bytes(out / "compress.json", json.dumps(jsonable(doc), indent=1, allow_nan=False).encode(),
+                            fsync=False)
+
+    def make() -> list[Path]:
+        _atomic_write_bytes(out / "compress.md", (table_markdown(doc) + "\n").encode("utf-8"), fsync=False)
+        return [write_png(out / "fig9_compression.png", figure(doc)), out / "compress.md"]
+    made_from = digest({"points": [p.get("digest") for p in doc["points"]], "colour": doc["colour"]["codec"]})
+    keep_or_remake(out, doc, previous, made_from, make, save)
     return paths

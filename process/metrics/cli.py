@@ -248,25 +248,24 @@ def perturb_command(args) -> int:
 
 
 def describe_command(args) -> int:
-    from .dataset import scatter_plots, session_row
-    from .plots import write_png
-    rows = []
+    from .dataset import session_row
+    from .describe import describe_into
+    params = {"tau": args.tau, "search": args.search, "with_gcs_ssim": not args.no_gcs_ssim,
+              "timeout_s": args.timeout or None, "geometry_root": args.geometry}
+    scenes = []
     for s in args.sessions:
         args.session = s
         scene = open_from_args(args)
-        rows.append(session_row(scene, frames=_frames(args, scene), tau=args.tau, search=args.search,
-                                with_gcs_ssim=not args.no_gcs_ssim, timeout_s=args.timeout or None,
-                                geometry_root=args.geometry))
-    plots = []
+        scenes.append((scene, _frames(args, scene)))
+
+    def make_row(scene, frames):
+        return session_row(scene, frames=frames, tau=params["tau"], search=params["search"],
+                           with_gcs_ssim=params["with_gcs_ssim"], timeout_s=params["timeout_s"],
+                           geometry_root=params["geometry_root"])
+    doc = describe_into(scenes, params, make_row, args.out)
+    lines = doc["table_markdown"].splitlines() + [n for r in doc["rows"] for n in r["notes"]]
     if args.out:
-        out = Path(args.out)
-        for name, img in scatter_plots(rows).items():
-            plots.append(str(write_png(out / f"{name}.png", img)))
-    head = "| session | frames | triangle density (1/cm²) | GCS | GCS_SSIM≥{:g} | depth SI (mm) | V-TI (mm) |".format(args.tau)
-    table = [head, "|---|---|---|---|---|---|---|"] + [
-        f"| {r['session']} | {r['frames']} | {_f(r['triangle_density_per_cm2'])} | {_f(r['gcs'])} | {_f(r['gcs_ssim'])} "
-        f"| {_f(r['depth_si'])} | {_f(r['vti_mm'])} |" for r in rows]
-    if args.out:
-        (Path(args.out) / "table4.md").write_text("\n".join(table) + "\n", encoding="utf-8")
-    doc = {"rows": rows, "table_markdown": "\n".join(table), "plots": plots}
-    return _emit(args, doc, table + [n for r in rows for n in r["notes"]] + [f"plot: {p}" for p in plots])
+        lines += [f"plot: {p}" for p in doc["plots"]]
+        lines.append(f"{len(doc['made'])} rows made, {len(doc['kept'])} kept (their inputs and settings unchanged) "
+                     f"→ {Path(args.out) / 'describe.json'}")
+    return _emit(args, doc, lines)
