@@ -108,7 +108,9 @@ def _metrics_args(sub) -> None:
     """``metrics`` and its sub-commands (process/metrics/cli.py runs them)."""
     m = sub.add_parser("metrics", help="GCS, SI/TI, multi-view SSIM, geometry fidelity, V-TI, perturbation, Table 4",
                        description="Metrics of sessions and their outputs (docs/accuracy.md, Metrics). Every "
-                                   "sub-command prints JSON with --json.")
+                                   "sub-command prints JSON with --json. A --plot PNG gets PNG.json beside it, and "
+                                   "describe --out describe.json, recording what they were made from: a re-run with "
+                                   "the same inputs and settings keeps what matches (docs/reliability.md).")
     m.set_defaults(metrics_parser=m)
     ms = m.add_subparsers(dest="metrics_command", metavar="METRIC")
 

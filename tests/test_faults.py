@@ -781,6 +781,43 @@ def test_describe_resume_remakes_a_row_only_when_its_inputs_or_settings_change(t
     assert not rows and png_problem(plot.read_bytes()) is None
 
 
+def test_a_metric_plot_is_kept_while_its_inputs_and_settings_are_unchanged(tmp_path, capsys, monkeypatch):
+    from capture.integrity import png_problem
+    from process.scene import Scene
+    made = _session(tmp_path)
+    real, read = Scene.views, []
+    monkeypatch.setattr(Scene, "views", lambda self, n: read.append(n) or real(self, n))
+    plot = tmp_path / "plots" / "siti.png"
+    siti = ["process", "metrics", "siti", str(made.path), "--plot", str(plot), "--json"]
+    rc, out, _ = _run(siti, capsys)
+    first, mtime = json.loads(out), plot.stat().st_mtime_ns
+    assert rc == 0 and read == [1, 2, 3] and first["plots"] == [str(plot)]
+    assert json.loads((tmp_path / "plots" / "siti.png.json").read_text())["report"]["files"] == {
+        "siti.png": plot.stat().st_size}
+    read.clear()
+    rc, out, _ = _run(siti, capsys)
+    assert rc == 0 and not read and json.loads(out) == first and plot.stat().st_mtime_ns == mtime
+    assert _run(siti + ["--domain", "luma"], capsys)[0] == 0 and read == [1, 2, 3]      # a setting changed
+    assert _run(siti, capsys)[0] == 0
+    read.clear()
+    _noisy_png(made.path / "rgbd" / "cam1" / "rgb" / "2.png", seed=7)                   # an input changed
+    rc, out, _ = _run(siti, capsys)
+    assert rc == 0 and read == [1, 2, 3] and json.loads(out)["ti"] != first["ti"]
+    read.clear()
+    plot.write_bytes(plot.read_bytes()[:300])                                           # the plot cut short
+    assert _run(siti, capsys)[0] == 0 and read == [1, 2, 3] and png_problem(plot.read_bytes()) is None
+    # the point clouds of V-TI are inputs by their content
+    from process.ply import point_fields, write_ply
+    rng = np.random.default_rng(0)
+    clouds = [write_ply(tmp_path / f"{k}.ply", point_fields(rng.random((200, 3)).astype(np.float32))) for k in (0, 1)]
+    vti = ["process", "metrics", "vti", *map(str, clouds), "--voxel", "0", "--plot", str(tmp_path / "vti.png")]
+    fits = _counting(monkeypatch, "process.metrics.vti.pair_motion")
+    assert _run(vti, capsys)[0] == 0 and len(fits) == 1
+    assert _run(vti, capsys)[0] == 0 and len(fits) == 1
+    write_ply(clouds[1], point_fields(rng.random((200, 3)).astype(np.float32)))
+    assert _run(vti, capsys)[0] == 0 and len(fits) == 2
+
+
 # --------------------------------------------------------------------------------------------
 # docs/reliability.md
 # --------------------------------------------------------------------------------------------

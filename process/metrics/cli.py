@@ -2,7 +2,9 @@
 arguments (``process/cli.py`` only parses). Each prints a short summary, or with ``--json`` one
 JSON document whose keys name the quantity (``gcs``, ``ssim``, ``psnr_db``, ``si``, ``ti``,
 ``vti_mm``, ``chamfer_m`` …) with a ``units`` entry, and writes PNG plots where a plot is the
-natural result. Expected failures raise ``ValueError`` (one line, exit 2)."""
+natural result, with the record of what it was made from beside it (:mod:`.plotted`: a re-run
+whose inputs and settings are unchanged prints the recorded result and computes nothing).
+Expected failures raise ``ValueError`` (one line, exit 2)."""
 from __future__ import annotations
 
 import json
@@ -44,6 +46,27 @@ def _emit(args, doc: dict, lines: list[str]) -> int:
     return 0
 
 
+def _finish(args, d: str | None, doc: dict, lines: list[str], draw) -> int:
+    """Print the result; with ``--plot``, draw it and record what it was made from beside it
+    (:mod:`.plotted`)."""
+    doc["plots"] = [str(args.plot)] if getattr(args, "plot", None) else []
+    lines = lines + [f"plot: {p}" for p in doc["plots"]]
+    if doc["plots"]:
+        from .plotted import write_plot
+        write_plot(args, d, doc, lines, draw)
+    return _emit(args, doc, lines)
+
+
+def _kept(args, inputs, params: dict):
+    from .plotted import recorded
+    return recorded(args, inputs, params)
+
+
+def _scene_inputs(scene, frames):
+    from ..digests import scene_inputs
+    return lambda: scene_inputs(scene, frames)
+
+
 def _frames(args, scene):
     from ..scene import parse_frames
     return parse_frames(getattr(args, "frames", None), scene.frames)
@@ -73,10 +96,13 @@ def gcs_command(args) -> int:
 
 
 def siti_command(args) -> int:
-    from .plots import line_plot, panel, write_png
+    from .plots import line_plot, panel
     from .siti import SiTiAccumulator
     scene = open_from_args(args)
     frames = _frames(args, scene)
+    d, kept = _kept(args, _scene_inputs(scene, frames), {"domain": args.domain})
+    if kept:
+        return _emit(args, kept["doc"], kept["lines"])
     colour = {c: SiTiAccumulator("colour", domain=args.domain) for c in scene.cameras}
     depth = {c: SiTiAccumulator("depth") for c in scene.cameras}
     for n in frames:
@@ -100,19 +126,18 @@ def siti_command(args) -> int:
            "units": {"si": per[next(iter(per))]["colour"]["unit"], "ti": per[next(iter(per))]["colour"]["unit"],
                      "depth_si": "mm", "depth_ti": "mm"},
            "cameras": per}
-    plots = []
-    if args.plot:
+
+    def draw():
         imgs = []
         for kind, label in (("colour", "colour"), ("depth", "depth (mm)")):
             imgs.append(line_plot({c: (frames[:len(p[kind]["si"])], p[kind]["si"]) for c, p in per.items()},
                                   title=f"SI per frame, {label}", xlabel="frame", ylabel="SI"))
             imgs.append(line_plot({c: (frames[1:len(p[kind]["ti"]) + 1], p[kind]["ti"]) for c, p in per.items()},
                                   title=f"TI per frame, {label}", xlabel="frame", ylabel="TI"))
-        plots.append(str(write_png(args.plot, panel(imgs, 2))))
-    doc["plots"] = plots
-    return _emit(args, doc, [f"{scene.name}: {len(frames)} frames; colour SI {_f(doc['si'])} TI {_f(doc['ti'])} "
-                             f"({args.domain}); depth SI {_f(doc['depth_si'])} mm, TI {_f(doc['depth_ti'])} mm "
-                             "(max over time, mean over cameras)"] + [f"plot: {p}" for p in plots])
+        return panel(imgs, 2)
+    return _finish(args, d, doc, [f"{scene.name}: {len(frames)} frames; colour SI {_f(doc['si'])} TI {_f(doc['ti'])} "
+                                  f"({args.domain}); depth SI {_f(doc['depth_si'])} mm, TI {_f(doc['depth_ti'])} mm "
+                                  "(max over time, mean over cameras)"], draw)
 
 
 def _renderers(args):
@@ -153,18 +178,22 @@ def gcs_ssim_command(args) -> int:
     from ._io import load_mesh
     from .dataset import deep_dive_plot, render_camera, session_poses
     from .decimate import gcs_ssim_threshold
-    from .plots import write_png
+    from .plotted import geometry_inputs
     scene = open_from_args(args)
+    levels = list(numbers(args.levels, "--levels", float))
+    d, kept = _kept(args, lambda: {"mesh": geometry_inputs(args.mesh), "session": _scene_inputs(scene, scene.frames[:1])()},
+                    {"scale": args.scale, "n_random": args.n_random, "seed": args.seed, "tau": args.tau,
+                     "levels": levels, "timeout": args.timeout})
+    if kept:
+        return _emit(args, kept["doc"], kept["lines"])
     mesh = load_mesh(args.mesh)
     poses = session_poses(scene, n_random=args.n_random, seed=args.seed)
     K, size = render_camera(scene, args.scale)
     search = "ladder" if args.plot else args.search
-    r = gcs_ssim_threshold(mesh, poses, K, size, tau=args.tau, levels_pct=list(numbers(args.levels, "--levels", float)),
+    r = gcs_ssim_threshold(mesh, poses, K, size, tau=args.tau, levels_pct=levels,
                            search=search, timeout_s=args.timeout or None, measure_bytes=bool(args.plot))
-    plots = [str(write_png(Path(args.plot), deep_dive_plot(r)))] if args.plot else []
     doc = {"mesh": str(args.mesh), "gcs_ssim": r.gcs_ssim, "tau": r.tau, "reduction_pct": r.reduction_pct,
            "gcs": r.original_gcs} | r.to_dict() | {
-        "plots": plots,
         "units": {"gcs_ssim": "GCS (eq. 1) of the chosen rung", "reduction_pct": "% of triangles removed",
                   "decimation_s": "s", "render_s": "s", "obj_bytes": "bytes (v + f lines, 6 decimals)",
                   "draco_bytes": "bytes (DracoPy, 14-bit positions, compression level 10)"}}
@@ -172,8 +201,8 @@ def gcs_ssim_command(args) -> int:
              f"{search}, {r.evaluated} rung(s) evaluated, {r.elapsed_s:.1f} s, {size[0]}×{size[1]} px)"]
     lines += [f"  {lv.reduction_pct:5g} %: {lv.n_triangles:9d} triangles, GCS {_f(lv.gcs)}, SSIM {_f(lv.ssim_mv, '.5f')}"
               + (f"  [{lv.error}]" if lv.error else f"  ({lv.decimation_s:.1f} s + {lv.render_s:.1f} s)")
-              for lv in r.levels] + [f"plot: {p}" for p in plots]
-    return _emit(args, doc, lines)
+              for lv in r.levels]
+    return _finish(args, d, doc, lines, lambda: deep_dive_plot(r))
 
 
 def compare_command(args) -> int:
@@ -195,56 +224,66 @@ def compare_command(args) -> int:
 
 def vti_command(args) -> int:
     from ._io import load_cloud
-    from .plots import line_plot, write_png
+    from .plots import line_plot
+    from .plotted import geometry_inputs
     from .vti import vti
     inputs = [Path(p) for p in args.inputs]
+    params = {"voxel": args.voxel, "max_distance": args.max_distance}
     if len(inputs) == 1 and inputs[0].is_dir():
         from ..ptcl import PtclConfig, fuse
         args.session = str(inputs[0])
         scene = open_from_args(args)
         frames = _frames(args, scene)
+        d, kept = _kept(args, _scene_inputs(scene, frames), params)
+        if kept:
+            return _emit(args, kept["doc"], kept["lines"])
         clouds = (fuse(scene.views(n)[0], PtclConfig(voxel_m=args.voxel or None)) for n in frames)
         names = [str(n) for n in frames]
     else:
+        d, kept = _kept(args, lambda: [geometry_inputs(p) for p in inputs], params)
+        if kept:
+            return _emit(args, kept["doc"], kept["lines"])
         clouds = [load_cloud(p) for p in inputs]
         names = [p.name for p in inputs]
     r = vti(clouds, voxel_m=args.voxel, max_correspondence_m=args.max_distance)
-    plots = []
-    if args.plot:
-        plots.append(str(write_png(args.plot, line_plot({"V-TI": (list(range(1, len(r.pairs) + 1)),
-                                                                  [p.std_mm for p in r.pairs])},
-                                                        title="V-TI per consecutive pair", xlabel="pair", ylabel="mm"))))
+
+    def draw():
+        return line_plot({"V-TI": (list(range(1, len(r.pairs) + 1)), [p.std_mm for p in r.pairs])},
+                         title="V-TI per consecutive pair", xlabel="pair", ylabel="mm")
     doc = {"inputs": names, "vti_mm": r.vti_mm, "vti_mean_mm": r.vti_mean_mm} | r.to_dict() | {
-        "plots": plots, "units": {"vti_mm": "mm (max over pairs of the std of displacement vectors)",
-                                  "vti_mean_mm": "mm", "std_mm": "mm"}}
-    return _emit(args, doc, [f"V-TI {_f(r.vti_mm, '.2f')} mm (mean {_f(r.vti_mean_mm, '.2f')} mm) over {len(r.pairs)} pairs"]
-                 + [f"  {a} → {b}: std {_f(p.std_mm, '.2f')} mm, mean motion {_f(p.mean_displacement_norm_mm, '.2f')} mm, "
-                    f"fitness {p.fitness:.3f}" for a, b, p in zip(names[:-1], names[1:], r.pairs)]
-                 + [f"plot: {p}" for p in plots])
+        "units": {"vti_mm": "mm (max over pairs of the std of displacement vectors)", "vti_mean_mm": "mm",
+                  "std_mm": "mm"}}
+    return _finish(args, d, doc, [f"V-TI {_f(r.vti_mm, '.2f')} mm (mean {_f(r.vti_mean_mm, '.2f')} mm) over "
+                                  f"{len(r.pairs)} pairs"]
+                   + [f"  {a} → {b}: std {_f(p.std_mm, '.2f')} mm, mean motion {_f(p.mean_displacement_norm_mm, '.2f')} "
+                      f"mm, fitness {p.fitness:.3f}" for a, b, p in zip(names[:-1], names[1:], r.pairs)], draw)
 
 
 def perturb_command(args) -> int:
     from .perturb import perturbation_analysis, perturbation_plot
-    from .plots import write_png
     scene = open_from_args(args)
     n = args.frame if args.frame is not None else scene.frames[0]
     if n not in scene.frames:
         raise ValueError(f"--frame {n}: not in the session ({scene.frames[0]}–{scene.frames[-1]})")
+    errors = list(numbers(args.errors, "--errors", float))
+    d, kept = _kept(args, _scene_inputs(scene, [n]), {"errors": errors, "kinds": args.kinds, "mesh": args.mesh,
+                                                      "seed": args.seed})
+    if kept:
+        return _emit(args, kept["doc"], kept["lines"])
     views, missing = scene.views(n)
     if not views:
         raise ValueError(f"frame {n}: no usable view ({missing})")
     geometries = ["ptcl", "mesh"] if args.mesh else ["ptcl"]
-    rows = perturbation_analysis(views, errors_px=list(numbers(args.errors, "--errors", float)), kinds=args.kinds.split(","),
-                                 geometries=geometries, seed=args.seed)
-    plots = [str(write_png(args.plot, perturbation_plot(rows)))] if args.plot else []
-    doc = {"session": str(scene.root), "frame": n, "rows": [r.__dict__ for r in rows], "plots": plots,
+    rows = perturbation_analysis(views, errors_px=errors, kinds=args.kinds.split(","), geometries=geometries,
+                                 seed=args.seed)
+    doc = {"session": str(scene.root), "frame": n, "rows": [r.__dict__ for r in rows],
            "units": {"error_px": "px", "chamfer_m": "m (symmetric mean)", "chamfer_m2": "m² (eq. 5)",
                      "rmse_m": "m", "hausdorff_m": "m", "seconds": "s"},
            "ranges_m": {"near": [0, 3], "far": [3, 6]}}
     lines = [f"{scene.name} frame {n}: reconstruction with perturbed against unperturbed calibration"]
     lines += [f"  {r.geometry:4s} {r.kind:10s} {r.range:4s} {r.error_px:6g} px: Chamfer {_f(r.chamfer_m * 1e3, '.1f')} mm, "
-              f"RMSE {_f(r.rmse_m * 1e3, '.1f')} mm" for r in rows] + [f"plot: {p}" for p in plots]
-    return _emit(args, doc, lines)
+              f"RMSE {_f(r.rmse_m * 1e3, '.1f')} mm" for r in rows]
+    return _finish(args, d, doc, lines, lambda: perturbation_plot(rows))
 
 
 def describe_command(args) -> int:
