@@ -13,7 +13,7 @@ Resume: ``process.json`` records, for each output of each frame, the digest of w
 (the digests of the frame's colour and depth PNGs of every camera, their K, pose and depth bias,
 and the output's settings) and the size of each of its files. A re-run keeps an output only
 when that digest is today's and its files are all there at their sizes (PLYs as long as their
-headers say); anything else is removed from the record and from disk first, then re-made, so
+headers say, PNGs with every chunk's CRC right: :func:`process.digests.whole`); anything else is removed from the record and from disk first, then re-made, so
 ``process.json`` never vouches for a file it does not describe, even after a kill -9. Records
 of frames outside ``--frames`` stay while their files are whole.
 

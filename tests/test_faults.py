@@ -361,6 +361,8 @@ FAULTS = [
           "re-run `station-process run` (it re-makes it)"),
     Fault(PNG_FLIP, _compress, 2, "2.png: CRC error", "refuses before coding anything", _REMAKE),
     Fault(PNG_FLIP, _describe, 2, "2.png: CRC error", "refuses before computing anything", _REMAKE),
+    Fault(PLY_GARBAGE, _describe, 2, "2.ply: not a PLY file", "refuses, naming the file",
+          "re-run `station-process run` (it re-makes it)"),
     Fault(COMPRESS_JSON, _compress, 0, "", "makes every point again (nothing in the record to keep)", "nothing"),
     Fault(COMPRESS_PLOT, _compress, 0, "", "keeps every point, draws the plot and table again", "nothing"),
     Fault(DESCRIBE_TABLE, _describe, 0, "", "keeps the rows, writes the table and plots again", "nothing"),
