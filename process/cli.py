@@ -30,7 +30,10 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     r = sub.add_parser("run", help="make the outputs of every frame (resumable, parallel)",
                        description="Writes the SceneHub4D geometry layout under OUT (default: the session). "
-                                   "Complete outputs are skipped, so an interrupted run resumes.")
+                                   "An output is kept while the digest of its inputs and settings recorded in "
+                                   "process.json is unchanged and its files are whole, so an interrupted run "
+                                   "resumes and a changed one re-makes what changed. A damaged input fails its "
+                                   "frame (exit 2) unless --allow-missing-cameras.")
     _scene_args(r)
     r.add_argument("--frames", default=None, help="e.g. 1-100 or 1,5,9 (default: all)")
     r.add_argument("--outputs", default="ptcl,mesh,splat,views", help="comma-separated: ptcl, mesh, splat, views")
@@ -43,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     r.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="run frames as tasks of this Dask scheduler (workers must see the same files)")
+    r.add_argument("--allow-missing-cameras", action="store_true",
+                   help="make a frame without a camera whose input file is damaged (recorded in process.json) "
+                        "instead of failing the frame")
     r.add_argument("--no-progress", action="store_true")
     v = sub.add_parser("views", help="camera pose variants: original, shifted, interpolated, random",
                        description="Writes camera_pose/cam_views/<scene>/ with the SceneHub4D names, plus JSON.")
@@ -53,7 +59,8 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("compress", help="compression benchmark (Section 5): Draco meshes against H.265 depth",
                        description="Bitrate against multi-view SSIM, Chamfer and RMSE of every pipeline point "
                                    "(docs/accuracy.md, Compression). Writes compress.json, compress.md and "
-                                   "fig9_compression.png under --out.")
+                                   "fig9_compression.png under --out; a re-run into the same --out makes only "
+                                   "the points whose inputs or settings changed.")
     _scene_args(c)
     d = CompressConfig()
 
@@ -101,7 +108,9 @@ def _metrics_args(sub) -> None:
     """``metrics`` and its sub-commands (process/metrics/cli.py runs them)."""
     m = sub.add_parser("metrics", help="GCS, SI/TI, multi-view SSIM, geometry fidelity, V-TI, perturbation, Table 4",
                        description="Metrics of sessions and their outputs (docs/accuracy.md, Metrics). Every "
-                                   "sub-command prints JSON with --json.")
+                                   "sub-command prints JSON with --json. A --plot PNG gets PNG.json beside it, and "
+                                   "describe --out describe.json, recording what they were made from: a re-run with "
+                                   "the same inputs and settings keeps what matches (docs/reliability.md).")
     m.set_defaults(metrics_parser=m)
     ms = m.add_subparsers(dest="metrics_command", metavar="METRIC")
 
@@ -191,10 +200,13 @@ def _metrics(args):
 
 def open_from_args(args):
     """The session of a sub-command's arguments (the metrics ones have fewer options)."""
+    from .run import check_scene
     from .scene import open_scene
-    return open_scene(args.session, calibration=getattr(args, "calibration", None),
-                      camera_pose=getattr(args, "camera_pose", None), scene=getattr(args, "scene", None),
-                      depth_bias=not getattr(args, "no_depth_bias", False))
+    scene = open_scene(args.session, calibration=getattr(args, "calibration", None),
+                       camera_pose=getattr(args, "camera_pose", None), scene=getattr(args, "scene", None),
+                       depth_bias=not getattr(args, "no_depth_bias", False))
+    check_scene(scene)
+    return scene
 
 
 def _run(args):
@@ -205,17 +217,24 @@ def _run(args):
     outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
     cfg = with_overrides(preset(args.preset), voxel_m=args.voxel, tsdf_voxel_m=args.tsdf_voxel,
                          depth_max_m=args.depth_max, sh_degree=args.sh_degree)
+    if args.workers is not None and args.workers < 1:
+        raise ProcessError(f"--workers {args.workers}: must be ≥ 1")
     report = run_frames(scene, frames, outputs, args.out or scene.root, cfg, workers=args.workers,
-                        scheduler=args.scheduler, progress=not args.no_progress)
-    missing = {r["frame"]: r["missing_cameras"] for r in report.records if r.get("missing_cameras")}
+                        scheduler=args.scheduler, progress=not args.no_progress,
+                        allow_missing=args.allow_missing_cameras)
     print(f"{len(frames)} frames: {report.made} outputs made, {report.skipped} already complete, "
-          f"in {report.elapsed_s:.1f} s ({report.workers or 'dask'} workers) → {report.record_path.parent}")
-    for n, cams in missing.items():
-        print(f"  frame {n}: without {', '.join(f'{c} ({why})' for c, why in cams.items())}")
+          f"{len(report.errors)} failed, in {report.elapsed_s:.1f} s ({report.workers or 'dask'} workers) "
+          f"→ {report.record_path.parent}")
+    # Partial failures and what a frame was made without go to stderr, where they are seen.
     for r in report.records:
+        if r.get("missing_cameras") and not r.get("error"):
+            print(f"station-process run: frame {r['frame']} made without "
+                  f"{', '.join(f'{c} ({why})' for c, why in r['missing_cameras'].items())}", file=sys.stderr)
         for w in r.get("warnings", []):
-            print(f"  frame {r['frame']}: {w}")
-    return 0
+            print(f"station-process run: frame {r['frame']}: {w}", file=sys.stderr)
+    for n, why in report.errors.items():
+        print(f"station-process run: frame {n} failed: {why}", file=sys.stderr)
+    return 2 if report.errors else 0
 
 
 def _views(args):
@@ -227,8 +246,8 @@ def _views(args):
 
 
 def _compress(args):
-    from .compress.benchmark import run_benchmark
-    from .compress.report import table_markdown, write_report
+    from .compress.report import table_markdown
+    from .compress.resume import compress_into
     from .metrics.cli import jsonable
     from .scene import parse_frames
     scene = open_from_args(args)
@@ -242,13 +261,14 @@ def _compress(args):
                          colour_qp=None if colour_qp is None else colour_qp[0], holes=args.holes,
                          x265_preset=args.x265_preset, voxel_m=args.voxel or None, mesh_voxel_m=args.mesh_voxel,
                          eval_frames=args.eval_frames, render_scale=args.scale, n_random=args.n_random, seed=args.seed)
-    doc = run_benchmark(scene, frames, cfg, progress=not args.no_progress)
-    files = write_report(doc, args.out)
+    doc = compress_into(scene, frames, cfg, args.out, progress=not args.no_progress)
+    files = doc["files"]
     if args.json:
         print(json.dumps(jsonable(doc), indent=1, allow_nan=False))
     else:
         print(f"{scene.name}: {len(frames)} frames coded, distortion on frames {doc['eval_frames']}, "
-              f"{doc['elapsed_s']:.0f} s")
+              f"{doc['elapsed_s']:.0f} s; {len(doc['made'])} points made, {len(doc['kept'])} kept "
+              "(their inputs and settings unchanged)")
         print(table_markdown(doc))
         for note in doc["notes"]:
             print(f"note: {note}")
