@@ -44,6 +44,21 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--max-translation-mm", type=float, default=None)
     c.add_argument("--max-focal-pct", type=float, default=None)
     c.add_argument("--json", action="store_true")
+    k = sub.add_parser("check", help="from the footage alone: did a camera move during the take?",
+                       description="Per camera and window of framesets, registers each camera's depth onto the "
+                                   "others' (in the calibration's world) and reports which camera moved, at which "
+                                   "frameset, by about how much. Calibration as station-process run takes it.")
+    k.add_argument("session")
+    k.add_argument("--calibration", default=None, help="calibration.json with the poses to check")
+    k.add_argument("--camera-pose", default=None, metavar="DIR", help="a camera_pose folder")
+    k.add_argument("--scene", default=None, help="which scene's camera files, when the folder has several")
+    k.add_argument("--frames", default=None, help="e.g. 1-100 (default: all)")
+    k.add_argument("--window", type=int, default=5, help="framesets per window (default 5)")
+    k.add_argument("--step", type=int, default=1, help="check every STEP-th frameset (default 1)")
+    k.add_argument("--repair", default=None, metavar="OUT",
+                   help="write a calibration (OUT.json, or OUT/calibration.json) with each moved camera's "
+                        "re-estimated pose valid from the frameset it moved at")
+    k.add_argument("--json", action="store_true", help="print {moved: [...], cameras: {...}}")
     return p
 
 
@@ -67,8 +82,16 @@ def _compare(args):
     return compare_command(args)
 
 
+def _check(args):
+    from .check import check_command
+    if args.window < 2 or args.step < 1:
+        raise ValueError(f"--window must be ≥ 2 and --step ≥ 1 (got {args.window}, {args.step})")
+    return check_command(args)
+
+
 def main(argv: list[str] | None = None) -> int:
-    return run(_parser(), argv, {"board": _board, "intrinsics": _intrinsics, "rig": _rig, "compare": _compare})
+    return run(_parser(), argv, {"board": _board, "intrinsics": _intrinsics, "rig": _rig, "compare": _compare,
+                                 "check": _check})
 
 
 if __name__ == "__main__":

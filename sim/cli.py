@@ -29,6 +29,13 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--ir", action=argparse.BooleanOptionalAction, default=None,
                    help="spool the depth camera's IR image of every frame (default: on for charuco/checker, "
                         "which are calibration takes; off for capture)")
+    m.add_argument("--bump", action="append", default=[], metavar="CAM:DEGdeg:MMmm@N",
+                   help="knock a camera: from frameset N on it is turned by DEG and its centre moved by MM "
+                        "(directions drawn from the seed; the truth goes to ground_truth/bumps.json only); "
+                        "repeatable, e.g. --bump cam2:0.5deg:10mm@40")
+    m.add_argument("--scale", type=float, default=1.0,
+                   help="render every sensor at this fraction of the Kinect's resolution (default 1; "
+                        "0.25 for quick tests)")
     m.add_argument("--workers", type=int, default=None, help="parallel render processes (default: all cores)")
     m.add_argument("--quiet", action="store_true", help="no progress bar")
     r = sub.add_parser("replay", help="play a session through the rig interface and report what the rig saw",
@@ -40,19 +47,22 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--drift-ppm", type=float, nargs="+", default=None, help="clock drift per camera, ppm")
     r.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="drop:CAM:N[,N…] | stall:CAM:START:COUNT | disconnect:CAM:AT | "
-                        "jump:CAM:AT:USEC | corrupt:CAM:N (repeatable)")
+                        "jump:CAM:AT:USEC | corrupt:CAM:N | bump:CAM:DEGdeg:MMmm@N (repeatable)")
     r.add_argument("--camera-pose", default=None, help="camera_pose folder for a published scene")
     r.add_argument("--seed", type=int, default=0)
     return p
 
 
 def _make(args) -> int:
+    from .bump import parse_bump
     from .make import make_session
+    bumps = tuple(parse_bump(b) for b in args.bump)
     if args.actors is not None and not 0 <= args.actors <= 4:
         raise ValueError(f"--actors must be 0–4, got {args.actors}")
     res = make_session(args.out, scene=args.scene, sequence=args.sequence, frames=args.frames, seed=args.seed,
                        n_actors=args.actors, workers=args.workers, progress=not args.quiet,
-                       factory_error=args.factory_error, ir=args.ir)
+                       factory_error=args.factory_error, ir=args.ir,
+                       bumps=bumps, scale=args.scale)
     print(f"wrote {res.n_frames} framesets ({res.sequence}) to {res.root} in {res.seconds:.1f} s")
     return 0
 

@@ -21,7 +21,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -34,6 +34,7 @@ from capture.device import CameraFrame, DepthGeometry, FrameSet, Intrinsics, Rig
 from capture.register import register_depth, undistort_color
 from capture.session import SessionWriter, write_camera_pose
 
+from .bump import Bump, bump_truth, bumped_pose
 from .export import write_ply, write_textured_obj
 from .world import SimWorld
 
@@ -64,16 +65,37 @@ def _gt_depth_png(z_m: np.ndarray) -> np.ndarray:
 _WORLD: SimWorld | None = None
 _OUT: Path | None = None
 _IR = False
+_BUMPS: tuple[Bump, ...] = ()
 
 
-def _init_worker(world: SimWorld, out: Path, ir: bool = False) -> None:
-    global _WORLD, _OUT, _IR
-    _WORLD, _OUT, _IR = world, out, ir
+def _init_worker(world: SimWorld, out: Path, ir: bool = False, bumps: tuple[Bump, ...] = ()) -> None:
+    global _WORLD, _OUT, _IR, _BUMPS
+    _WORLD, _OUT, _IR, _BUMPS = world, out, ir, bumps
     cv2.setNumThreads(1)     # the workers already fill the cores
 
 
 def _frame_job(n: int):
-    return render_frame(_WORLD, _OUT, n, ir=_IR)
+    return render_frame(_WORLD, _OUT, n, ir=_IR, bumps=_BUMPS)
+
+
+def world_at(world: SimWorld, n: int, bumps: tuple[Bump, ...]) -> SimWorld:
+    """The world whose cameras stand where the bumps have put them by frameset ``n`` (the
+    depth camera follows its unit: its pose derives from the colour camera's)."""
+    if not any(n >= b.frameset for b in bumps):
+        return world
+    cams = [replace(c, world_to_color=bumped_pose(c.world_to_color, c.info.name, n, bumps, world.seed))
+            for c in world.cameras]
+    return replace(world, cameras=cams)
+
+
+def scaled_rig(world: SimWorld, scale: float) -> None:
+    """Every unit's lenses (true and reported, colour and depth) at ``scale`` × the Kinect's
+    resolution: the same optics on a coarser sensor, so a test or bench session renders in a
+    fraction of the time."""
+    def lens(f):
+        return replace(f, color=f.color.scaled(scale), depth=f.depth.scaled(scale))
+    world.cameras = [replace(c, truth=lens(c.truth), info=replace(c.info, factory=lens(c.info.factory)))
+                     for c in world.cameras]
 
 
 def default_ir(sequence: str) -> bool:
@@ -81,8 +103,9 @@ def default_ir(sequence: str) -> bool:
     return sequence != "capture"
 
 
-def render_frame(world: SimWorld, out: Path, n: int, *, ir: bool = False):
+def render_frame(world: SimWorld, out: Path, n: int, *, ir: bool = False, bumps: tuple[Bump, ...] = ()):
     """Render frame n, write its ground truth, return the frameset and dataset images."""
+    world = world_at(world, n, bumps)
     rendered = world.render(n, ir=ir)
     period_usec = 1e6 / world.fps
     colour_ts = SIM_EPOCH_USEC + int(round((n - 1) * period_usec))
@@ -115,7 +138,8 @@ def rig_info(world: SimWorld) -> RigInfo:
 
 def make_session(out: str | os.PathLike, *, scene: str = "lab", sequence: str = "capture", frames: int = 10,
                  seed: int = 0, n_actors: int | None = None, workers: int | None = None,
-                 progress: bool = True, factory_error: str = "typical", ir: bool | None = None) -> MakeResult:
+                 progress: bool = True, factory_error: str = "typical", ir: bool | None = None,
+                 bumps: tuple[Bump, ...] = (), scale: float = 1.0) -> MakeResult:
     """Write a synthetic session and its ground truth to ``out`` (must not exist or be empty).
 
     ``factory_error`` ('none', 'typical', 'bad'; :func:`sim.kinect.factory_report`) is how far
@@ -123,7 +147,9 @@ def make_session(out: str | os.PathLike, *, scene: str = "lab", sequence: str = 
     the true lenses and finalized with the reported calibration, as a real capture is.
     ``ir`` spools the depth camera's IR image of every frame (default: on for the board
     sequences, which are calibration takes, off for a capture); session.json's
-    ``capture.ir`` says which.
+    ``capture.ir`` says which. ``bumps`` (:class:`sim.bump.Bump`) knock cameras during the
+    take; what each did is in ``ground_truth/bumps.json`` only. ``scale`` renders every
+    sensor at that fraction of the Kinect's resolution (tests and benches).
     """
 
     t0 = time.perf_counter()
@@ -131,27 +157,43 @@ def make_session(out: str | os.PathLike, *, scene: str = "lab", sequence: str = 
     ir = default_ir(sequence) if ir is None else bool(ir)
     world = SimWorld.create(scene=scene, sequence=sequence, n_frames=frames, seed=seed, n_actors=n_actors,
                             factory_error=factory_error)
+    bumps = tuple(bumps)
+    names = [c.info.name for c in world.cameras]
+    for b in bumps:
+        if b.camera not in names:
+            raise ValueError(f"bump {b.spec}: no camera {b.camera!r} (the rig has {', '.join(names)})")
+        if b.frameset > frames:
+            raise ValueError(f"bump {b.spec}: the session has only {frames} framesets")
+    if not 0 < scale <= 1:
+        raise ValueError(f"scale must be in (0, 1], got {scale}")
+    if scale != 1:
+        scaled_rig(world, scale)
     for cam in world.cameras:          # computed once here, pickled to each worker
         world.rays(cam, "color"), world.rays(cam, "depth")
     rig = rig_info(world)
     name = f"{scene}_{sequence}_seed{seed}"
     settings = {"exposure_usec": 8000, "white_balance_k": 4500, "gain": 128, "powerline_hz": 50,
                 "depth_delay_step_usec": 160, "fps": world.fps, "ir": ir,
-                "sim": {"seed": seed, "sequence": sequence, "factory_error": factory_error}}
+                "sim": {"seed": seed, "sequence": sequence, "factory_error": factory_error,
+                        **({"scale": scale} if scale != 1 else {})}}
     if sequence != "capture":
         # a calibration take says which board it shows, so calibrating it needs no --board
         settings["calibration_board"] = world.scene.boards[sequence].spec
     with SessionWriter(out, rig, name=name, scene=scene, capture_settings=settings,
                        clock=lambda: SIM_CREATED_UTC) as writer:
         _write_static_truth(out, world, scene)
+        _dump(out / "ground_truth" / "bumps.json", {
+            "bumps": bump_truth(bumps, seed, {c.info.name: c.world_to_color for c in world.cameras}),
+            "note": "world_to_color_after is the colour camera's true pose from that frameset on (until a "
+                    "later bump of the same camera); cameras.json holds the poses at the take's start"})
         workers = max(1, min(workers or os.cpu_count() or 1, frames))
         jobs = range(1, frames + 1)
         bar = tqdm(total=frames, desc=f"sim {sequence}", unit="frameset", disable=not progress)
         if workers == 1:
-            results = (render_frame(world, out, n, ir=ir) for n in jobs)
+            results = (render_frame(world, out, n, ir=ir, bumps=bumps) for n in jobs)
             pool = None
         else:
-            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(world, out, ir))
+            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(world, out, ir, bumps))
             results = pool.imap(_frame_job, jobs)
         try:
             for frameset, dataset in results:

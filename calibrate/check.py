@@ -1,0 +1,559 @@
+"""``station-calibrate check``: does the calibration still hold, judged from the footage alone?
+
+Two measurements per camera and window of framesets:
+
+- **Did it move?** The camera's depth is registered (point-to-plane, Gauss–Newton, Tukey
+  weights, projective association) onto its own *static background*: the per-pixel median
+  depth of the window the calibration is trusted for, where people passing through are gone.
+  A camera that has not moved needs no correction; a knocked one needs exactly its knock, in
+  its own frame (``world_to_camera_after = D @ world_to_camera_before``). Registering a
+  camera onto itself is free of every calibration error (lens, depth→colour, depth bias),
+  which are the same in both images, so the noise floor is the sensor's noise alone. On the
+  simulator's room, registering onto the *other* cameras instead wanders by tenths of a degree
+  along the sliding direction their small common volume (floor and people) leaves open: it
+  is reported (``agreement_mm``) but does not decide.
+- **Does it agree with the others?** The median point-to-plane distance between the camera's
+  depth and the other cameras' in the calibration's world, against its level in the first
+  window (the noise floor).
+
+A window whose median correction exceeds the threshold (``rotation_deg`` / ``translation_mm``,
+raised to ``noise_factor`` × the window's own 1-σ where the background constrains it less)
+marks a move; each frameset around the step is assigned to the pose it fits better, which
+gives the frameset it happened at. The camera's new pose is ``D`` applied to the old one, ``D``
+estimated jointly over the framesets after the step; its background is then re-learnt, so a
+second knock is found too.
+
+A camera whose background leaves a direction unconstrained (a bare floor, too few samples)
+is reported as ``cannot judge`` with the reason, never as fine.
+"""
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .camera import invert_pose
+
+__all__ = ["CheckConfig", "DepthImage", "Moved", "CameraHealth", "CheckResult", "Background", "HealthMonitor",
+           "self_register", "run_check", "check_session", "change_vector", "apply_change", "repaired_calibration"]
+
+
+@dataclass(frozen=True)
+class CheckConfig:
+    """``window``: framesets per window; ``step``: check every step-th frameset;
+    ``grid_px``: the sample grid's pitch on a 1920-wide image (finer images are thinned to
+    it); ``max_range_m``: farther depth is too noisy to help; ``rotation_deg`` /
+    ``translation_mm``: the smallest window step reported as a move; ``noise_factor``: a
+    window's step must also exceed that many of its own σ; ``min_samples``: fewest background
+    samples a camera's registration may rest on."""
+    window: int = 5
+    step: int = 1
+    grid_px: int = 4
+    max_range_m: float = 6.0
+    max_distance_m: float = 0.08
+    fine_distance_m: float = 0.025
+    tukey_m: float = 0.02
+    iterations: int = 40
+    rotation_deg: float = 0.1
+    translation_mm: float = 3.5
+    noise_factor: float = 5.0
+    min_samples: int = 500
+
+
+@dataclass
+class DepthImage:
+    """A depth image registered to an undistorted camera ``K`` (uint16 mm, 0 = none)."""
+    depth_mm: np.ndarray
+    K: np.ndarray
+
+
+@dataclass
+class Moved:
+    camera: str
+    frameset: int
+    rotation_deg: float
+    translation_mm: float
+    world_to_camera: np.ndarray = field(repr=False, default=None)
+    detected_at: int = 0          # the last frameset of the window that revealed it
+
+
+@dataclass
+class CameraHealth:
+    """Per camera: ``status`` ok / moved / cannot judge (``reason``); per window its step
+    against the trusted background (deg, mm) with the window's 1-σ, the samples it rested on,
+    and the cross-camera agreement (median point-to-plane mm; ``agreement_floor_mm`` is the
+    first window's)."""
+    status: str = "ok"
+    reason: str = ""
+    threshold_rotation_deg: float = float("nan")
+    threshold_translation_mm: float = float("nan")
+    agreement_floor_mm: float = float("nan")
+    windows: list[dict] = field(default_factory=list)
+
+
+@dataclass
+class CheckResult:
+    moved: list[Moved]
+    cameras: dict[str, CameraHealth]
+    frames: list[int]
+    seconds: float
+    seconds_per_window: float
+
+    def to_dict(self) -> dict:
+        return {"moved": [{"camera": m.camera, "frameset": int(m.frameset), "rotation_deg": round(m.rotation_deg, 4),
+                           "translation_mm": round(m.translation_mm, 3)} for m in self.moved],
+                "cameras": {c: _health_dict(h) for c, h in self.cameras.items()}}
+
+
+def _health_dict(h: CameraHealth) -> dict:
+    d = asdict(h)
+    for k, v in list(d.items()):
+        if isinstance(v, float):
+            d[k] = None if not np.isfinite(v) else round(v, 4)
+    if not h.reason:
+        d.pop("reason")
+    return d
+
+
+# ---- pose changes ---------------------------------------------------------------------------
+
+def _exp(xi: np.ndarray) -> np.ndarray:
+    G = np.eye(4)
+    G[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
+    G[:3, 3] = xi[3:]
+    return G
+
+
+def change_vector(E: np.ndarray) -> np.ndarray:
+    """A pose change ``E`` (``world_to_camera_after = E @ before``) as the 6-vector (rotation
+    vector deg, translation mm): ``|translation|`` is exactly the camera centre's shift."""
+    return np.concatenate([np.rad2deg(Rotation.from_matrix(E[:3, :3]).as_rotvec()), E[:3, 3] * 1e3])
+
+
+def _matrix(change: np.ndarray) -> np.ndarray:
+    E = np.eye(4)
+    E[:3, :3] = Rotation.from_rotvec(np.deg2rad(change[:3])).as_matrix()
+    E[:3, 3] = change[3:] * 1e-3
+    return E
+
+
+def apply_change(world_to_camera: np.ndarray, change: np.ndarray) -> np.ndarray:
+    return _matrix(change) @ np.asarray(world_to_camera, np.float64)
+
+
+def _size(change: np.ndarray) -> tuple[float, float]:
+    return float(np.linalg.norm(change[:3])), float(np.linalg.norm(change[3:]))
+
+
+# ---- samples and backgrounds ----------------------------------------------------------------
+
+def _grid(img: DepthImage, cfg: CheckConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The depth on the sample grid (z metres, NaN = none) and the grid's intrinsics."""
+    h, w = img.depth_mm.shape
+    s = max(1, round(cfg.grid_px * w / 1920))
+    z = img.depth_mm[::s, ::s].astype(np.float64) * 1e-3
+    z[(z <= 0) | (z > cfg.max_range_m)] = np.nan
+    K = np.asarray(img.K, np.float64).copy()
+    K[:2] /= s
+    return z, K
+
+
+def _points(z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    v, u = np.mgrid[:z.shape[0], :z.shape[1]]
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+
+
+def _grid_normals(P: np.ndarray) -> np.ndarray:
+    """Normals (H, W, 3) of an organised point grid from its neighbours; NaN across depth edges."""
+    N = np.full_like(P, np.nan)
+    dx = P[1:-1, 2:] - P[1:-1, :-2]
+    dy = P[2:, 1:-1] - P[:-2, 1:-1]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    z = P[1:-1, 1:-1, 2:3]
+    # a neighbour step longer than 10 % of the depth is an edge, not a surface
+    edge = (np.linalg.norm(dx, axis=-1, keepdims=True) > 0.2 * z) | (np.linalg.norm(dy, axis=-1, keepdims=True) > 0.2 * z)
+    n = np.where(edge | ~(norm > 0), np.nan, n / np.where(norm > 0, norm, 1))
+    flip = np.einsum("ijk,ijk->ij", n, P[1:-1, 1:-1]) > 0          # face the camera
+    n[flip] *= -1
+    N[1:-1, 1:-1] = n
+    return N
+
+
+@dataclass
+class Background:
+    """A camera's static background: the per-pixel median depth of framesets taken at one
+    pose, as points and normals on the sample grid."""
+    points: np.ndarray
+    normals: np.ndarray
+    K: np.ndarray
+
+    @classmethod
+    def of(cls, grids: Sequence[np.ndarray], K: np.ndarray) -> "Background":
+        stack = np.stack(grids)
+        seen = np.isfinite(stack).sum(0)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)      # pixels never seen: NaN, as meant
+            z = np.nanmedian(stack, axis=0)
+        # a pixel someone stood in front of for most of the window is no background
+        z[seen * 2 <= len(grids)] = np.nan
+        P = _points(z, K)
+        return cls(P, _grid_normals(P), K)
+
+
+@dataclass
+class SelfRegistration:
+    """``change``: the camera's pose change against its background (6-vector, see
+    :func:`change_vector`); ``sigma``: its 1-σ per component from the normal equations and
+    the residuals' robust scale; ``samples``: matched samples per frameset."""
+    change: np.ndarray
+    sigma: np.ndarray
+    samples: int
+
+
+def self_register(samples: Sequence[np.ndarray], bg: Background, cfg: CheckConfig) -> SelfRegistration:
+    """Gauss–Newton point-to-plane registration of camera-frame samples (one array per
+    frameset, all taken at one pose) onto ``bg``, by projective association."""
+    pts = [p[np.isfinite(p[:, 2])] for p in samples]
+    counts = [len(p) for p in pts]
+    if not pts or not sum(counts):
+        return SelfRegistration(np.full(6, np.nan), np.full(6, np.inf), 0)
+    P0 = np.concatenate(pts)
+    H_img, W_img = bg.points.shape[:2]
+    K = bg.K
+    G = np.eye(4)
+    H = np.zeros((6, 6))
+    r = np.zeros(0)
+    n_used = 0
+    half = cfg.iterations // 2
+    for it in range(cfg.iterations):
+        # coarse half on a quarter of the samples with a long reach, then all of them, close
+        coarse = it < half
+        reach = cfg.max_distance_m if coarse else cfg.fine_distance_m
+        src = P0[::4] if coarse else P0
+        p = src @ G[:3, :3].T + G[:3, 3]
+        with np.errstate(all="ignore"):
+            u = np.round(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2])
+            v = np.round(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2])
+        inside = (p[:, 2] > 0) & (u >= 0) & (u < W_img) & (v >= 0) & (v < H_img)
+        idx = np.flatnonzero(inside)
+        ui, vi = u[idx].astype(int), v[idx].astype(int)
+        q, n = bg.points[vi, ui], bg.normals[vi, ui]
+        ok = np.isfinite(q[:, 2]) & np.isfinite(n[:, 0])
+        idx, q, n = idx[ok], q[ok], n[ok]
+        pi = p[idx]
+        r = np.einsum("ij,ij->i", pi - q, n)
+        near = (np.abs(r) < reach) & (np.einsum("ij,ij->i", pi - q, pi - q) < 4 * reach ** 2)
+        pi, n, r = pi[near], n[near], r[near]
+        n_used = len(r)
+        if n_used < 6:
+            break
+        J = np.empty((n_used, 6))
+        J[:, :3] = np.cross(pi, n)
+        J[:, 3:] = n
+        w = (1 - np.minimum((r / cfg.tukey_m) ** 2, 1)) ** 2
+        Jw = J * w[:, None]
+        H = Jw.T @ J
+        g = Jw.T @ r
+        if np.linalg.cond(H) > 1e12:
+            break
+        step = -np.linalg.solve(H, g)
+        G = _exp(step) @ G
+        if not coarse and np.linalg.norm(step[:3]) < 2e-7 and np.linalg.norm(step[3:]) < 2e-6:
+            break
+    per_frame = int(n_used / max(len(pts), 1))
+    if n_used < 6 or np.linalg.cond(H) > 1e12:
+        return SelfRegistration(np.full(6, np.nan), np.full(6, np.inf), per_frame)
+    scale = 1.4826 * float(np.median(np.abs(r)))
+    cov = np.linalg.inv(H) * scale ** 2
+    units = np.r_[np.full(3, np.rad2deg(1.0)), np.full(3, 1e3)]
+    # the background's point p_bg = G·p_now, so the pose moved by D = G⁻¹
+    return SelfRegistration(change_vector(invert_pose(G)), np.sqrt(np.diag(cov)) * units, per_frame)
+
+
+# ---- cross-camera agreement -----------------------------------------------------------------
+
+def agreement_mm(grids: dict[str, tuple[np.ndarray, np.ndarray]], poses: dict[str, np.ndarray],
+                 reach_m: float = 0.05) -> dict[str, float]:
+    """Per camera, the median point-to-plane distance (mm) of its samples to the nearest other
+    camera's within ``reach_m``, in the calibration's world."""
+    from scipy.spatial import cKDTree
+    world, normals = {}, {}
+    for c, (z, K) in grids.items():
+        P = _points(z, K)
+        N = _grid_normals(P)
+        ok = np.isfinite(P[..., 2]) & np.isfinite(N[..., 0])
+        Ti = invert_pose(poses[c])
+        world[c] = P[ok] @ Ti[:3, :3].T + Ti[:3, 3]
+        normals[c] = N[ok] @ Ti[:3, :3].T
+    trees = {c: cKDTree(p) for c, p in world.items() if len(p)}
+    out = {}
+    for c, X in world.items():
+        best = np.full(len(X), np.inf)
+        dist = np.full(len(X), np.nan)
+        for o, tree in trees.items():
+            if o == c:
+                continue
+            d, i = tree.query(X, distance_upper_bound=reach_m)
+            take = d < best
+            best[take] = d[take]
+            dist[take] = np.abs(np.einsum("ij,ij->i", X[take] - world[o][i[take]], normals[o][i[take]]))
+        hit = np.isfinite(dist)
+        out[c] = float(np.median(dist[hit]) * 1e3) if hit.sum() >= 50 else float("nan")
+    return out
+
+
+# ---- the check ------------------------------------------------------------------------------
+
+class HealthMonitor:
+    """The check, fed one frameset at a time (``add``), as ``station-capture record`` does
+    live and :func:`run_check` does for a whole session. ``poses``: the calibration's
+    world→camera; those of cameras found to have moved are replaced by their new ones."""
+
+    def __init__(self, poses: dict[str, np.ndarray], cfg: CheckConfig | None = None):
+        self.cfg = cfg or CheckConfig()
+        self.poses = {c: np.asarray(T, np.float64) for c, T in poses.items()}
+        self.health = {c: CameraHealth() for c in self.poses}
+        self.moved: list[Moved] = []
+        self._bg: dict[str, Background | None] = {c: None for c in self.poses}
+        self._thr: dict[str, tuple[float, float]] = {}
+        self._learn: dict[str, list] = {c: [] for c in self.poses}      # (frame, grid) for the background
+        self._recent: dict[str, list] = {c: [] for c in self.poses}     # (frame, grid) of the windows in hand
+        self._window: list[int] = []
+        self._grids: dict[int, dict] = {}
+        self.windows_checked = 0
+        self.seconds = 0.0
+
+    def add(self, frame: int, images: dict[str, DepthImage]) -> list[Moved]:
+        """Take frameset ``frame`` (its cameras' registered depth); returns the moves found by
+        the window it completes (usually none)."""
+        t0 = time.perf_counter()
+        grids = {c: _grid(img, self.cfg) for c, img in images.items() if c in self.poses}
+        self._grids[frame] = grids
+        self._window.append(frame)
+        found = []
+        if len(self._window) >= self.cfg.window:
+            found = self._check_window(self._window)
+            self._window = []
+        self.seconds += time.perf_counter() - t0
+        return found
+
+    def finish(self) -> list[Moved]:
+        """Check a last, partial window (at least 2 framesets)."""
+        found = []
+        if len(self._window) >= 2:
+            found = self._check_window(self._window)
+        self._window = []
+        return found
+
+    def _check_window(self, frames: list[int]) -> list[Moved]:
+        cfg = self.cfg
+        self.windows_checked += 1
+        found = []
+        agree = agreement_mm({c: g for c, g in self._grids[frames[len(frames) // 2]].items()}, self.poses)
+        for cam, h in self.health.items():
+            grids = [(n, self._grids[n][cam]) for n in frames if cam in self._grids[n]]
+            if not grids:
+                continue
+            if self._bg[cam] is None:
+                self._learn_background(cam, grids, agree.get(cam, float("nan")))
+                continue
+            if h.status == "cannot judge":
+                continue
+            reg = self_register([_flat(g) for _, g in grids], self._bg[cam], cfg)
+            rot, trans = _size(reg.change)
+            sig_r, sig_t = _size(reg.sigma)
+            h.windows.append({"first": frames[0], "last": frames[-1], "rotation_deg": round(rot, 4),
+                              "translation_mm": round(trans, 3), "sigma_rotation_deg": round(sig_r, 4),
+                              "sigma_translation_mm": round(sig_t, 3), "samples": reg.samples,
+                              "agreement_mm": _round(agree.get(cam))})
+            thr_r, thr_t = self._thr[cam]
+            moved = np.isfinite(rot) and (rot > max(thr_r, cfg.noise_factor * sig_r)
+                                          or trans > max(thr_t, cfg.noise_factor * sig_t))
+            if moved:
+                found.append(self._locate(cam, grids, reg))
+            else:
+                self._recent[cam] = grids
+        for n in frames:
+            self._grids.pop(n, None)
+        return found
+
+    def _learn_background(self, cam: str, grids, agree: float) -> None:
+        cfg = self.cfg
+        h = self.health[cam]
+        K = grids[0][1][1]
+        bg = Background.of([g[0] for _, g in grids], K)
+        reg = self_register([_flat(g) for _, g in grids], bg, cfg)
+        sig_r, sig_t = _size(reg.sigma)
+        n_bg = int(np.isfinite(bg.normals[..., 0]).sum())
+        if n_bg < cfg.min_samples or not np.isfinite(sig_r):
+            h.status, h.reason = "cannot judge", (f"too little static depth to register against: {n_bg} background "
+                                                  f"samples (needs {cfg.min_samples})")
+            return
+        # the σ of one window's estimate against this background sets how small a step is
+        # still told from noise; beyond the configured floor only where the scene is poorer
+        thr = (max(cfg.rotation_deg, cfg.noise_factor * sig_r), max(cfg.translation_mm, cfg.noise_factor * sig_t))
+        if thr[0] > 3 * cfg.rotation_deg or thr[1] > 3 * cfg.translation_mm:
+            h.status, h.reason = "cannot judge", (f"too little structure in the static depth: a window's σ is "
+                                                  f"{sig_r:.3f}° / {sig_t:.2f} mm")
+            return
+        self._bg[cam] = bg
+        self._thr[cam] = thr
+        h.threshold_rotation_deg, h.threshold_translation_mm = thr
+        if np.isfinite(agree) and not np.isfinite(h.agreement_floor_mm):
+            h.agreement_floor_mm = agree
+        self._recent[cam] = grids
+
+    def _locate(self, cam: str, grids, reg: SelfRegistration) -> Moved:
+        """Which frameset the step happened at (each frameset of this and the previous window
+        goes to the pose it fits better), the pose after it, and a fresh background."""
+        cfg = self.cfg
+        cand = self._recent[cam] + grids
+        bg = self._bg[cam]
+        after = _matrix(reg.change)
+        first = grids[0][0]
+        for n, g in cand:
+            # the step is where the frameset stops fitting the old pose better than the new one
+            c_old = _fit(_flat(g), bg, np.eye(4), cfg)
+            c_new = _fit(_flat(g), bg, after, cfg)
+            if c_new < c_old:
+                first = n
+                break
+        post = [(n, g) for n, g in cand if n >= first]
+        reg2 = self_register([_flat(g) for _, g in post], bg, cfg)
+        change = reg2.change if np.all(np.isfinite(reg2.change)) else reg.change
+        new_pose = apply_change(self.poses[cam], change)
+        rot, trans = _size(change)
+        m = Moved(cam, first, rot, trans, new_pose, detected_at=grids[-1][0])
+        self.moved.append(m)
+        self.health[cam].status = "moved"
+        self.poses[cam] = new_pose
+        # the scene as the camera now sees it is its background from here on
+        K = post[0][1][1]
+        self._bg[cam] = Background.of([g[0] for _, g in post], K) if len(post) >= 2 else self._bg[cam]
+        self._recent[cam] = post
+        return m
+
+
+def _round(x, nd: int = 3):
+    return None if x is None or not np.isfinite(x) else round(float(x), nd)
+
+
+def _flat(grid: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    z, K = grid
+    P = _points(z, K).reshape(-1, 3)
+    return P[np.isfinite(P[:, 2])]
+
+
+def _fit(points: np.ndarray, bg: Background, D: np.ndarray, cfg: CheckConfig) -> float:
+    """Mean truncated point-to-plane cost of camera-frame ``points`` taken at pose change ``D``
+    against ``bg`` (lower: the pose fits better)."""
+    G = invert_pose(D)
+    p = points @ G[:3, :3].T + G[:3, 3]
+    K = bg.K
+    H, W = bg.points.shape[:2]
+    with np.errstate(all="ignore"):
+        u = np.round(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2])
+        v = np.round(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2])
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    q = bg.points[v[inside].astype(int), u[inside].astype(int)]
+    n = bg.normals[v[inside].astype(int), u[inside].astype(int)]
+    r = np.einsum("ij,ij->i", p[inside] - q, n)
+    r = r[np.isfinite(r)]
+    return float(np.mean(np.minimum((r / cfg.tukey_m) ** 2, 1))) if len(r) else float("inf")
+
+
+def run_check(images_at: Callable[[int], dict[str, DepthImage]], frames: Sequence[int],
+              poses: dict[str, np.ndarray], cfg: CheckConfig | None = None) -> CheckResult:
+    """The check over ``frames``; ``images_at(n)``: each camera's registered depth at ``n``."""
+    cfg = cfg or CheckConfig()
+    todo = list(frames)[::cfg.step]
+    if len(todo) < 2 * cfg.window:
+        raise ValueError(f"the check needs at least {2 * cfg.window} framesets (two windows of {cfg.window}"
+                         f"{f', every {cfg.step}th' if cfg.step > 1 else ''}), got {len(todo)}")
+    t0 = time.perf_counter()
+    mon = HealthMonitor(poses, cfg)
+    for n in todo:
+        mon.add(n, images_at(n))
+    mon.finish()
+    secs = time.perf_counter() - t0
+    return CheckResult(mon.moved, mon.health, todo, secs, secs / max(mon.windows_checked, 1))
+
+
+# ---- a session ------------------------------------------------------------------------------
+
+def check_session(path, *, calibration=None, camera_pose=None, scene=None, frames: str | None = None,
+                  config: CheckConfig | None = None):
+    """The check of a session's ``rgbd/`` with its calibration given as ``station-process run``
+    takes it; returns the result and the opened scene (its poses are the calibration's)."""
+    from process.scene import open_scene, parse_frames
+    sc = open_scene(path, calibration=calibration, camera_pose=camera_pose, scene=scene)
+    todo = parse_frames(frames, sc.frames)
+
+    def images_at(n):
+        views, _ = sc.views(n)
+        return {v.camera: DepthImage(v.depth_mm, v.K) for v in views}
+    return run_check(images_at, todo, dict(sc.world_to_camera), config), sc
+
+
+def repaired_calibration(base: dict, result: CheckResult) -> dict:
+    """``base`` (a calibration.json document) with a ``valid_from`` list: from each move's
+    frameset on, the moved camera's re-estimated world→camera (``station-process run`` takes
+    the pose valid for each frame)."""
+    doc = {k: v for k, v in base.items() if not k.startswith("_")}
+    doc["valid_from"] = [{"frameset": int(m.frameset), "camera": m.camera,
+                          "world_to_camera": np.asarray(m.world_to_camera).tolist(),
+                          "rotation_deg": m.rotation_deg, "translation_mm": m.translation_mm,
+                          "source": "station-calibrate check --repair"} for m in result.moved]
+    return doc
+
+
+def format_result(result: CheckResult) -> str:
+    lines = [f"{m.camera} moved at frameset {m.frameset}, about {m.rotation_deg:.2f}° / {m.translation_mm:.1f} mm "
+             f"(seen by frameset {m.detected_at})" for m in result.moved] or ["no camera moved"]
+    for c, h in result.cameras.items():
+        if h.status == "cannot judge":
+            lines.append(f"  {c}: cannot judge: {h.reason}")
+            continue
+        worst = max(h.windows, key=lambda w: max(w["rotation_deg"] / h.threshold_rotation_deg,
+                                                 w["translation_mm"] / h.threshold_translation_mm), default=None)
+        lines.append(f"  {c}: {h.status}; threshold {h.threshold_rotation_deg:.3f}° / "
+                     f"{h.threshold_translation_mm:.2f} mm; agreement with the others {h.agreement_floor_mm:.1f} mm"
+                     + (f"; largest window step {worst['rotation_deg']:.3f}° / {worst['translation_mm']:.2f} mm "
+                        f"(framesets {worst['first']}–{worst['last']})" if worst else ""))
+    lines.append(f"{len(result.frames)} framesets in {result.seconds:.1f} s ({result.seconds_per_window:.2f} s per window)")
+    return "\n".join(lines)
+
+
+def check_command(args) -> int:
+    from pathlib import Path
+    cfg = CheckConfig(window=args.window, step=args.step)
+    result, sc = check_session(args.session, calibration=args.calibration, camera_pose=args.camera_pose,
+                               scene=args.scene, frames=args.frames, config=cfg)
+    if args.repair:
+        from .compare import load_calibration
+        base = load_calibration(args.calibration) if args.calibration else _calibration_of(sc)
+        out = Path(args.repair)
+        if out.suffix != ".json":
+            out = out / "calibration.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(repaired_calibration(base, result), indent=1) + "\n")
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=1))
+    else:
+        print(format_result(result))
+        if args.repair:
+            print(f"wrote {out}")
+    return 0
+
+
+def _calibration_of(sc) -> dict:
+    """A calibration document of the poses and rgbd intrinsics a session was opened with."""
+    return {"format": "station-calibration", "source": sc.pose_source,
+            "cameras": [{"name": c, "K": np.asarray(sc.K[c]).tolist(),
+                         "world_to_camera": np.asarray(sc.world_to_camera[c]).tolist()} for c in sc.cameras]}
