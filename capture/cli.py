@@ -35,6 +35,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="also keep the depth camera's IR image of every frame (spool <n>_ir.npy; "
                         "calibration takes need it; --rig kinect: also on when the config says "
                         "\"ir\": true); --rig sim: the source must have IR frames")
+    r.add_argument("--check-calibration", default=None, metavar="CALIBRATION",
+                   help="check this calibration.json on recent framesets in the background and warn when a "
+                        "camera moves (station-calibrate check does the same afterwards)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     v = sub.add_parser("recover", help="make a crashed recording consistent and finalizable",
@@ -98,14 +101,35 @@ def _record(args) -> int:
     from .record import record
     rig = _rig(args)
     config = getattr(rig, "config", None)
+    live = _live_check(args.check_calibration) if args.check_calibration else None
     res = record(rig, args.session, seconds=args.seconds, name=args.name, scene=args.scene,
                  capture_settings=config.capture_settings() if config is not None else None,
-                 progress=not args.quiet, ir=args.ir or bool(getattr(config, "ir", False)))
+                 progress=not args.quiet, ir=args.ir or bool(getattr(config, "ir", False)), live_check=live)
     print(json.dumps({"session": str(res.session), "framesets": res.framesets, "complete": res.complete,
                       "dropped_by_host": res.dropped_by_host, "missing_per_camera": res.missing,
                       "seconds": round(res.seconds, 2), "spool_mb_per_s": round(res.spool_mb_per_s, 1),
-                      "stop_reason": res.stop_reason}, indent=1))
+                      "stop_reason": res.stop_reason,
+                      **({"calibration_check": res.live_check.summary()} if res.live_check is not None else {})},
+                     indent=1))
     return 0
+
+
+def _live_check(calibration: str):
+    """A factory of the live calibration check against ``calibration`` (its warnings go to
+    stderr as they come)."""
+    import numpy as np
+    from calibrate.compare import load_calibration
+    from calibrate.live import LiveCheck
+    doc = load_calibration(calibration)
+    poses = {c["name"]: np.asarray(c["world_to_camera"], float) for c in doc["cameras"]}
+
+    def make(info):
+        missing = [c.name for c in info.cameras if c.name not in poses]
+        if missing:
+            raise ValueError(f"{calibration}: no pose for {missing}")
+        return LiveCheck(info, poses, on_warning=lambda w: print(f"station-capture record: {w.text}", file=sys.stderr,
+                                                                 flush=True))
+    return make
 
 
 def _recover(args) -> int:

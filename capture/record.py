@@ -45,6 +45,7 @@ class RecordResult:
     max_queue: int
     stop_reason: str
     missing: dict[str, int] = field(default_factory=dict)
+    live_check: object | None = None       # the calibration checker, when one ran
 
     @property
     def spool_mb_per_s(self) -> float:
@@ -68,7 +69,8 @@ def _check_disk(root: Path, need: int) -> None:
 
 def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, scene: str = "session",
            capture_settings: dict | None = None, queue_seconds: float = 2.0, progress: bool = True,
-           check_disk: bool = True, stop_event: threading.Event | None = None, ir: bool = False) -> RecordResult:
+           check_disk: bool = True, stop_event: threading.Event | None = None, ir: bool = False,
+           live_check=None) -> RecordResult:
     """Record ``seconds`` of framesets from ``rig`` into a new session at ``session_dir``.
 
     Raises :class:`DiskFull` (after closing the session cleanly) when the disk fills, and
@@ -82,6 +84,10 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
     ``files.ir``); a rig with ``set_ir`` (see :class:`capture.device.Rig`) is told. Without it,
     IR a rig delivers anyway is not written, so the session holds exactly what was asked for.
     ``capture_settings["ir"]`` records the choice.
+
+    ``live_check``, when given, is called with the opened rig's :class:`RigInfo` and returns
+    a checker (:class:`calibrate.live.LiveCheck`) that every written frameset is offered to;
+    it runs on its own thread and takes only what it has time for.
     """
     from tqdm import tqdm
 
@@ -91,6 +97,7 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
     if set_ir is not None:
         set_ir(ir)
     info = rig.open()
+    checker = live_check(info) if live_check is not None else None
     target = max(1, int(round(seconds * info.fps)))
     if check_disk:
         _check_disk(root, planned_bytes(info, seconds, ir=ir))
@@ -146,6 +153,8 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
         sync = check_sync(fs, info) if len(fs.frames) > 1 else None
         entry = writer.append(fs, notes={"sync_problems": list(sync.problems)} if sync is not None and not sync else None)
         written += 1
+        if checker is not None:
+            checker.offer(fs)
         complete += entry.get("status") == "complete"
         for cam in entry.get("missing", {}):
             missing[cam] = missing.get(cam, 0) + 1
@@ -184,6 +193,8 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
         stop.set()
         reader.join(timeout=5)
         rig.close()
+        if checker is not None:
+            checker.close()
         writer.manifest["stop_reason"] = stop_reason
         assembler = getattr(rig, "assembler", None)      # rigs that assemble from per-device streams
         if assembler is not None:
@@ -198,7 +209,7 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
             # space finishes what close() could not.
             stop_reason += "; session.json could not be updated: run `station-capture recover` after freeing space"
     result = RecordResult(root, written, complete, host_dropped, time.monotonic() - t0, spool_bytes,
-                          max_queue, stop_reason, missing)
+                          max_queue, stop_reason, missing, checker)
     if reader_error:
         raise reader_error[0]
     if stop_reason.startswith("disk full"):

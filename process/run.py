@@ -114,6 +114,7 @@ def process_frame(scene: Scene, n: int, outputs: Sequence[str], config: ProcessC
     if not todo:
         return rec
     views, missing = scene.views(n)
+    views = posed_at(views, scene.pose_source, n)
     rec["missing_cameras"] = missing
     if not views:
         raise ProcessError(f"frame {n}: no camera has a usable colour and depth image ({missing})")
@@ -139,6 +140,32 @@ def process_frame(scene: Scene, n: int, outputs: Sequence[str], config: ProcessC
                                           image_paths=images)
     rec["time_s"] = time.perf_counter() - t0
     return rec
+
+
+def poses_valid_at(calibration: dict, n: int) -> dict:
+    """World→camera of the cameras a calibration re-posed by frame ``n``: each ``valid_from``
+    entry (``station-calibrate check --repair``) holds from its frameset on, the latest one
+    winning."""
+    import numpy as np
+    out = {}
+    for e in sorted(calibration.get("valid_from") or [], key=lambda e: e["frameset"]):
+        if n >= e["frameset"]:
+            out[e["camera"]] = np.asarray(e["world_to_camera"], np.float64)
+    return out
+
+
+def _valid_from(source: str) -> dict:
+    if not source.endswith(".json") or not os.path.isfile(source):
+        return {}
+    with open(source, encoding="utf-8") as f:
+        doc = json.load(f)
+    return doc if doc.get("valid_from") else {}
+
+
+def posed_at(views: list, source: str, n: int) -> list:
+    """``views`` with the poses the calibration at ``source`` holds for frame ``n``."""
+    later = poses_valid_at(_valid_from(source), n) if source else {}
+    return [replace(v, world_to_camera=later[v.camera]) if v.camera in later else v for v in views]
 
 
 @dataclass

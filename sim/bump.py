@@ -85,3 +85,52 @@ def bump_truth(bumps: Sequence[Bump], seed: int, start_poses: dict[str, np.ndarr
                     "delta_world_to_camera": bump_delta(b, seed, i).tolist(),
                     "world_to_color_after": after.tolist()})
     return out
+
+
+# ---- a knock replayed: the recorded images re-seen from the moved camera ---------------------
+
+def warp_depth(depth_mm: np.ndarray, lens, D: np.ndarray, *, rounds: int = 3) -> np.ndarray:
+    """The depth image ``lens`` (Intrinsics, with its distortion) would have seen after its
+    pose changed by ``D`` (in its own frame), from the one it saw before.
+
+    Each output pixel's ray is followed back into the old image by a fixed-point iteration
+    (guess its depth, move the point by D⁻¹, sample the old depth there, move it forward),
+    sampling bilinearly where the four neighbours are one surface: a knock of a tenth of a
+    pixel moves the image by that much, which rounding to whole pixels would lose. Pixels
+    whose ray meets no measured surface are 0."""
+    import cv2
+    from calibrate.camera import project
+    from capture.register import depth_rays
+    rays, ray_ok = depth_rays(lens)
+    rays = rays.astype(np.float32)
+    z_old = np.where((depth_mm > 0) & ray_ok, depth_mm.astype(np.float32) * 1e-3, np.nan).astype(np.float32)
+    Dinv = np.linalg.inv(D)
+    z = z_old.copy()
+    z[~np.isfinite(z)] = np.nanmedian(z_old) if np.isfinite(z_old).any() else 1.0
+    for _ in range(rounds):
+        X_new = rays * z[..., None]
+        X_old = X_new @ Dinv[:3, :3].T.astype(np.float32) + Dinv[:3, 3].astype(np.float32)
+        uv = project(X_old, lens.K, lens.dist).astype(np.float32)
+        zs_lin = cv2.remap(np.nan_to_num(z_old), uv[..., 0], uv[..., 1], cv2.INTER_LINEAR, borderValue=0)
+        zs_near = cv2.remap(z_old, uv[..., 0], uv[..., 1], cv2.INTER_NEAREST, borderValue=np.nan)
+        ok4 = cv2.remap(np.isfinite(z_old).astype(np.float32), uv[..., 0], uv[..., 1], cv2.INTER_LINEAR,
+                        borderValue=0)
+        # bilinear only inside one surface: a missing neighbour or a depth jump takes the nearest
+        zs = np.where((ok4 > 0.999) & (np.abs(zs_lin - zs_near) < 0.03 * zs_near), zs_lin, zs_near)
+        r_old = np.stack([cv2.remap(rays[..., i], uv[..., 0], uv[..., 1], cv2.INTER_LINEAR) for i in range(3)], -1)
+        X_old = r_old * zs[..., None]
+        z = (X_old @ D[:3, :3].T.astype(np.float32) + D[:3, 3].astype(np.float32))[..., 2]
+    out = np.where(np.isfinite(z) & (z > 0), np.round(z * 1e3), 0)
+    return np.clip(out, 0, 65535).astype(np.uint16)
+
+
+def colour_maps(lens, D: np.ndarray, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """``cv2.remap`` maps re-seeing a colour image from a pose changed by ``D``: exact for the
+    rotation, and for the translation at ``distance_m`` (parallax elsewhere is ignored: a
+    colour image has no depth of its own)."""
+    from calibrate.camera import pixel_rays, project
+    rays, _ = pixel_rays(lens.K, lens.dist, lens.width_px, lens.height_px)
+    X_after = rays.reshape(-1, 3) * distance_m
+    X_before = (X_after - D[:3, 3]) @ D[:3, :3]          # D⁻¹ applied to points
+    uv = project(X_before, lens.K, lens.dist).reshape(lens.height_px, lens.width_px, 2).astype(np.float32)
+    return uv[..., 0], uv[..., 1]

@@ -24,7 +24,8 @@ Jitter is drawn from a generator seeded by ``(seed, camera index, frame number)`
 timestamps do not depend on which other frames are played or on the faults injected.
 
 Faults are injected by source frame number (see :class:`Drop`, :class:`Stall`,
-:class:`Disconnect`, :class:`TimestampJump`, :class:`Corrupt`).
+:class:`Disconnect`, :class:`TimestampJump`, :class:`Corrupt`, and :class:`sim.bump.Bump`: a
+camera knocked, whose depth and colour are re-seen from its moved pose from then on).
 """
 from __future__ import annotations
 
@@ -42,7 +43,9 @@ from capture.device import (CameraFrame, CameraInfo, DepthGeometry, DeviceError,
                             depth_delays_usec)
 from capture.session import Session, open_session
 
-__all__ = ["ReplayRig", "Drop", "Stall", "Disconnect", "TimestampJump", "Corrupt", "Fault",
+from .bump import Bump, bumped_pose, colour_maps, parse_bump, warp_depth
+
+__all__ = ["ReplayRig", "Drop", "Stall", "Disconnect", "TimestampJump", "Corrupt", "Bump", "Fault",
            "corrupt_jpeg", "DEFAULT_FPS"]
 
 #: The published SceneHub4D scenes are 30 fps and carry no manifest saying so.
@@ -98,7 +101,7 @@ class Corrupt:
     frame: int
 
 
-Fault = Union[Drop, Stall, Disconnect, TimestampJump, Corrupt]
+Fault = Union[Drop, Stall, Disconnect, TimestampJump, Corrupt, Bump]
 
 
 def corrupt_jpeg(data: bytes, rng: np.random.Generator) -> bytes:
@@ -201,6 +204,7 @@ class ReplayRig:
         self.ir = bool(ir)
         self.info: RigInfo | None = None
         self._open = False
+        self._bump_maps: dict = {}
 
     # ---- Rig protocol ------------------------------------------------------------------------
 
@@ -287,7 +291,7 @@ class ReplayRig:
 
     def _check_faults(self, names: list[str]) -> None:
         for f in self.faults:
-            if not isinstance(f, (Drop, Stall, Disconnect, TimestampJump, Corrupt)):
+            if not isinstance(f, (Drop, Stall, Disconnect, TimestampJump, Corrupt, Bump)):
                 raise TypeError(f"not a fault: {f!r}")
             if f.camera not in names:
                 raise ValueError(f"fault {f!r} names camera {f.camera!r}; the rig has {names}")
@@ -402,6 +406,8 @@ class ReplayRig:
             geometry = DepthGeometry.COLOR_UNDISTORTED
             exposure_usec = self._default_exposure_usec()
             temperature_c = float("nan")
+        if any(isinstance(f, Bump) and f.camera == cam and n >= f.frameset for f in self.faults):
+            color, depth = self._bumped(cam, n, color, depth)
         if any(isinstance(f, Corrupt) and f.camera == cam and f.frame == n for f in self.faults):
             color = self._corrupted(color, k, n)
         return CameraFrame(
@@ -410,6 +416,32 @@ class ReplayRig:
             depth_timestamp_usec=color_ts + int(info.depth_delay_off_color_usec),
             host_timestamp_nsec=self._host_timestamp_nsec(cam, k, n),
             exposure_usec=exposure_usec, temperature_c=temperature_c, ir=ir)
+
+    def _bumped(self, cam: str, n: int, color, depth):
+        """The frame as the knocked unit would have seen it (:func:`sim.bump.warp_depth`,
+        :func:`sim.bump.colour_maps`; the directions drawn from the replay's seed)."""
+        bumps = [f for f in self.faults if isinstance(f, Bump)]
+        D = bumped_pose(np.eye(4), cam, n, bumps, self.seed)        # the colour camera's change
+        fc = self.info.camera(cam).factory
+        d2c = fc.depth_to_color
+        D_depth = np.linalg.inv(d2c) @ D @ d2c
+        if depth is not None:
+            depth = warp_depth(depth, fc.depth, D_depth)
+        if color is not None:
+            key = (cam, D.tobytes())
+            if key not in self._bump_maps:
+                valid = depth[depth > 0] if depth is not None else np.zeros(0)
+                self._bump_maps[key] = colour_maps(fc.color, D, float(np.median(valid)) * 1e-3 if len(valid) else 3.0)
+            encoded = isinstance(color, (bytes, bytearray, memoryview))
+            img = cv2.imdecode(np.frombuffer(color, np.uint8), cv2.IMREAD_COLOR) if encoded else color
+            if img is not None:
+                img = cv2.remap(img, *self._bump_maps[key], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                if encoded:
+                    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
+                    color = buf.tobytes() if ok else color
+                else:
+                    color = img
+        return color, depth
 
     def _default_exposure_usec(self) -> int:
         manifest = self._session.manifest or {}
@@ -433,7 +465,7 @@ def _registered_factory(session: Session, cam: str) -> FactoryCalibration:
 
 
 _FAULT_SYNTAX = ("drop:CAM:N[,N…]", "stall:CAM:START:COUNT", "disconnect:CAM:AT", "jump:CAM:AT:USEC",
-                 "corrupt:CAM:N")
+                 "corrupt:CAM:N", "bump:CAM:DEGdeg:MMmm@N")
 
 
 def parse_fault(spec: str) -> Fault:
@@ -451,6 +483,8 @@ def parse_fault(spec: str) -> Fault:
             return TimestampJump(args[0], int(args[1]), int(args[2]))
         if kind == "corrupt" and len(args) == 2:
             return Corrupt(args[0], int(args[1]))
+        if kind == "bump" and len(args) == 3:
+            return parse_bump(":".join(args))
     except ValueError:
         pass
     raise ValueError(f"fault {spec!r} is not one of: {', '.join(_FAULT_SYNTAX)}")
