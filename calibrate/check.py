@@ -16,9 +16,9 @@ Two measurements per camera and window of framesets:
   depth and the other cameras' in the calibration's world, against its level in the first
   window (the noise floor).
 
-A window whose median correction exceeds the threshold (``rotation_deg`` / ``translation_mm``,
-raised to ``noise_factor`` × the window's own 1-σ where the background constrains it less)
-marks a move; each frameset around the step is assigned to the pose it fits better, which
+A window whose correction turns the camera by more than ``rotation_deg`` (raised to
+``noise_factor`` × the window's own 1-σ where the background constrains it less) or moves its
+view of the scene by more than ``shift_mm`` (:func:`point_shift_mm`) marks a move; each frameset around the step is assigned to the pose it fits better, which
 gives the frameset it happened at. The camera's new pose is ``D`` applied to the old one, ``D``
 estimated jointly over the framesets after the step; its background is then re-learnt, so a
 second knock is found too.
@@ -48,8 +48,10 @@ class CheckConfig:
     """``window``: framesets per window; ``step``: check every step-th frameset;
     ``grid_px``: the sample grid's pitch on a 1920-wide image (finer images are thinned to
     it); ``max_range_m``: farther depth is too noisy to help; ``rotation_deg`` /
-    ``translation_mm``: the smallest window step reported as a move; ``noise_factor``: a
-    window's step must also exceed that many of its own σ; ``min_samples``: fewest background
+    ``shift_mm``: the smallest window step reported as a move, as a turn or as the median
+    distance it moves the camera's view of the scene (:func:`point_shift_mm`);
+    ``noise_factor``: a window's turn must also exceed that many of its own σ;
+    ``min_samples``: fewest background
     samples a camera's registration may rest on."""
     window: int = 5
     step: int = 1
@@ -60,7 +62,7 @@ class CheckConfig:
     tukey_m: float = 0.02
     iterations: int = 40
     rotation_deg: float = 0.1
-    translation_mm: float = 3.5
+    shift_mm: float = 4.0
     noise_factor: float = 5.0
     min_samples: int = 500
 
@@ -91,7 +93,7 @@ class CameraHealth:
     status: str = "ok"
     reason: str = ""
     threshold_rotation_deg: float = float("nan")
-    threshold_translation_mm: float = float("nan")
+    threshold_shift_mm: float = float("nan")
     agreement_floor_mm: float = float("nan")
     windows: list[dict] = field(default_factory=list)
 
@@ -168,20 +170,22 @@ def _points(z: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
 
 
-def _grid_normals(P: np.ndarray) -> np.ndarray:
-    """Normals (H, W, 3) of an organised point grid from its neighbours; NaN across depth edges."""
+def _grid_normals(P: np.ndarray, k: int = 1) -> np.ndarray:
+    """Normals (H, W, 3) of an organised point grid from its neighbours ``k`` cells away;
+    NaN across depth edges."""
     N = np.full_like(P, np.nan)
-    dx = P[1:-1, 2:] - P[1:-1, :-2]
-    dy = P[2:, 1:-1] - P[:-2, 1:-1]
+    dx = P[k:-k, 2 * k:] - P[k:-k, :-2 * k]
+    dy = P[2 * k:, k:-k] - P[:-2 * k, k:-k]
     n = np.cross(dx, dy)
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    z = P[1:-1, 1:-1, 2:3]
-    # a neighbour step longer than 10 % of the depth is an edge, not a surface
-    edge = (np.linalg.norm(dx, axis=-1, keepdims=True) > 0.2 * z) | (np.linalg.norm(dy, axis=-1, keepdims=True) > 0.2 * z)
+    z = P[k:-k, k:-k, 2:3]
+    # a neighbour step longer than 10 % of the depth per cell is an edge, not a surface
+    lim = 0.2 * k * z
+    edge = (np.linalg.norm(dx, axis=-1, keepdims=True) > lim) | (np.linalg.norm(dy, axis=-1, keepdims=True) > lim)
     n = np.where(edge | ~(norm > 0), np.nan, n / np.where(norm > 0, norm, 1))
-    flip = np.einsum("ijk,ijk->ij", n, P[1:-1, 1:-1]) > 0          # face the camera
+    flip = np.einsum("ijk,ijk->ij", n, P[k:-k, k:-k]) > 0          # face the camera
     n[flip] *= -1
-    N[1:-1, 1:-1] = n
+    N[k:-k, k:-k] = n
     return N
 
 
@@ -214,6 +218,16 @@ class SelfRegistration:
     change: np.ndarray
     sigma: np.ndarray
     samples: int
+    shift_mm: float = float("nan")
+
+
+def point_shift_mm(change: np.ndarray, points: np.ndarray) -> float:
+    """Median distance (mm) the pose change moves camera-frame ``points``: what a change
+    does to the camera's view of the scene. Combinations the scene leaves unconstrained (a
+    turn undone by a sideways shift, about a far point) move the points little, so this
+    is steadier than the rotation and translation themselves."""
+    E = _matrix(change)
+    return float(np.median(np.linalg.norm(points @ (E[:3, :3] - np.eye(3)).T + E[:3, 3], axis=1)) * 1e3)
 
 
 def self_register(samples: Sequence[np.ndarray], bg: Background, cfg: CheckConfig) -> SelfRegistration:
@@ -273,7 +287,8 @@ def self_register(samples: Sequence[np.ndarray], bg: Background, cfg: CheckConfi
     cov = np.linalg.inv(H) * scale ** 2
     units = np.r_[np.full(3, np.rad2deg(1.0)), np.full(3, 1e3)]
     # the background's point p_bg = G·p_now, so the pose moved by D = G⁻¹
-    return SelfRegistration(change_vector(invert_pose(G)), np.sqrt(np.diag(cov)) * units, per_frame)
+    change = change_vector(invert_pose(G))
+    return SelfRegistration(change, np.sqrt(np.diag(cov)) * units, per_frame, point_shift_mm(change, P0[::7]))
 
 
 # ---- cross-camera agreement -----------------------------------------------------------------
@@ -322,8 +337,8 @@ class HealthMonitor:
         self.moved: list[Moved] = []
         self._bg: dict[str, Background | None] = {c: None for c in self.poses}
         self._thr: dict[str, tuple[float, float]] = {}
-        self._learn: dict[str, list] = {c: [] for c in self.poses}      # (frame, grid) for the background
         self._recent: dict[str, list] = {c: [] for c in self.poses}     # (frame, grid) of the windows in hand
+        self._pending: dict[str, tuple] = {}     # moved cameras waiting for a window to settle on
         self._window: list[int] = []
         self._grids: dict[int, dict] = {}
         self.windows_checked = 0
@@ -365,16 +380,18 @@ class HealthMonitor:
                 continue
             if h.status == "cannot judge":
                 continue
+            if cam in self._pending:
+                self._settle(cam, grids)
+                continue
             reg = self_register([_flat(g) for _, g in grids], self._bg[cam], cfg)
             rot, trans = _size(reg.change)
             sig_r, sig_t = _size(reg.sigma)
             h.windows.append({"first": frames[0], "last": frames[-1], "rotation_deg": round(rot, 4),
-                              "translation_mm": round(trans, 3), "sigma_rotation_deg": round(sig_r, 4),
-                              "sigma_translation_mm": round(sig_t, 3), "samples": reg.samples,
-                              "agreement_mm": _round(agree.get(cam))})
-            thr_r, thr_t = self._thr[cam]
-            moved = np.isfinite(rot) and (rot > max(thr_r, cfg.noise_factor * sig_r)
-                                          or trans > max(thr_t, cfg.noise_factor * sig_t))
+                              "translation_mm": round(trans, 3), "shift_mm": _round(reg.shift_mm),
+                              "sigma_rotation_deg": round(sig_r, 4), "sigma_translation_mm": round(sig_t, 3),
+                              "samples": reg.samples, "agreement_mm": _round(agree.get(cam))})
+            thr_r, thr_s = self._thr[cam]
+            moved = np.isfinite(rot) and (rot > max(thr_r, cfg.noise_factor * sig_r) or reg.shift_mm > thr_s)
             if moved:
                 found.append(self._locate(cam, grids, reg))
             else:
@@ -395,16 +412,16 @@ class HealthMonitor:
             h.status, h.reason = "cannot judge", (f"too little static depth to register against: {n_bg} background "
                                                   f"samples (needs {cfg.min_samples})")
             return
-        # the σ of one window's estimate against this background sets how small a step is
+        # the σ of one window's estimate against this background sets how small a turn is
         # still told from noise; beyond the configured floor only where the scene is poorer
-        thr = (max(cfg.rotation_deg, cfg.noise_factor * sig_r), max(cfg.translation_mm, cfg.noise_factor * sig_t))
-        if thr[0] > 3 * cfg.rotation_deg or thr[1] > 3 * cfg.translation_mm:
+        thr = (max(cfg.rotation_deg, cfg.noise_factor * sig_r), cfg.shift_mm)
+        if thr[0] > 3 * cfg.rotation_deg or cfg.noise_factor * sig_t > 10 * cfg.shift_mm:
             h.status, h.reason = "cannot judge", (f"too little structure in the static depth: a window's σ is "
                                                   f"{sig_r:.3f}° / {sig_t:.2f} mm")
             return
         self._bg[cam] = bg
         self._thr[cam] = thr
-        h.threshold_rotation_deg, h.threshold_translation_mm = thr
+        h.threshold_rotation_deg, h.threshold_shift_mm = thr
         if np.isfinite(agree) and not np.isfinite(h.agreement_floor_mm):
             h.agreement_floor_mm = agree
         self._recent[cam] = grids
@@ -427,17 +444,34 @@ class HealthMonitor:
         post = [(n, g) for n, g in cand if n >= first]
         reg2 = self_register([_flat(g) for _, g in post], bg, cfg)
         change = reg2.change if np.all(np.isfinite(reg2.change)) else reg.change
-        new_pose = apply_change(self.poses[cam], change)
+        old_pose = self.poses[cam]
         rot, trans = _size(change)
-        m = Moved(cam, first, rot, trans, new_pose, detected_at=grids[-1][0])
+        m = Moved(cam, first, rot, trans, apply_change(old_pose, change), detected_at=grids[-1][0])
         self.moved.append(m)
         self.health[cam].status = "moved"
-        self.poses[cam] = new_pose
-        # the scene as the camera now sees it is its background from here on
-        K = post[0][1][1]
-        self._bg[cam] = Background.of([g[0] for _, g in post], K) if len(post) >= 2 else self._bg[cam]
-        self._recent[cam] = post
+        self.poses[cam] = m.world_to_camera
+        self._pending[cam] = (m, post, old_pose)
         return m
+
+    def _settle(self, cam: str, grids) -> None:
+        """The window after a move: the move re-estimated over every frameset since it (a
+        better repair than the first guess), and the scene as the camera now sees it becomes
+        its background."""
+        m, post, old_pose = self._pending.pop(cam)
+        reg = self_register([_flat(g) for _, g in post + grids], self._bg[cam], self.cfg)
+        rot, trans = _size(reg.change)
+        sig_r, sig_t = _size(reg.sigma)
+        self.health[cam].windows.append({
+            "first": grids[0][0], "last": grids[-1][0], "rotation_deg": round(rot, 4), "translation_mm": round(trans, 3),
+            "shift_mm": _round(reg.shift_mm), "sigma_rotation_deg": round(sig_r, 4),
+            "sigma_translation_mm": round(sig_t, 3), "samples": reg.samples, "agreement_mm": None,
+            "note": f"against the background before the move at frameset {m.frameset}; re-learnt after it"})
+        if np.all(np.isfinite(reg.change)):
+            m.rotation_deg, m.translation_mm = _size(reg.change)
+            m.world_to_camera = apply_change(old_pose, reg.change)
+            self.poses[cam] = m.world_to_camera
+        self._bg[cam] = Background.of([g[0] for _, g in grids], grids[0][1][1])
+        self._recent[cam] = grids
 
 
 def _round(x, nd: int = 3):
@@ -521,11 +555,12 @@ def format_result(result: CheckResult) -> str:
             lines.append(f"  {c}: cannot judge: {h.reason}")
             continue
         worst = max(h.windows, key=lambda w: max(w["rotation_deg"] / h.threshold_rotation_deg,
-                                                 w["translation_mm"] / h.threshold_translation_mm), default=None)
-        lines.append(f"  {c}: {h.status}; threshold {h.threshold_rotation_deg:.3f}° / "
-                     f"{h.threshold_translation_mm:.2f} mm; agreement with the others {h.agreement_floor_mm:.1f} mm"
-                     + (f"; largest window step {worst['rotation_deg']:.3f}° / {worst['translation_mm']:.2f} mm "
-                        f"(framesets {worst['first']}–{worst['last']})" if worst else ""))
+                                                 (w["shift_mm"] or 0) / h.threshold_shift_mm), default=None)
+        lines.append(f"  {c}: {h.status}; threshold {h.threshold_rotation_deg:.3f}° or a {h.threshold_shift_mm:.1f} mm "
+                     f"shift of its view; agreement with the others {h.agreement_floor_mm:.1f} mm"
+                     + (f"; largest window step {worst['rotation_deg']:.3f}° / {worst['translation_mm']:.2f} mm, "
+                        f"view shifted {worst['shift_mm']} mm (framesets {worst['first']}–{worst['last']})"
+                        if worst else ""))
     lines.append(f"{len(result.frames)} framesets in {result.seconds:.1f} s ({result.seconds_per_window:.2f} s per window)")
     return "\n".join(lines)
 
