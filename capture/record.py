@@ -86,8 +86,8 @@ def record(rig: Rig, session_dir, *, seconds: float, name: str | None = None, sc
     ``capture_settings["ir"]`` records the choice.
 
     ``live_check``, when given, is called with the opened rig's :class:`RigInfo` and returns
-    a checker (:class:`calibrate.live.LiveCheck`) that every written frameset is offered to;
-    it runs on its own thread and takes only what it has time for.
+    a checker (:class:`calibrate.live.LiveCheck`, or None for none) that every written
+    frameset is offered to; it runs on its own thread and takes only what it has time for.
     """
     from tqdm import tqdm
 

@@ -187,9 +187,16 @@ class MainWindow(QMainWindow):
         self.recording = Recording(self.rig, self.feed, self.session_root / name, seconds=seconds, name=name,
                                    finalize=finalize, finalize_workers=self.config.finalize_workers,
                                    capture_settings=settings or None,
-                                   ir=calibration_take or bool(getattr(config, "ir", False))).start()
+                                   ir=calibration_take or bool(getattr(config, "ir", False)),
+                                   check_calibration=None if calibration_take else self._calibration_in_use()).start()
         self.record_panel.show_recording(self.recording)
         return self.recording
+
+    def _calibration_in_use(self) -> Path | None:
+        """The calibration a capture is checked against while it records: the configured one,
+        else the newest the assistant made."""
+        from .workers import latest_calibration
+        return self.config.previous_calibration or latest_calibration(self.session_root / "calibrations")
 
     def stop_recording(self) -> None:
         if self.recording is not None:

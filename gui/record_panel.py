@@ -90,12 +90,18 @@ class RecordPanel(QWidget):
         self.finalize_bar = QProgressBar()
         self.finalize_bar.setFormat("%v of %m camera-frames")
         self.message_label = QLabel("")
+        # a knocked camera, as the recorder's background check finds it
+        self.calibration_label = QLabel("")
+        self.calibration_label.setStyleSheet("color: #b00020; font-weight: bold")
+        self.calibration_label.setWordWrap(True)
+        self.calibration_label.setVisible(False)
         self.message_label.setWordWrap(True)
         form.addRow("Elapsed", self.elapsed_label)
         form.addRow("Framesets written", self.written_label)
         form.addRow("Recording", self.record_bar)
         form.addRow("Finalize", self.finalize_bar)
         form.addRow(self.message_label)
+        form.addRow(self.calibration_label)
         lay = QVBoxLayout(self)
         lay.addWidget(box)
         lay.addStretch(1)
@@ -130,6 +136,9 @@ class RecordPanel(QWidget):
         if rec is None:
             return
         st = rec.snapshot()
+        warnings = list(getattr(rec, "calibration_warnings", ()))
+        self.calibration_label.setText("\n".join(f"⚠ {w} — the calibration no longer holds for it" for w in warnings))
+        self.calibration_label.setVisible(bool(warnings))
         rec.journal.poll()
         j = rec.journal
         end = st.ended_s if math.isfinite(st.ended_s) else time.monotonic()

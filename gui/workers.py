@@ -304,8 +304,10 @@ class Recording(_Job):
     def __init__(self, rig: Rig, feed: LiveFeed, session_dir: Path, *, seconds: float,
                  name: str | None = None, finalize: bool = True, finalize_workers: int | None = None,
                  capture_settings: dict | None = None, on_done: Callable[[], None] | None = None,
-                 ir: bool = False):
+                 ir: bool = False, check_calibration: Path | None = None):
         self.session_dir = Path(session_dir)
+        self.check_calibration = check_calibration
+        self.calibration_warnings: list[str] = []      # appended by the check's thread
         self.ir = ir
         self.seconds = float(seconds)
         self.name = name
@@ -320,6 +322,24 @@ class Recording(_Job):
 
     def stop(self) -> None:
         self._stop.set()
+
+    def _live_check(self):
+        """The recorder's background calibration check against ``check_calibration`` (none
+        without one, or for a calibration take, whose cameras are meant to see a moving board)."""
+        if self.check_calibration is None:
+            return None
+        import numpy as np
+        from calibrate.compare import load_calibration
+        from calibrate.live import LiveCheck
+        doc = load_calibration(self.check_calibration)
+        poses = {c["name"]: np.asarray(c["world_to_camera"], float) for c in doc["cameras"]}
+
+        def make(info):
+            if any(c.name not in poses for c in info.cameras):
+                return None
+            return LiveCheck(info, {c.name: poses[c.name] for c in info.cameras},
+                             on_warning=lambda w: self.calibration_warnings.append(w.text))
+        return make
 
     def finalize_written(self) -> int:
         """Camera-frames with both dataset PNGs on disk: finalize's progress, counted from its
@@ -339,7 +359,7 @@ class Recording(_Job):
             self._set(phase="recording", started_s=time.monotonic())
             res = record(self._tap, self.session_dir, seconds=self.seconds, name=self.name,
                          capture_settings=self.capture_settings, progress=False,
-                         stop_event=self._stop, ir=self.ir)
+                         stop_event=self._stop, ir=self.ir, live_check=self._live_check())
             self._set(result=res)
             if self.finalize and res.framesets:
                 self.journal.poll()

@@ -278,3 +278,24 @@ def test_process_takes_each_frames_pose_from_the_calibration(tmp_path, make_sess
         views = {v.camera: v for v in posed_at(sc.views(n)[0], sc.pose_source, n)}
         assert np.allclose(views["cam1"].world_to_camera, want)
         assert np.allclose(views["cam0"].world_to_camera, made.world_to_camera[0])
+
+
+def test_live_tab_shows_the_checks_warning(tmp_path, qapp):
+    from gui.record_panel import RecordPanel
+    from gui.workers import Recording
+    panel = RecordPanel(tmp_path)
+    rec = Recording(None, None, tmp_path / "s", seconds=1.0)
+    panel.show_recording(rec)
+    assert panel.calibration_label.isHidden()
+    rec.calibration_warnings.append("cam2 moved at 01:23, about 0.5° / 10 mm")
+    panel.show_recording(rec)
+    assert not panel.calibration_label.isHidden()
+    assert "cam2 moved at 01:23, about 0.5° / 10 mm" in panel.calibration_label.text()
+
+
+@pytest.fixture
+def qapp():
+    import os
+    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    from PyQt6.QtWidgets import QApplication
+    return QApplication.instance() or QApplication([])
