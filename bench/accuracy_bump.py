@@ -107,31 +107,22 @@ def shutil_rm(path: Path) -> None:
 
 
 def run_plot(args, root: Path) -> dict:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from process.metrics.plots import line_plot, panel, write_png
     deg, mm = _sizes(args.size)[0]
-    specs = [f"{c}:{deg:g}deg:{mm:g}mm@{args.at}" for c in ("cam1",)]
-    session, cal = _session(root, "plot", seed=args.seed, frames=args.frames, bumps=specs)
+    session, cal = _session(root, "plot", seed=args.seed, frames=args.frames,
+                            bumps=[f"cam1:{deg:g}deg:{mm:g}mm@{args.at}"])
     res, _ = check_session(session, calibration=cal, config=CheckConfig(window=args.window))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for cam, h in res.cameras.items():
-        x = [(w["first"] + w["last"]) / 2 for w in h.windows]
-        axes[0].plot(x, [w["rotation_deg"] for w in h.windows], "o-", label=cam)
-        axes[1].plot(x, [w["shift_mm"] for w in h.windows], "o-", label=cam)
     cfg = CheckConfig()
-    for ax, thr, what in ((axes[0], cfg.rotation_deg, "turn against the background (°)"),
-                          (axes[1], cfg.shift_mm, "shift of the view (mm)")):
-        ax.axhline(thr, color="k", ls="--", lw=1, label="threshold")
-        ax.axvline(args.at - 0.5, color="r", ls=":", lw=1, label=f"cam1 knocked ({deg:g}° / {mm:g} mm)")
-        ax.set_xlabel("frameset (window centre)")
-        ax.set_ylabel(what)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"station-calibrate check, window {args.window}, seed {args.seed}", fontsize=9)
-    fig.tight_layout()
-    Path(args.png).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.png, dpi=110)
-    return {"png": args.png, "moved": res.to_dict()["moved"]}
+    charts = []
+    for key, thr, what in (("rotation_deg", cfg.rotation_deg, "turn against the background (deg)"),
+                           ("shift_mm", cfg.shift_mm, "shift of the camera's view (mm)")):
+        series = {cam: ([w["last"] for w in h.windows], [w[key] for w in h.windows]) for cam, h in res.cameras.items()}
+        charts.append(line_plot(series, title=f"cam1 knocked {deg:g} deg / {mm:g} mm at frameset {args.at}; "
+                                              f"dashed: threshold", xlabel="last frameset of the window",
+                                ylabel=what, hline=thr, size_px=(620, 400)))
+    write_png(args.png, panel(charts, columns=2))
+    return {"png": args.png, "moved": res.to_dict()["moved"],
+            "windows": {c: h.windows for c, h in res.cameras.items()}}
 
 
 def main() -> None:
