@@ -18,7 +18,9 @@ Two measurements per camera and window of framesets:
 
 A window whose correction turns the camera by more than ``rotation_deg`` (raised to
 ``noise_factor`` × the window's own 1-σ where the background constrains it less) or moves its
-view of the scene by more than ``shift_mm`` (:func:`point_shift_mm`) marks a move; each frameset around the step is assigned to the pose it fits better, which
+view of the scene by more than ``shift_mm`` (:func:`point_shift_mm`) marks a suspected move,
+which counts when the next window needs the same change (a knock is a step; a person walking
+close to the lens drags the registration further and further); each frameset around the step is assigned to the pose it fits better, which
 gives the frameset it happened at. The camera's new pose is ``D`` applied to the old one, ``D``
 estimated jointly over the framesets after the step; its background is then re-learnt, so a
 second knock is found too.
@@ -51,6 +53,9 @@ class CheckConfig:
     ``shift_mm``: the smallest window step reported as a move, as a turn or as the median
     distance it moves the camera's view of the scene (:func:`point_shift_mm`);
     ``noise_factor``: a window's turn must also exceed that many of its own σ;
+    ``settle_mm`` / ``settle_share``: how much more the window after a step may shift the
+    view (mm, or that share of the step), for the step to count as a knock
+    (:meth:`HealthMonitor._settle`);
     ``min_samples``: fewest background
     samples a camera's registration may rest on."""
     window: int = 5
@@ -64,6 +69,8 @@ class CheckConfig:
     rotation_deg: float = 0.1
     shift_mm: float = 4.0
     noise_factor: float = 5.0
+    settle_mm: float = 3.0
+    settle_share: float = 0.6
     min_samples: int = 500
 
 
@@ -230,9 +237,11 @@ def point_shift_mm(change: np.ndarray, points: np.ndarray) -> float:
     return float(np.median(np.linalg.norm(points @ (E[:3, :3] - np.eye(3)).T + E[:3, 3], axis=1)) * 1e3)
 
 
-def self_register(samples: Sequence[np.ndarray], bg: Background, cfg: CheckConfig) -> SelfRegistration:
+def self_register(samples: Sequence[np.ndarray], bg: Background, cfg: CheckConfig,
+                  start: np.ndarray | None = None) -> SelfRegistration:
     """Gauss–Newton point-to-plane registration of camera-frame samples (one array per
-    frameset, all taken at one pose) onto ``bg``, by projective association."""
+    frameset, all taken at one pose) onto ``bg``, by projective association, from the pose
+    change ``start`` (6-vector; default none)."""
     pts = [p[np.isfinite(p[:, 2])] for p in samples]
     counts = [len(p) for p in pts]
     if not pts or not sum(counts):
@@ -240,7 +249,7 @@ def self_register(samples: Sequence[np.ndarray], bg: Background, cfg: CheckConfi
     P0 = np.concatenate(pts)
     H_img, W_img = bg.points.shape[:2]
     K = bg.K
-    G = np.eye(4)
+    G = np.eye(4) if start is None else invert_pose(_matrix(start))
     H = np.zeros((6, 6))
     r = np.zeros(0)
     n_used = 0
@@ -359,11 +368,18 @@ class HealthMonitor:
         return found
 
     def finish(self) -> list[Moved]:
-        """Check a last, partial window (at least 2 framesets)."""
+        """Check a last, partial window (at least 2 framesets); a step in the last window has
+        no window after it to hold in, and is reported as seen."""
         found = []
         if len(self._window) >= 2:
             found = self._check_window(self._window)
         self._window = []
+        for cam, (m, _, _) in list(self._pending.items()):
+            del self._pending[cam]
+            self.poses[cam] = m.world_to_camera
+            self.moved.append(m)
+            self.health[cam].status = "moved"
+            found.append(m)
         return found
 
     def _check_window(self, frames: list[int]) -> list[Moved]:
@@ -381,7 +397,9 @@ class HealthMonitor:
             if h.status == "cannot judge":
                 continue
             if cam in self._pending:
-                self._settle(cam, grids)
+                confirmed = self._settle(cam, grids)
+                if confirmed is not None:
+                    found.append(confirmed)
                 continue
             reg = self_register([_flat(g) for _, g in grids], self._bg[cam], cfg)
             rot, trans = _size(reg.change)
@@ -393,7 +411,7 @@ class HealthMonitor:
             thr_r, thr_s = self._thr[cam]
             moved = np.isfinite(rot) and (rot > max(thr_r, cfg.noise_factor * sig_r) or reg.shift_mm > thr_s)
             if moved:
-                found.append(self._locate(cam, grids, reg))
+                self._locate(cam, grids, reg)
             else:
                 self._recent[cam] = grids
         for n in frames:
@@ -447,31 +465,54 @@ class HealthMonitor:
         old_pose = self.poses[cam]
         rot, trans = _size(change)
         m = Moved(cam, first, rot, trans, apply_change(old_pose, change), detected_at=grids[-1][0])
-        self.moved.append(m)
-        self.health[cam].status = "moved"
-        self.poses[cam] = m.world_to_camera
-        self._pending[cam] = (m, post, old_pose)
+        self._pending[cam] = (m, post, change)
         return m
 
-    def _settle(self, cam: str, grids) -> None:
-        """The window after a move: the move re-estimated over every frameset since it (a
-        better repair than the first guess), and the scene as the camera now sees it becomes
-        its background."""
-        m, post, old_pose = self._pending.pop(cam)
-        reg = self_register([_flat(g) for _, g in post + grids], self._bg[cam], self.cfg)
+    def _settle(self, cam: str, grids) -> Moved | None:
+        """The window after a suspected move decides it. A knock is a step: this window alone
+        must need the same change as the framesets after the step (its view within
+        ``settle_mm``, or ``settle_share`` of the step, of theirs), and then the move is re-estimated
+        over all of them (a better repair than the first guess) and the scene as the camera now
+        sees it becomes its background. A change that keeps growing is the scene moving (a
+        person close to the lens, walking), not the camera: the suspicion is dropped."""
+        cfg = self.cfg
+        m, post, first_change = self._pending.pop(cam)
+        bg = self._bg[cam]
+        pts = [_flat(g) for _, g in grids]
+        # from no change and from the step: a big knock can trap the first in a wrong
+        # minimum, a drifting scene can hold the second near the step; the better fit wins
+        alone = min((self_register(pts, bg, cfg), self_register(pts, bg, cfg, start=first_change)),
+                    key=lambda r: sum(_fit(p, bg, _matrix(r.change), cfg) for p in pts)
+                    if np.all(np.isfinite(r.change)) else np.inf)
+        reg = self_register([_flat(g) for _, g in post + grids], bg, cfg, start=first_change)
         rot, trans = _size(reg.change)
         sig_r, sig_t = _size(reg.sigma)
+        diff = alone.change - first_change
+        drift_deg = float(np.linalg.norm(diff[:3]))
+        drift_mm = point_shift_mm(diff, _flat(grids[0][1]))
+        # judged on the view, not on the turn: the turn wanders along the scene's weak direction
+        step_mm = point_shift_mm(first_change, _flat(grids[0][1]))
+        steady = np.all(np.isfinite(alone.change)) and drift_mm <= max(cfg.settle_mm, cfg.settle_share * step_mm)
         self.health[cam].windows.append({
             "first": grids[0][0], "last": grids[-1][0], "rotation_deg": round(rot, 4), "translation_mm": round(trans, 3),
             "shift_mm": _round(reg.shift_mm), "sigma_rotation_deg": round(sig_r, 4),
             "sigma_translation_mm": round(sig_t, 3), "samples": reg.samples, "agreement_mm": None,
-            "note": f"against the background before the move at frameset {m.frameset}; re-learnt after it"})
+            "note": (f"against the background before the move at frameset {m.frameset}; re-learnt after it" if steady
+                     else f"a step at frameset {m.frameset} did not hold ({drift_deg:.3f}° / {drift_mm:.1f} mm "
+                          f"further in this window): the scene moved, not the camera")})
+        if not steady:
+            self._recent[cam] = grids
+            return None
         if np.all(np.isfinite(reg.change)):
-            m.rotation_deg, m.translation_mm = _size(reg.change)
-            m.world_to_camera = apply_change(old_pose, reg.change)
-            self.poses[cam] = m.world_to_camera
+            m.rotation_deg, m.translation_mm = rot, trans
+            m.world_to_camera = apply_change(self.poses[cam], reg.change)
+        m.detected_at = grids[-1][0]
+        self.poses[cam] = m.world_to_camera
+        self.moved.append(m)
+        self.health[cam].status = "moved"
         self._bg[cam] = Background.of([g[0] for _, g in grids], grids[0][1][1])
         self._recent[cam] = grids
+        return m
 
 
 def _round(x, nd: int = 3):
