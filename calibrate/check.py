@@ -88,7 +88,7 @@ class Moved:
     rotation_deg: float
     translation_mm: float
     world_to_camera: np.ndarray = field(repr=False, default=None)
-    detected_at: int = 0          # the last frameset of the window that revealed it
+    detected_at: int = 0          # the last frameset of the window that confirmed it
 
 
 @dataclass
