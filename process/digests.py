@@ -41,7 +41,7 @@ def frame_inputs(scene: Scene, n: int) -> tuple[dict, dict[str, str]]:
         if (entry["rgb"] is None) != (entry["depth"] is None):
             lacking = "rgb" if entry["rgb"] is None else "depth"
             damaged.setdefault(cam, f"{paths[lacking]}: missing, though the frame's other image is there")
-        cams[cam] = {**entry, "K": scene.K[cam], "world_to_camera": scene.world_to_camera[cam],
+        cams[cam] = {**entry, "K": scene.K[cam], "world_to_camera": scene.pose_at(cam, n),
                      "depth_bias": scene.depth_bias.get(cam)}
     return cams, damaged
 

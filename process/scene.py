@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +55,13 @@ class Scene:
     depth_bias: dict[str, tuple[float, float]]
     """Per camera (scale, offset_mm) of ``z_measured = scale · z_true + offset``, removed from
     every depth image read: the calibration's ``depth_bias`` (empty when it has none)."""
+    pose_changes: list = field(default_factory=list)
+    """The calibration's ``valid_from`` entries (``station-calibrate check --repair``): a camera
+    knocked at a frameset has another pose from there on."""
+
+    def pose_at(self, camera: str, n: int) -> np.ndarray:
+        """World→camera of ``camera`` at frame ``n``."""
+        return poses_valid_at({"valid_from": self.pose_changes}, n).get(camera, self.world_to_camera[camera])
 
     def view(self, camera: str, n: int) -> View:
         """Camera ``camera`` at frame ``n``; a :class:`ProcessError` says why it is unusable."""
@@ -71,7 +78,7 @@ class Scene:
         if camera in self.depth_bias:
             from calibrate.depth_bias import apply_depth_bias
             depth = apply_depth_bias(depth, *self.depth_bias[camera])
-        return View(camera, n, color, depth, self.K[camera], self.world_to_camera[camera])
+        return View(camera, n, color, depth, self.K[camera], self.pose_at(camera, n))
 
     def views(self, n: int) -> tuple[list[View], dict[str, str]]:
         """The views of frame ``n``, and the cameras missing from it with why."""
@@ -82,6 +89,17 @@ class Scene:
             except ProcessError as e:
                 missing[cam] = str(e).removeprefix(f"{cam} frame {n}: ")
         return views, missing
+
+
+def poses_valid_at(calibration: dict, n: int) -> dict:
+    """World→camera of the cameras a calibration re-posed by frame ``n``: each ``valid_from``
+    entry (``station-calibrate check --repair``) holds from its frameset on, the latest one
+    winning."""
+    out = {}
+    for e in sorted(calibration.get("valid_from") or [], key=lambda e: e["frameset"]):
+        if n >= e["frameset"]:
+            out[e["camera"]] = np.asarray(e["world_to_camera"], np.float64)
+    return out
 
 
 def _scene_name(session) -> str:
@@ -127,7 +145,8 @@ def open_scene(path: str | os.PathLike, *, calibration: str | os.PathLike | None
     bias = calibration_depth_bias(doc) if depth_bias else {}
     return Scene(Path(s.root), s.name, _scene_name(s), list(s.camera_names), list(s.frame_numbers), K,
                  {c: poses[c] for c in s.camera_names}, frames, str(source),
-                 {c: b for c, b in bias.items() if c in s.camera_names})
+                 {c: b for c, b in bias.items() if c in s.camera_names},
+                 [e for e in (doc or {}).get("valid_from") or [] if e.get("camera") in s.camera_names])
 
 
 def parse_frames(spec: str | None, available: list[int]) -> list[int]:
