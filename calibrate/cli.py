@@ -45,9 +45,10 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--max-focal-pct", type=float, default=None)
     c.add_argument("--json", action="store_true")
     k = sub.add_parser("check", help="from the footage alone: did a camera move during the take?",
-                       description="Per camera and window of framesets, registers each camera's depth onto the "
-                                   "others' (in the calibration's world) and reports which camera moved, at which "
-                                   "frameset, by about how much. Calibration as station-process run takes it.")
+                       description="Per camera and window of framesets, registers each camera's depth onto its "
+                                   "own static background (learnt in the first window; the other cameras' agreement "
+                                   "is reported beside it) and reports which camera moved, at which frameset, by "
+                                   "about how much. Calibration as station-process run takes it.")
     k.add_argument("session")
     k.add_argument("--calibration", default=None, help="calibration.json with the poses to check")
     k.add_argument("--camera-pose", default=None, metavar="DIR", help="a camera_pose folder")
