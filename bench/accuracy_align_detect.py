@@ -36,7 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._common import emit, machine  # noqa: E402
+from bench._common import emit, machine, truth_registered  # noqa: E402
 from calibrate.camera import project, transform_points  # noqa: E402
 from capture.session import open_session  # noqa: E402
 from sim.validate import gt_cameras  # noqa: E402
@@ -188,14 +188,16 @@ def main() -> int:
     p.add_argument("--repeat", type=int, default=3, help="timed detections per image")
     p.add_argument("--json", default=None, help="also write the results here")
     a = p.parse_args()
-    if a.session:
-        report(a.session, a.repeat, a.json)
-        return 0
     from sim.make import make_session
     with tempfile.TemporaryDirectory() as tmp:
-        root = Path(tmp) / "cap"
-        make_session(root, sequence="capture", frames=2, seed=0, progress=False)
-        report(root, a.repeat, a.json)
+        root = a.session
+        if root is None:
+            root = Path(tmp) / "cap"
+            make_session(root, sequence="capture", frames=2, seed=0, progress=False)
+        # the units' factory lenses are off the truth: a copy undistorted with the true lenses,
+        # so the corners are compared in the geometry their true projection assumes
+        registered, _ = truth_registered(root, Path(tmp) / "registered")
+        report(registered, a.repeat, a.json)
     return 0
 
 
