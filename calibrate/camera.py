@@ -11,7 +11,7 @@ import numpy as np
 
 __all__ = [
     "distort", "project", "undistort_pixels", "pixel_rays", "backproject_depth", "optimal_intrinsics", "look_at",
-    "invert_pose", "transform_points", "rotation_angle_deg",
+    "invert_pose", "transform_points", "rotation_angle_deg", "board_pose",
 ]
 
 
@@ -136,6 +136,26 @@ def optimal_intrinsics(K: np.ndarray, dist, width_px: int, height_px: int, *, al
     x0, y0, x1, y1 = (a * (1 - alpha) + b * alpha for a, b in zip(inner, outer))
     fx, fy = (w - 1) / (x1 - x0), (h - 1) / (y1 - y0)
     return np.array([[fx, 0, -fx * x0], [0, fy, -fy * y0], [0, 0, 1.0]])
+
+
+def board_pose(object_points: np.ndarray, corners_px: np.ndarray, K: np.ndarray, dist, *, min_points: int = 4,
+               flags: int = cv2.SOLVEPNP_ITERATIVE) -> np.ndarray | None:
+    """Camera←board (4×4, metres) from one view's corners (``solvePnP`` with ``flags``), or None
+    for fewer than ``min_points`` or when no pose is found."""
+    obj = np.asarray(object_points, np.float64).reshape(-1, 3)
+    img = np.asarray(corners_px, np.float64).reshape(-1, 1, 2)
+    if len(obj) < min_points:
+        return None
+    try:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, np.asarray(K, np.float64), np.asarray(dist, np.float64).ravel(),
+                                      flags=flags)
+    except cv2.error:
+        return None
+    if not ok:
+        return None
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], np.ravel(tvec)
+    return T
 
 
 def look_at(eye_m, target_m, up=(0.0, 0.0, 1.0)) -> np.ndarray:

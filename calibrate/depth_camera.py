@@ -38,7 +38,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from calibrate.camera import invert_pose, project, rotation_angle_deg
+from calibrate.camera import board_pose, invert_pose, project, rotation_angle_deg
 from calibrate.depth_bias import DepthBias, board_outline
 from capture.device import FactoryCalibration, Intrinsics
 
@@ -207,15 +207,7 @@ def ir_guess(factory: FactoryCalibration, color_from_board: np.ndarray) -> tuple
 
 def color_pose(board, color: Intrinsics, ids: np.ndarray, corners_px: np.ndarray) -> np.ndarray | None:
     """Colour←board from one view's corners (``solvePnP``), or None for fewer than 6."""
-    if len(ids) < 6:
-        return None
-    ok, rvec, tvec = cv2.solvePnP(board.object_points(ids), np.asarray(corners_px, np.float64).reshape(-1, 1, 2),
-                                  color.K, color.dist)
-    if not ok:
-        return None
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], np.ravel(tvec)
-    return T
+    return board_pose(board.object_points(ids), corners_px, color.K, color.dist, min_points=6)
 
 
 #: Guided corners: the sub-pixel window's half size as a fraction of the local square size

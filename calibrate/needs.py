@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from calibrate.camera import board_pose
 from calibrate.depth_camera import RECOMMENDED_VIEWS
 
 __all__ = ["DEPTH_TO_COLOR_MIN_VIEWS", "DEPTH_TO_COLOR_MIN_TILT_SPREAD_DEG", "LENS_MIN_TILT_SPREAD_DEG",
@@ -203,15 +204,5 @@ def rig_needs(image_sizes: dict[str, tuple[int, int]], color_views: dict[str, Se
 def board_normal(object_points: np.ndarray, corners_px: np.ndarray, K: np.ndarray, dist) -> np.ndarray | None:
     """The board's unit normal (its z axis) in the camera frame from one view (IPPE, the planar
     PnP), under the lens known so far; None when the pose cannot be found."""
-    obj = np.asarray(object_points, np.float64).reshape(-1, 3)
-    img = np.asarray(corners_px, np.float64).reshape(-1, 1, 2)
-    if len(obj) < 4:
-        return None
-    try:
-        ok, rvec, _ = cv2.solvePnP(obj, img, np.asarray(K, np.float64), np.asarray(dist, np.float64).ravel(),
-                                   flags=cv2.SOLVEPNP_IPPE)
-    except cv2.error:
-        return None
-    if not ok:
-        return None
-    return cv2.Rodrigues(rvec)[0][:, 2]
+    T = board_pose(object_points, corners_px, K, dist, flags=cv2.SOLVEPNP_IPPE)
+    return None if T is None else T[:3, 2]
