@@ -29,7 +29,7 @@ from .icp import IcpResult, icp_refine
 from .mesh import MeshRenderer, read_obj, sample_surface, scale_obj
 from .mesh_tags import MeshTag, find_tags_in_mesh, read_tags_file
 from .rig_tags import METHODS, CameraView, WorldTag, fuse_tags, observe_tags
-from .similarity import AlignError, Similarity, ransac_tags, tag_residuals_m
+from .similarity import AlignError, Similarity, collinearity, ransac_tags, tag_residuals_m
 from .tags import DetectorConfig, family_size
 
 __all__ = ["AlignConfig", "AlignResult", "session_views", "align_session", "write_alignment", "AlignError"]
@@ -40,10 +40,12 @@ ALIGN_NAME = "align.json"
 @dataclass(frozen=True)
 class AlignConfig:
     """Every knob of the alignment; written to align.json."""
-    corners: str = "both"
-    """World tag corners from 'depth' (registered depth plane), 'pnp' (tag size), or 'both'
-    (their median; PnP alone where a tag is beyond the depth camera's range). Measured on the
-    synthetic scene (docs/accuracy.md, "Alignment"): depth alone misses the far tags."""
+    corners: str = "rays"
+    """World tag corners from 'depth' (registered depth plane), 'pnp' (tag size), 'both' (their
+    median; PnP alone where a tag is beyond the depth camera's range), or 'rays' (triangulated
+    from every camera that saw the tag; 'both' for a tag one camera saw). Measured on the
+    synthetic scene (docs/accuracy.md, "Alignment"): depth alone misses the far tags, and
+    triangulation is ~10× more precise than one camera's range to a far tag."""
     tag_size_m: float | None = None
     with_scale: bool = True
     icp: bool = True
@@ -60,7 +62,8 @@ class AlignConfig:
     Kinect's NFOV mode is specified to 3.86 m)."""
     icp_samples: int = 400_000
     icp_max_tag_growth: float = 1.5
-    """ICP is kept only if the tags' RMS residual after it is at most this × before (+ 5 mm)."""
+    """ICP is kept only if the tags' RMS residual after it is at most this × before (+ 5 mm when
+    the fit has tags one camera placed)."""
     detector: DetectorConfig = field(default_factory=DetectorConfig)
 
     def __post_init__(self):
@@ -91,6 +94,9 @@ class AlignResult:
     icp: IcpResult | None
     timing_s: dict[str, float]
     config: AlignConfig
+    checks: list[int] = field(default_factory=list)
+    """Tags left out of the fit as less certain than the triangulated ones (see :func:`_fit_ids`);
+    their residuals check it."""
 
 
 def session_views(session, calibration: dict, *, frames: int, depth_bias: bool = True) -> list[CameraView]:
@@ -125,6 +131,16 @@ def _match_points(world: dict[int, WorldTag], mesh: dict[int, MeshTag]) -> tuple
         else:
             src[i], dst[i] = world[i].center[None], mesh[i].center[None]
     return src, dst
+
+
+def _fit_ids(world: dict[int, WorldTag], src: dict) -> list[int]:
+    """The tags the similarity is fitted to: the triangulated ones when three or more, not on one
+    line, were. A tag one camera saw has its range from its apparent size, about ten times less
+    certain (module docstring of :mod:`align.rig_tags`): in the fit it would only add its noise."""
+    rays = [i for i in src if world[i].reprojection_px]
+    if len(rays) >= 3 and collinearity(np.array([world[i].center for i in rays])) >= 0.05:
+        return rays
+    return sorted(src)
 
 
 def _residuals_mm(sim: Similarity, src: dict, dst: dict) -> dict[int, float]:
@@ -189,7 +205,8 @@ def align_session(session_path, mesh_path, calibration, *, tags_file=None, confi
     n_codes = family_size(cfg.detector.family)
     obs = observe_tags(views, cfg.detector, tag_size_m=cfg.tag_size_m,
                        progress=lambda d, n: say("session tags", d, n))
-    world_tags = fuse_tags(obs, {c: poses[c] for c in session.camera_names}, method=cfg.corners)
+    world_tags = fuse_tags(obs, {c: poses[c] for c in session.camera_names}, method=cfg.corners,
+                           intrinsics={v.camera: v.K for v in views})
     timing["session_tags"] = time.perf_counter() - t
     if not world_tags:
         raise AlignError(f"{session.root}: no {cfg.detector.family} tags seen by any camera "
@@ -204,7 +221,9 @@ def align_session(session_path, mesh_path, calibration, *, tags_file=None, confi
                          f"{sorted(world_tags)}, {where} ids {sorted(mesh_tags)} (ids must be < {n_codes}); "
                          "at least 3 are needed")
     t = time.perf_counter()
-    sim, inliers, _ = ransac_tags(src, dst, with_scale=cfg.with_scale, inlier_m=cfg.inlier_m)
+    fit = _fit_ids(world_tags, src)
+    sim, inliers, _ = ransac_tags({i: src[i] for i in fit}, {i: dst[i] for i in fit}, with_scale=cfg.with_scale,
+                                  inlier_m=cfg.inlier_m)
     timing["similarity"] = time.perf_counter() - t
     final, icp = sim, None
     if cfg.icp:
@@ -219,7 +238,10 @@ def align_session(session_path, mesh_path, calibration, *, tags_file=None, confi
             # floor) can slide along it, and then it moves the tags off their mesh positions.
             before = _rms(_residuals_mm(sim, src, dst), inliers)
             after = _rms(_residuals_mm(refined, src, dst), inliers)
-            icp.accepted = after <= cfg.icp_max_tag_growth * before + 5.0
+            # Tags one camera placed carry their own few mm of noise; triangulated ones do not,
+            # and ICP's depth (noise, bias, the mesh's facets) must then not move them at all.
+            slack_mm = 0.0 if all(world_tags[i].reprojection_px for i in fit) else 5.0
+            icp.accepted = after <= cfg.icp_max_tag_growth * before + slack_mm
             if icp.accepted:
                 final = refined
             else:
@@ -227,7 +249,8 @@ def align_session(session_path, mesh_path, calibration, *, tags_file=None, confi
                             "(the depth does not constrain the pose; see --no-icp)")
         timing["icp"] = time.perf_counter() - t
     return AlignResult(final, sim, inliers, _residuals_mm(sim, src, dst), _residuals_mm(final, src, dst),
-                       world_tags, mesh_tags, unmatched_world, unmatched_mesh, icp, timing, cfg)
+                       world_tags, mesh_tags, unmatched_world, unmatched_mesh, icp, timing, cfg,
+                       sorted(set(src) - set(fit)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -313,7 +336,9 @@ def write_alignment(result: AlignResult, out_dir, *, session_path, mesh_path, ca
         "world": "the mesh's frame in metres: p_mesh = scale · p_world",
         "mesh_from_old_world": _json_sim(sim), "from_tags": _json_sim(result.from_tags),
         "world_from_old_world": new_from_old.tolist(), "scale_mesh_units_per_m": sim.scale,
-        "tags": [{"id": i, "inlier": i in result.inliers, "cameras": sorted(result.world_tags[i].per_camera),
+        "tags": [{"id": i, "inlier": i in result.inliers, "check": i in result.checks,
+                  "cameras": result.world_tags[i].cameras,
+                  "reprojection_px": result.world_tags[i].reprojection_px,
                   "dropped_cameras": result.world_tags[i].dropped_cameras,
                   "camera_spread_mm": result.world_tags[i].spread_mm,
                   "observations": result.world_tags[i].n_observations,
@@ -374,8 +399,8 @@ def format_result(result: AlignResult) -> str:
         lines.append(f"unmatched: session only {result.unmatched_world}, mesh only {result.unmatched_mesh}")
     lines.append("tag  cameras  residual mm: tags  final")
     for i in sorted(result.residuals_tags_mm):
-        flag = "" if i in result.inliers else "  (outlier)"
-        lines.append(f"{i:3d}  {len(result.world_tags[i].per_camera):7d}  {result.residuals_tags_mm[i]:16.2f}  "
+        flag = "  (check: one camera)" if i in result.checks else "" if i in result.inliers else "  (outlier)"
+        lines.append(f"{i:3d}  {len(result.world_tags[i].cameras):7d}  {result.residuals_tags_mm[i]:16.2f}  "
                      f"{result.residuals_final_mm[i]:5.2f}{flag}")
     if result.icp is not None and not result.icp.accepted:
         lines.append(f"ICP {result.icp.note}")

@@ -51,8 +51,10 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--tags", default=None, help="tag positions on the mesh (JSON); default: found on the mesh")
     a.add_argument("--calibration", default=None,
                    help="the rig's calibration.json (default: SESSION/calibration.json)")
-    a.add_argument("--corners", choices=("depth", "pnp", "both"), default="both",
-                   help="session tag corners from the registered depth, PnP with the tag size, or both")
+    a.add_argument("--corners", choices=("rays", "depth", "pnp", "both"), default="rays",
+                   help="session tag corners triangulated from every camera that saw the tag (rays; a tag "
+                        "one camera saw falls back to both), from the registered depth, PnP with the "
+                        "tag size, or both")
     a.add_argument("--tag-size", type=float, default=None, metavar="M", help="black square's side, metres")
     a.add_argument("--no-scale", action="store_true", help="the mesh is metric: solve rotation and translation only")
     a.add_argument("--no-icp", action="store_true", help="skip the ICP refinement")

@@ -1,21 +1,27 @@
 """Alignment against the simulator's known mesh←room similarity: session corners from depth,
-PnP or both, with and without ICP, mesh tags from the true file or found on the mesh, frames
-per camera (figures for docs/accuracy.md).
+PnP, both or rays, with and without ICP, mesh tags from the true file or found on the mesh,
+frames per camera (figures for docs/accuracy.md).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_align.py SIM_SESSION [--calibration CAL] [--json OUT]
 
 SIM_SESSION is a ``station-sim make`` capture session (it has ground_truth/). Without
-``--calibration`` the true lenses and poses are used, so only the alignment is measured; with
-one (e.g. the demo's rig calibration, world = cam0) the errors are end to end.
+``--calibration`` a copy re-finalized with the true lenses, registration and poses is aligned,
+so only the alignment is measured; with one (e.g. the demo's rig calibration, world = cam0,
+on a session finalized with it) the errors are end to end.
 """
 import argparse
 import json
+import sys
+import tempfile
 import time
 from pathlib import Path
 
-from align.apriltag import AlignConfig, align_session, write_alignment
-from align.similarity import AlignError
-from sim.truth import alignment_errors, truth_calibration
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench._common import truth_registered  # noqa: E402
+
+from align.apriltag import AlignConfig, align_session, write_alignment  # noqa: E402
+from align.similarity import AlignError  # noqa: E402
+from sim.truth import alignment_errors, truth_calibration  # noqa: E402
 
 
 def run(session: Path, calibration, out: Path, *, corners: str, icp: bool, tags: bool, frames: int) -> dict:
@@ -42,12 +48,18 @@ def main() -> None:
     p.add_argument("--json", default=None)
     p.add_argument("--out", default="/tmp/alignbench")
     a = p.parse_args()
-    cal = json.loads(Path(a.calibration).read_text()) if a.calibration else truth_calibration(a.session)
+    session, tmp = a.session, None
+    if a.calibration:
+        cal = json.loads(Path(a.calibration).read_text())
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="align_truth_")
+        session, _ = truth_registered(a.session, Path(tmp.name))
+        cal = truth_calibration(a.session)
     rows = []
-    cases = [(c, i, True, 8) for c in ("depth", "pnp", "both") for i in (False, True)]
-    cases += [("both", True, False, 8), ("both", False, True, 1), ("both", True, True, 1)]
+    cases = [(c, i, True, 8) for c in ("depth", "pnp", "both", "rays") for i in (False, True)]
+    cases += [("rays", False, False, 8), ("rays", False, True, 1), ("both", False, True, 1)]
     for corners, icp, tags, frames in cases:
-        r = run(a.session, cal, Path(a.out) / f"{corners}_{icp}_{tags}_{frames}", corners=corners, icp=icp,
+        r = run(session, cal, Path(a.out) / f"{corners}_{icp}_{tags}_{frames}", corners=corners, icp=icp,
                 tags=tags, frames=frames)
         rows.append(r)
         if "error" in r:
@@ -58,6 +70,8 @@ def main() -> None:
                   f"icp kept {r['icp_accepted']} {r['time_s']:.1f} s {r['timing_s']}", flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
+    if tmp is not None:
+        tmp.cleanup()
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
     .venv/bin/python bench/accuracy_foundation.py [--session DIR] [--frames 2] [--seed 0]
 
-Without --session it renders a fresh capture session into a temporary folder.
+Without --session it renders a fresh capture session into a temporary folder. The AprilTag
+line is measured on a copy finalized with the true calibration: the session's own images are
+undistorted with the units' factory lenses, which are off the truth (issue 13).
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench._common import truth_registered  # noqa: E402
 from sim.make import make_session  # noqa: E402
 from sim.validate import (depth_noise_ratio, depth_to_color_consistency_px, gt_cameras,  # noqa: E402
                           registration_error_mm, tag_corner_errors_px)
@@ -32,7 +35,8 @@ def report(root: Path) -> str:
         lines.append(f"| {cam['name']} | {np.median(c):.3f} / {np.percentile(c, 99):.3f} | "
                      f"{np.median(r):.2f} / {np.percentile(r, 95):.2f} / {np.percentile(r, 99):.2f} | "
                      f"{share:.0%} | {ratios} |")
-    t = tag_corner_errors_px(root)
+    with tempfile.TemporaryDirectory() as tmp:
+        t = tag_corner_errors_px(truth_registered(root, Path(tmp))[0])
     lines += ["", f"AprilTags found in the undistorted colour images: {len(t)}; worst-corner error against "
               f"the truth (after the library's +0.5 px convention) median {np.median(t):.2f} px, max {max(t):.2f} px."]
     return "\n".join(lines)

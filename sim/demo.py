@@ -162,7 +162,7 @@ def align_rig(out: Path, capture: Path, calibration: Path) -> Path:
     done = align_dir / "align.json"
     if not (done.exists() and done.stat().st_mtime > (calibration / "calibration.json").stat().st_mtime):
         if align_main(["apriltag", str(capture), "--mesh", str(mesh), "--calibration", str(calibration / "calibration.json"),
-                       "--tag-size", "0.3", "--corners", "both", "--out", str(align_dir)]) != 0:
+                       "--tag-size", "0.3", "--corners", "rays", "--out", str(align_dir)]) != 0:
             raise SystemExit("alignment failed")
     e = alignment_errors(align_dir / "align.json", capture, calibration / "calibration.json")
     print(f"[align] cameras in the mesh frame against ground truth (calibration and alignment together): "

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from align.cli import main as align_main
 from align.mesh import MeshRenderer, read_obj, scale_obj
 from align.mesh_tags import find_tags_in_mesh, read_tags_file
-from align.rig_tags import corners_from_depth, plane_from_depth
+from align.rig_tags import TagObservation, corners_from_depth, fuse_tags, plane_from_depth, triangulate
 from align.similarity import AlignError, Similarity, collinearity, ransac_tags, umeyama
 from calibrate.camera import look_at, transform_points
 from sim.truth import alignment_errors, truth_calibration
@@ -98,6 +98,54 @@ def test_plane_from_depth_gives_exact_corners_on_a_tilted_plane():
     truth = corner_rays * (d / (corner_rays @ n))[:, None]
     assert np.abs(X - truth).max() < 0.5e-3           # rounding of the depth to whole mm
     assert plane[2] < 0.5                             # RMS mm over the inliers: the patch is out
+
+
+def _ring_of_cameras():
+    """Four 1080p cameras 3 m around a point 7 m away, as the room's wall tags are seen."""
+    K = np.array([[920.0, 0, 959.5], [0, 920, 539.5], [0, 0, 1]])
+    poses = {f"cam{k}": look_at([3 * np.cos(a), 3 * np.sin(a), 1.5], [7.0, 0.5, 1.2])
+             for k, a in enumerate(np.linspace(0, np.pi / 2, 4))}
+    return {c: K for c in poses}, poses
+
+
+def _pixels(K, T, X):
+    h = transform_points(T, X) @ K.T
+    return h[:, :2] / h[:, 2:]
+
+
+def test_triangulation_is_exact_and_beats_one_cameras_range():
+    Ks, poses = _ring_of_cameras()
+    X = np.array([7.0, 0.5, 1.2]) + np.random.default_rng(3).uniform(-0.15, 0.15, (4, 3))
+    est, rms = triangulate({c: _pixels(Ks[c], poses[c], X) for c in poses}, poses, Ks)
+    np.testing.assert_allclose(est, X, atol=1e-9)
+    assert max(rms.values()) < 1e-6
+    # 0.1 px of corner noise: the rig's metres of baseline against one camera's range, which a
+    # tag's apparent size gives to ±(noise / size) of the distance.
+    rng = np.random.default_rng(4)
+    err = [np.linalg.norm(triangulate({c: _pixels(Ks[c], poses[c], X) + rng.normal(0, 0.1, (4, 2)) for c in poses},
+                                      poses, Ks)[0] - X, axis=1).max() for _ in range(50)]
+    size_px = np.linalg.norm(np.diff(_pixels(Ks["cam0"], poses["cam0"], X[:2]), axis=0))
+    one_camera_range_mm = 7.0 * 0.1 / size_px * 1e3
+    assert np.median(err) * 1e3 < one_camera_range_mm / 3, (np.median(err) * 1e3, one_camera_range_mm)
+
+
+def test_rays_drop_a_camera_that_disagrees_and_fall_back_for_a_lone_camera():
+    Ks, poses = _ring_of_cameras()
+    X = np.array([7.0, 0.5, 1.2]) + np.array([[-0.15, 0, 0.15], [0.15, 0, 0.15], [0.15, 0, -0.15], [-0.15, 0, -0.15]])
+    obs = []
+    for c in poses:
+        px = _pixels(Ks[c], poses[c], X) + (8.0 if c == "cam2" else 0.0)      # cam2 was knocked: 8 px off
+        obs += [TagObservation(c, f, 1, px) for f in (1, 2)]
+    lone = transform_points(poses["cam3"], X + 0.01)
+    obs.append(TagObservation("cam3", 1, 2, _pixels(Ks["cam3"], poses["cam3"], X), pnp=lone))
+    tags = fuse_tags(obs, poses, method="rays", intrinsics=Ks)
+    assert tags[1].dropped_cameras == ["cam2"] and sorted(tags[1].reprojection_px) == ["cam0", "cam1", "cam3"]
+    np.testing.assert_allclose(tags[1].corners, X, atol=1e-9)
+    assert tags[1].n_observations == 8
+    assert tags[2].reprojection_px == {} and tags[2].cameras == ["cam3"]
+    np.testing.assert_allclose(tags[2].corners, X + 0.01, atol=1e-9)
+    with pytest.raises(ValueError, match="intrinsics"):
+        fuse_tags(obs, poses, method="rays")
 
 
 # ---- mesh reader and renderer -----------------------------------------------------------------
@@ -203,10 +251,12 @@ def test_tags_found_on_the_mesh_match_their_true_corners(scene):
 def test_align_command_on_the_synthetic_scene(scene, tmp_path, capsys):
     out = tmp_path / "aligned"
     rc = align_main(["apriltag", str(scene["session"]), "--mesh", str(scene["mesh"]), "--calibration",
-                     str(scene["calibration"]), "--tag-size", "0.3", "--corners", "both", "--out", str(out)])
+                     str(scene["calibration"]), "--tag-size", "0.3", "--out", str(out)])
     assert rc == 0
     e = alignment_errors(out / "align.json", scene["truth"], json.loads(scene["calibration"].read_text()))
-    assert e["rotation_deg"] < 0.1 and e["translation_mm"] < 5 and abs(e["scale_pct"]) < 0.1, e
+    # Tags triangulated across the rig: a fifth of the 5 mm / 0.1 % goal that one camera's range
+    # to each tag ('both', below) only just meets.
+    assert e["rotation_deg"] < 0.02 and e["translation_mm"] < 2 and abs(e["scale_pct"]) < 0.02, e
     al = json.loads((out / "align.json").read_text())
     assert al["scale_mesh_units_per_m"] == pytest.approx(2.5 * 0.99905, rel=1e-3)
     assert {t["id"] for t in al["tags"]} == {0, 1, 2, 3, 5, 6, 7}
