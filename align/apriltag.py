@@ -238,15 +238,17 @@ def align_session(session_path, mesh_path, calibration, *, tags_file=None, confi
             # floor) can slide along it, and then it moves the tags off their mesh positions.
             before = _rms(_residuals_mm(sim, src, dst), inliers)
             after = _rms(_residuals_mm(refined, src, dst), inliers)
-            # Tags one camera placed carry their own few mm of noise; triangulated ones do not,
-            # and ICP's depth (noise, bias, the mesh's facets) must then not move them at all.
+            # Tags one camera placed carry their own few mm of noise, so ICP gets that much
+            # slack; triangulated ones do not, and then they judge ICP's depth (noise, bias,
+            # the mesh's facets) by their growth alone.
             slack_mm = 0.0 if all(world_tags[i].reprojection_px for i in fit) else 5.0
             icp.accepted = after <= cfg.icp_max_tag_growth * before + slack_mm
             if icp.accepted:
                 final = refined
             else:
-                icp.note = (f"rejected: it would move the tags to {after:.1f} mm RMS from {before:.1f} mm "
-                            "(the depth does not constrain the pose; see --no-icp)")
+                why = ("the triangulated tags pin the pose better than the depth does" if slack_mm == 0
+                       else "the depth does not constrain the pose")
+                icp.note = f"rejected: it would move the tags to {after:.1f} mm RMS from {before:.1f} mm ({why}; see --no-icp)"
         timing["icp"] = time.perf_counter() - t
     return AlignResult(final, sim, inliers, _residuals_mm(sim, src, dst), _residuals_mm(final, src, dst),
                        world_tags, mesh_tags, unmatched_world, unmatched_mesh, icp, timing, cfg,

@@ -160,7 +160,9 @@ def align_rig(out: Path, capture: Path, calibration: Path) -> Path:
     align_dir = out / "align"
     mesh = capture / "photogrammetry" / "lab" / "lab.obj"
     done = align_dir / "align.json"
-    if not (done.exists() and done.stat().st_mtime > (calibration / "calibration.json").stat().st_mtime):
+    # made after the calibration, and with this command's tag corners
+    if not (done.exists() and done.stat().st_mtime > (calibration / "calibration.json").stat().st_mtime
+            and json.loads(done.read_text()).get("config", {}).get("corners") == "rays"):
         if align_main(["apriltag", str(capture), "--mesh", str(mesh), "--calibration", str(calibration / "calibration.json"),
                        "--tag-size", "0.3", "--corners", "rays", "--out", str(align_dir)]) != 0:
             raise SystemExit("alignment failed")
