@@ -79,59 +79,108 @@ def register_depth(depth_mm: np.ndarray, factory: FactoryCalibration, K_color_ne
     Returns
     -------
     ndarray of shape (height, width), uint16 millimetres (z in the colour camera), 0 = none.
+
+    The result is byte-identical to the first version's (kept as
+    ``bench/_baseline_register.py``, checked by ``tests/test_register.py``): every number is
+    computed by the same float64/float32 operations in the same order, only the candidate
+    pixels are enumerated per triangle box shape instead of by masking every triangle sixteen
+    times, and the z-buffer's minimum is taken without ``np.minimum.at`` over every candidate.
     """
     if depth_mm.dtype != np.uint16 or depth_mm.shape != (factory.depth.height_px, factory.depth.width_px):
         raise ValueError(f"depth must be uint16 of shape {(factory.depth.height_px, factory.depth.width_px)}, "
                          f"got {depth_mm.dtype} {depth_mm.shape}")
     w, h = size_px
+    H, W = depth_mm.shape
     rays, ray_ok = depth_rays(factory.depth)
     z = depth_mm.astype(np.float32) * 1e-3
     ok = (depth_mm > 0) & ray_ok
     pts = rays * z[..., None]
     T = factory.depth_to_color
+    # The same matmul on the same (H, W, 3) array as before: BLAS may round a row differently
+    # depending on where it sits in a block, so a subset would not be byte-identical.
     pc = pts @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
-    zc = pc[..., 2]
+    zc = np.ascontiguousarray(pc[..., 2])
     ok &= zc > 1e-3
     K = np.asarray(K_color_new, np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         u = K[0, 0] * pc[..., 0] / zc + K[0, 2]
         v = K[1, 1] * pc[..., 1] / zc + K[1, 2]
+    ok &= np.isfinite(u) & np.isfinite(v)
+    cell = ok[:-1, :-1] & ok[:-1, 1:] & ok[1:, :-1] & ok[1:, 1:]
+    p00 = np.flatnonzero(cell)
+    p00 += p00 // (W - 1)                   # cell (r, c) → its top-left depth pixel r·W + c
+    zf, uf, vf = zc.ravel(), u.ravel(), v.ravel()
+    z00, z01, z10, z11 = zf[p00], zf[p00 + 1], zf[p00 + W], zf[p00 + W + 1]
+    z_lo = np.minimum(np.minimum(z00, z01), np.minimum(z10, z11))
+    z_hi = np.maximum(np.maximum(z00, z01), np.maximum(z10, z11))
+    p00 = p00[(z_hi - z_lo) <= max_gap_mm * 1e-3 + max_gap_rel * z_lo]
     # Each 2×2 cell of depth pixels is two triangles, (00, 01, 10) and (11, 10, 01); a colour
     # pixel whose centre falls inside one gets that triangle's depth interpolated
     # barycentrically, as the SDK's own transformation rasterises its depth mesh.
-    c = [(slice(None, -1), slice(None, -1)), (slice(None, -1), slice(1, None)),
-         (slice(1, None), slice(None, -1)), (slice(1, None), slice(1, None))]
-    zs = np.stack([zc[a, b] for a, b in c])
-    us = np.stack([u[a, b] for a, b in c])
-    vs = np.stack([v[a, b] for a, b in c])
-    cell_ok = ok[:-1, :-1] & ok[:-1, 1:] & ok[1:, :-1] & ok[1:, 1:]
-    cell_ok &= (zs.max(0) - zs.min(0)) <= max_gap_mm * 1e-3 + max_gap_rel * zs.min(0)
-    cell_ok &= np.isfinite(us).all(0) & np.isfinite(vs).all(0)
-    zs, us, vs = zs[:, cell_ok], us[:, cell_ok], vs[:, cell_ok]
-    zbuf = np.full(h * w, np.inf, np.float32)
-    # A cell spans about two colour pixels; boxes are capped so a grazing cell cannot smear.
-    span = 4
-    for tri in ((0, 1, 2), (3, 2, 1)):
-        tu, tv, tz = us[list(tri)], vs[list(tri)], zs[list(tri)]
-        u0 = np.ceil(tu.min(0)).astype(np.int64)
-        v0 = np.ceil(tv.min(0)).astype(np.int64)
-        u1 = np.floor(tu.max(0)).astype(np.int64)
-        v1 = np.floor(tv.max(0)).astype(np.int64)
-        d = (tu[1] - tu[0]) * (tv[2] - tv[0]) - (tu[2] - tu[0]) * (tv[1] - tv[0])
-        good = np.abs(d) > 1e-12
-        for dv in range(span):
-            for du in range(span):
-                uu, vv = u0 + du, v0 + dv
-                sel = good & (uu <= u1) & (vv <= v1) & (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-                if not sel.any():
-                    continue
-                pu, pv = uu[sel], vv[sel]
-                a_u, a_v = tu[0][sel], tv[0][sel]
-                l1 = ((pu - a_u) * (tv[2][sel] - a_v) - (tu[2][sel] - a_u) * (pv - a_v)) / d[sel]
-                l2 = ((tu[1][sel] - a_u) * (pv - a_v) - (pu - a_u) * (tv[1][sel] - a_v)) / d[sel]
-                l0 = 1 - l1 - l2
-                inside = (l0 >= -1e-6) & (l1 >= -1e-6) & (l2 >= -1e-6)
-                zval = l0 * tz[0][sel] + l1 * tz[1][sel] + l2 * tz[2][sel]
-                np.minimum.at(zbuf, (pv * w + pu)[inside], zval[inside].astype(np.float32))
-    out = np.where(np.isfinite(zbuf), np.round(zbuf * 1e3), 0)
-    return np.clip(out, 0, 65535).astype(np.uint16).reshape(h, w)
+    pix, zval = [], []
+    for a, b, c in ((p00, p00 + 1, p00 + W), (p00 + W + 1, p00 + W, p00 + 1)):
+        _raster_triangles(uf[a], vf[a], zf[a], uf[b], vf[b], zf[b], uf[c], vf[c], zf[c], w, h, pix, zval)
+    pix = np.concatenate(pix) if pix else np.zeros(0, np.int64)
+    zval = np.concatenate(zval) if zval else np.zeros(0, np.float32)
+    # Nearly every colour pixel has one candidate: a plain store, then the few pixels where a
+    # smaller candidate lost the store race go through minimum.at. Pixels no candidate reached
+    # keep 0, which converts to 0 as the empty (infinite) z-buffer did.
+    zbuf = np.zeros(h * w, np.float32)
+    zbuf[pix] = zval
+    lost = np.flatnonzero(zval < zbuf[pix])
+    if lost.size:
+        np.minimum.at(zbuf, pix[lost], zval[lost])
+    out = np.clip(np.round(zbuf * 1e3), 0, 65535).astype(np.uint16)
+    return out.reshape(h, w)
+
+
+#: A cell spans about two colour pixels; boxes are capped so a grazing cell cannot smear.
+_SPAN_PX = 4
+#: Candidate pixels per chunk, so a chunk's temporaries stay in the CPU's cache.
+_CHUNK = 1 << 15
+
+
+def _raster_triangles(au, av, az, bu, bv, bz, cu, cv, cz, w: int, h: int, pix: list, zval: list) -> None:
+    """Append the colour pixels (flat index) inside triangles (a, b, c) and their depth.
+
+    Candidates are the integer pixels of each triangle's bounding box, the box cut to
+    ``_SPAN_PX`` from its top-left and to the image; the triangles are grouped by box shape so
+    that each group is one broadcast (rows × columns × triangles) with no per-candidate gather.
+    """
+    u0 = np.ceil(np.minimum(np.minimum(au, bu), cu)).astype(np.int64)
+    v0 = np.ceil(np.minimum(np.minimum(av, bv), cv)).astype(np.int64)
+    u1 = np.floor(np.maximum(np.maximum(au, bu), cu)).astype(np.int64)
+    v1 = np.floor(np.maximum(np.maximum(av, bv), cv)).astype(np.int64)
+    d = (bu - au) * (cv - av) - (cu - au) * (bv - av)
+    ua, va = np.maximum(u0, 0), np.maximum(v0, 0)
+    nu = np.minimum(np.minimum(u1, u0 + _SPAN_PX - 1), w - 1) - ua + 1
+    nv = np.minimum(np.minimum(v1, v0 + _SPAN_PX - 1), h - 1) - va + 1
+    use = (np.abs(d) > 1e-12) & (nu > 0) & (nv > 0)
+    shape = np.where(use, (nv - 1) * _SPAN_PX + (nu - 1), -1).astype(np.int8)
+    counts = np.bincount(shape[use], minlength=_SPAN_PX * _SPAN_PX)
+    order = np.argsort(shape, kind="stable")[np.count_nonzero(~use):]    # 8-bit keys: a radix sort
+    # The edge differences the barycentric formula uses, per triangle: the same operands as
+    # evaluating them per candidate, so the same doubles.
+    cols = [x[order] for x in (ua, va, au, av, az, bz, cz, d, cv - av, cu - au, bu - au, bv - av)]
+    start = 0
+    for s, n in enumerate(counts):
+        if n == 0:
+            continue
+        rows, ncol = s // _SPAN_PX + 1, s % _SPAN_PX + 1
+        step = max(1, _CHUNK // (rows * ncol))
+        for lo in range(start, start + n, step):
+            t_ua, t_va, t_au, t_av, t_az, t_bz, t_cz, t_d, e_cv, e_cu, e_bu, e_bv = (
+                x[lo:min(lo + step, start + n)] for x in cols)
+            pu = t_ua + np.arange(ncol)[:, None]                 # (ncol, m)
+            pv = t_va + np.arange(rows)[:, None]                 # (rows, m)
+            du = pu - t_au
+            dv = pv - t_av
+            l1 = (du * e_cv - (e_cu * dv)[:, None]) / t_d         # (rows, ncol, m)
+            l2 = ((e_bu * dv)[:, None] - du * e_bv) / t_d
+            l0 = 1 - l1 - l2
+            # flatnonzero + take: boolean indexing with a mask this irregular costs 4× more
+            k = np.flatnonzero((l0 >= -1e-6) & (l1 >= -1e-6) & (l2 >= -1e-6))
+            zv = l0 * t_az + l1 * t_bz + l2 * t_cz
+            zval.append(zv.ravel().take(k).astype(np.float32))
+            pix.append((pv[:, None] * w + pu).ravel().take(k))
+        start += n
