@@ -52,10 +52,16 @@ spool file is missing or whose colour does not decode are listed under ``missing
 and keep the session "recorded". Cameras the journal lists as absent from a frameset never
 reached the spool; they are reported under ``absent_at_capture`` and do not block.
 
-PNG encoding, chosen by ``bench/bench_png.py`` (1920×1080, one core, real Kinect content):
-OpenCV at level 1 with the RLE strategy and SUB filter for colour (61 ms, 1.83 MB; plain
-level 1 takes 96 ms for 1.85 MB) and plain level 1 for depth (29 ms, 0.25 MB; RLE/SUB is
-19 ms but 0.56 MB). imagecodecs' libpng/libspng were no faster at equal settings.
+PNG encoding: by default :mod:`capture.png` (one filter per kind in NumPy, ISA-L's deflate at
+level 1: SUB for colour, UP for depth), which ``bench/bench_finalize.py`` measured at a quarter
+of OpenCV's time for the same size or smaller on the demo's 1080p capture (colour 32 against
+126 ms, depth 14 against 85 ms). The record says ``"library": "station"`` and which
+``"deflate"`` made the files ("isal", or "zlib" where the ``isal`` package is missing: same
+pixels, other bytes, so a run in the other environment re-makes the frames). With
+``png_compression`` the PNGs are OpenCV's at that level, as before. OpenCV's settings that were
+the default until then (:data:`CV2_PNG`, chosen by ``bench/bench_png.py``: level 1 with the RLE
+strategy and SUB filter for colour, plain level 1 for depth) are the benchmark's baseline; a
+session finalized with them is re-made by the next run (the parameters changed).
 """
 from __future__ import annotations
 
@@ -77,19 +83,26 @@ from capture.device import Intrinsics
 from capture.finalize_calibration import (CameraGeometry, calibration_geometry, factory_geometry,
                                           geometry_digest)
 from capture.register import register_depth, undistort_color
+from capture.png import deflate_name, encode_png
 from capture.integrity import decode_jpeg, digest as _digest, file_digest as _file_digest, png_problem
 from capture.reconcile import account
 from capture.session import (JOURNAL_NAME, MANIFEST_NAME, Session, _package_version, depth_relpath,
                              open_session, rgb_relpath)
 
-__all__ = ["finalize", "FinalizeResult", "MissingFrame", "FINALIZE_NAME", "DEFAULT_PNG"]
+__all__ = ["finalize", "FinalizeResult", "MissingFrame", "FINALIZE_NAME", "DEFAULT_PNG", "CV2_PNG"]
 
 FINALIZE_NAME = "finalize.json"
 FINALIZE_FORMAT = "station-finalize"
 FINALIZE_VERSION = 1
 
-#: Default encoder settings per image kind (see the module docstring for the measurements).
+#: Default encoder settings per image kind, for :func:`capture.png.encode_png` (see the module
+#: docstring for the measurements).
 DEFAULT_PNG = {
+    "rgb": {"level": 1, "filter": "SUB"},
+    "depth": {"level": 1, "filter": "UP"},
+}
+#: OpenCV's settings, finalize's default before :mod:`capture.png` (the benchmark's baseline).
+CV2_PNG = {
     "rgb": {"compression": 1, "strategy": "RLE", "filter": "SUB"},
     "depth": {"compression": 1, "strategy": "DEFAULT", "filter": None},
 }
@@ -160,12 +173,29 @@ class FinalizeResult:
 # --------------------------------------------------------------------------------------------
 
 def _png_settings(png_compression: int | None) -> dict:
+    """The "png" record: which library, and its settings per image kind."""
     if png_compression is None:
-        return {k: dict(v) for k, v in DEFAULT_PNG.items()}
+        return {"library": "station", "deflate": deflate_name(), **{k: dict(v) for k, v in DEFAULT_PNG.items()}}
     level = int(png_compression)
     if not 0 <= level <= 9:
         raise ValueError(f"png_compression must be 0…9, got {png_compression}")
-    return {k: {"compression": level, "strategy": "DEFAULT", "filter": None} for k in ("rgb", "depth")}
+    return {"library": "cv2", **{k: {"compression": level, "strategy": "DEFAULT", "filter": None}
+                                 for k in ("rgb", "depth")}}
+
+
+def _encoder(png: dict, kind: str):
+    """image → PNG bytes for ``kind`` ("rgb", "depth") under the "png" record ``png``."""
+    setting = png[kind]
+    if png["library"] == "station":
+        return lambda image: encode_png(image, filter=setting["filter"], level=setting["level"])
+    params = _cv2_params(setting)
+
+    def cv2_encode(image):
+        ok, buf = cv2.imencode(".png", image, params)
+        if not ok:
+            raise cv2.error("OpenCV could not encode the PNG")
+        return buf.tobytes()
+    return cv2_encode
 
 
 def _cv2_params(setting: dict) -> list[int]:
@@ -208,7 +238,7 @@ def _params(session: Session, png: dict, geometry: dict[str, CameraGeometry]) ->
                                f"recorded {factory.color.size[0]}×{factory.color.size[1]} px")
         cams[cam] = _camera_params(g, factory)
         sources[cam] = _relative(session, g.sources["colour"])
-    return {"png": {"library": "cv2", **png}, "register": dict(_REGISTER), "cameras": cams}, sources
+    return {"png": dict(png), "register": dict(_REGISTER), "cameras": cams}, sources
 
 
 def _camera_digests(params: dict) -> dict[str, str]:
@@ -247,8 +277,8 @@ def _init_worker(root: str, png: dict, geometry: dict[str, CameraGeometry]) -> N
 def _setup(root: Path, png: dict, geometry: dict[str, CameraGeometry]) -> None:
     session = open_session(root)
     _W.clear()
-    _W.update(root=root, session=session, geometry=geometry, rgb_params=_cv2_params(png["rgb"]),
-              depth_params=_cv2_params(png["depth"]))
+    _W.update(root=root, session=session, geometry=geometry,
+              encode={k: _encoder(png, k) for k in ("rgb", "depth")})
 
 
 def _finalize_one(task: tuple[str, int, tuple[str, ...]]) -> tuple[str, int, str | None]:
@@ -283,17 +313,16 @@ def _make_frame(cam: str, n: int, kinds: tuple[str, ...] = ("rgb", "depth")) -> 
                 f"{g.lens.width_px}×{g.lens.height_px} px")
     out = []
     if "rgb" in kinds:
-        out.append((root / rgb_relpath(cam, n), undistort_color(img, g.lens, g.undistort_to),
-                    _W["rgb_params"]))
+        out.append((root / rgb_relpath(cam, n), undistort_color(img, g.lens, g.undistort_to), "rgb"))
     if "depth" in kinds:
         out.append((root / depth_relpath(cam, n),
-                    register_depth(depth, g.registration, g.K_optimal, g.size, **_REGISTER),
-                    _W["depth_params"]))
-    for path, image, params in out:
-        ok, buf = cv2.imencode(".png", image, params)
-        if not ok:
+                    register_depth(depth, g.registration, g.K_optimal, g.size, **_REGISTER), "depth"))
+    for path, image, kind in out:
+        try:
+            data = _W["encode"][kind](image)
+        except cv2.error:
             return f"{path}: OpenCV could not encode the PNG"
-        _atomic_write_bytes(path, buf.tobytes(), fsync=False)
+        _atomic_write_bytes(path, data, fsync=False)
     return None
 
 
@@ -428,7 +457,8 @@ def _check_free_space(root: Path, make: list, sizes: dict, png: dict) -> None:
     need = 0.0
     for cam, n, kinds in make:
         w, h = sizes[cam]
-        need += w * h * sum(_PNG_BYTES_PER_PX[k][png[k]["compression"] > 0] for k in kinds)
+        need += w * h * sum(_PNG_BYTES_PER_PX[k][png[k].get("compression", png[k].get("level")) > 0]
+                            for k in kinds)
     free = shutil.disk_usage(root).free
     if need > free:
         raise SessionError(f"{root}: finalizing {len(make)} camera-frame(s) needs about {need / 1e9:.2f} GB "
