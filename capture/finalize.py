@@ -69,6 +69,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -82,7 +83,7 @@ from capture.camera_pose import write_camera_pose
 from capture.device import Intrinsics
 from capture.finalize_calibration import (CameraGeometry, calibration_geometry, factory_geometry,
                                           geometry_digest)
-from capture.register import register_depth, undistort_color
+from capture.register import load_depth_rays, register_depth, save_depth_rays, undistort_color
 from capture.png import deflate_name, encode_png
 from capture.integrity import decode_jpeg, digest as _digest, file_digest as _file_digest, png_problem
 from capture.reconcile import account
@@ -281,11 +282,13 @@ def _setup(root: Path, png: dict, geometry: dict[str, CameraGeometry]) -> None:
               encode={k: _encoder(png, k) for k in ("rgb", "depth")})
 
 
-def _finalize_one(task: tuple[str, int, tuple[str, ...]]) -> tuple[str, int, str | None]:
-    cam, n, kinds = task
+def _finalize_one(task: tuple[str, int, tuple[str, ...], str | None]) -> tuple[str, int, str | None]:
+    cam, n, kinds, rays_path = task
     if "init_error" in _W:
         return cam, n, _W["init_error"]
     try:
+        if rays_path is not None and "depth" in kinds:
+            load_depth_rays(_W["geometry"][cam].registration.depth, rays_path)
         return cam, n, _make_frame(cam, n, kinds)
     except SessionError as e:
         return cam, n, str(e)
@@ -324,6 +327,27 @@ def _make_frame(cam: str, n: int, kinds: tuple[str, ...] = ("rgb", "depth")) -> 
             return f"{path}: OpenCV could not encode the PNG"
         _atomic_write_bytes(path, data, fsync=False)
     return None
+
+
+def _save_rays(task: tuple[str, str]) -> tuple[str, str | None]:
+    """In a worker: compute camera ``cam``'s depth rays and save them for the other workers."""
+    cam, path = task
+    if "init_error" in _W:
+        return cam, None
+    try:
+        save_depth_rays(_W["geometry"][cam].registration.depth, path)
+    except OSError:
+        return cam, None            # each worker then computes them itself, as without sharing
+    return cam, path
+
+
+def _share_rays(pool, make: list, tmp: str) -> dict[str, str]:
+    """Each depth camera's rays computed once, by one worker, and saved where every worker
+    loads them (half a second a camera, which every worker would otherwise spend on every
+    camera): camera → file."""
+    cams = sorted({cam for cam, _, kinds in make if "depth" in kinds}, key=lambda c: _camera_index(c, "finalize"))
+    done = pool.map(_save_rays, [(cam, os.path.join(tmp, f"{cam}_rays.npz")) for cam in cams], chunksize=1)
+    return {cam: path for cam, path in done if path is not None}
 
 
 def _verify_one(task: tuple[str, int, int, int]) -> tuple[str, int, str | None]:
@@ -735,13 +759,19 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
     failed: list[MissingFrame] = []
     kept_why = None
     dropped = False
+    rays_dir = tempfile.TemporaryDirectory(prefix="station-finalize-")
     try:
         from tqdm import tqdm
-        bar = tqdm(total=len(make), desc="finalize", unit="frame", disable=not progress)
+        rays = _share_rays(pool, make, rays_dir.name) if pool is not None and make else {}
+        tasks = [(cam, n, kinds, rays.get(cam)) for cam, n, kinds in make]
+        # The whole take: frames kept from an earlier run count as done, so the bar's
+        # fraction and its ETA are for the session, not for what this run has left.
+        bar = tqdm(total=len(make) + skipped, initial=skipped, desc=f"finalize {root.name}",
+                   unit="camera-frame", disable=not progress, dynamic_ncols=True)
         try:
             chunk = max(1, min(8, len(make) // (4 * n_workers) or 1))
-            results = (pool.imap_unordered(_finalize_one, make, chunksize=chunk) if pool
-                       else map(_finalize_one, make))
+            results = (pool.imap_unordered(_finalize_one, tasks, chunksize=chunk) if pool
+                       else map(_finalize_one, tasks))
             for cam, n, why in results:
                 if why is not None:
                     failed.append(MissingFrame(cam, n, why))
@@ -763,6 +793,7 @@ def finalize(session_dir: str | os.PathLike, *, workers: int | None = None, drop
             pool.terminate()
             pool.join()
         _W.clear()
+        rays_dir.cleanup()
 
     record.update({
         "state": "complete" if complete else "incomplete",

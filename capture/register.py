@@ -17,7 +17,7 @@ from calibrate.camera import pixel_rays
 
 from .device import FactoryCalibration, Intrinsics
 
-__all__ = ["undistort_color", "register_depth", "depth_rays"]
+__all__ = ["undistort_color", "register_depth", "depth_rays", "save_depth_rays", "load_depth_rays"]
 
 
 def _key(intr: Intrinsics) -> tuple:
@@ -41,16 +41,49 @@ def undistort_color(image: np.ndarray, intr: Intrinsics, K_new: np.ndarray) -> n
     return cv2.remap(image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
 
-@lru_cache(maxsize=16)
-def _depth_rays_cached(intr_key: tuple) -> tuple[np.ndarray, np.ndarray]:
-    w, h, K, dist = intr_key
-    rays, valid = pixel_rays(np.array(K).reshape(3, 3), np.array(dist), w, h)
-    return rays.astype(np.float32), valid
+_RAYS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_RAYS_MAX = 16
 
 
 def depth_rays(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """z = 1 rays (H, W, 3) of the depth camera's pixels and where they are valid (H, W)."""
-    return _depth_rays_cached(_key(intr))
+    """z = 1 rays (H, W, 3) of the depth camera's pixels and where they are valid (H, W).
+
+    Cached per lens: they cost about half a second (iterated undistortion of every pixel),
+    registering a frame with them a tenth of that."""
+    key = _key(intr)
+    if key not in _RAYS:
+        w, h, K, dist = key
+        rays, valid = pixel_rays(np.array(K).reshape(3, 3), np.array(dist), w, h)
+        _remember_rays(key, rays.astype(np.float32), valid)
+    return _RAYS[key]
+
+
+def _remember_rays(key: tuple, rays: np.ndarray, valid: np.ndarray) -> None:
+    if len(_RAYS) >= _RAYS_MAX:
+        _RAYS.pop(next(iter(_RAYS)))
+    rays.setflags(write=False)
+    valid.setflags(write=False)
+    _RAYS[key] = (rays, valid)
+
+
+def save_depth_rays(intr: Intrinsics, path) -> None:
+    """Write the lens's rays (computing them if need be) to ``path`` (.npz) for
+    :func:`load_depth_rays` in another process, so that workers share one computation."""
+    rays, valid = depth_rays(intr)
+    np.savez(path, rays=rays, valid=valid)
+
+
+def load_depth_rays(intr: Intrinsics, path) -> None:
+    """Take the lens's rays from a :func:`save_depth_rays` file instead of computing them."""
+    key = _key(intr)
+    if key in _RAYS:
+        return
+    with np.load(path, allow_pickle=False) as f:
+        rays, valid = f["rays"], f["valid"]
+    if rays.shape != (intr.height_px, intr.width_px, 3) or rays.dtype != np.float32:
+        raise ValueError(f"{path}: rays of shape {rays.shape} {rays.dtype}, the lens is "
+                         f"{intr.width_px}×{intr.height_px}")
+    _remember_rays(key, rays, valid)
 
 
 def register_depth(depth_mm: np.ndarray, factory: FactoryCalibration, K_color_new: np.ndarray,
@@ -106,7 +139,13 @@ def register_depth(depth_mm: np.ndarray, factory: FactoryCalibration, K_color_ne
         u = K[0, 0] * pc[..., 0] / zc + K[0, 2]
         v = K[1, 1] * pc[..., 1] / zc + K[1, 2]
     ok &= np.isfinite(u) & np.isfinite(v)
+    # Cohen–Sutherland codes: a cell whose four corners are all beyond one side of the colour
+    # image has no box pixel inside it (its boxes would be cut to nothing below), so it is
+    # dropped here, before any per-triangle work.
+    side = ((u < 0).view(np.uint8) | ((u > w - 1).view(np.uint8) << 1)
+            | ((v < 0).view(np.uint8) << 2) | ((v > h - 1).view(np.uint8) << 3))
     cell = ok[:-1, :-1] & ok[:-1, 1:] & ok[1:, :-1] & ok[1:, 1:]
+    cell &= (side[:-1, :-1] & side[:-1, 1:] & side[1:, :-1] & side[1:, 1:]) == 0
     p00 = np.flatnonzero(cell)
     p00 += p00 // (W - 1)                   # cell (r, c) → its top-left depth pixel r·W + c
     zf, uf, vf = zc.ravel(), u.ravel(), v.ravel()
@@ -151,7 +190,8 @@ def _raster_triangles(au, av, az, bu, bv, bz, cu, cv, cz, w: int, h: int, pix: l
     v0 = np.ceil(np.minimum(np.minimum(av, bv), cv)).astype(np.int64)
     u1 = np.floor(np.maximum(np.maximum(au, bu), cu)).astype(np.int64)
     v1 = np.floor(np.maximum(np.maximum(av, bv), cv)).astype(np.int64)
-    d = (bu - au) * (cv - av) - (cu - au) * (bv - av)
+    e_bu, e_bv, e_cu, e_cv = bu - au, bv - av, cu - au, cv - av
+    d = e_bu * e_cv - e_cu * e_bv
     ua, va = np.maximum(u0, 0), np.maximum(v0, 0)
     nu = np.minimum(np.minimum(u1, u0 + _SPAN_PX - 1), w - 1) - ua + 1
     nv = np.minimum(np.minimum(v1, v0 + _SPAN_PX - 1), h - 1) - va + 1
@@ -161,7 +201,7 @@ def _raster_triangles(au, av, az, bu, bv, bz, cu, cv, cz, w: int, h: int, pix: l
     order = np.argsort(shape, kind="stable")[np.count_nonzero(~use):]    # 8-bit keys: a radix sort
     # The edge differences the barycentric formula uses, per triangle: the same operands as
     # evaluating them per candidate, so the same doubles.
-    cols = [x[order] for x in (ua, va, au, av, az, bz, cz, d, cv - av, cu - au, bu - au, bv - av)]
+    cols = [x[order] for x in (ua, va, au, av, az, bz, cz, d, e_cv, e_cu, e_bu, e_bv)]
     start = 0
     for s, n in enumerate(counts):
         if n == 0:
@@ -179,7 +219,7 @@ def _raster_triangles(au, av, az, bu, bv, bz, cu, cv, cz, w: int, h: int, pix: l
             l2 = ((e_bu * dv)[:, None] - du * e_bv) / t_d
             l0 = 1 - l1 - l2
             # flatnonzero + take: boolean indexing with a mask this irregular costs 4× more
-            k = np.flatnonzero((l0 >= -1e-6) & (l1 >= -1e-6) & (l2 >= -1e-6))
+            k = np.flatnonzero(np.minimum(np.minimum(l0, l1), l2) >= -1e-6)
             zv = l0 * t_az + l1 * t_bz + l2 * t_cz
             zval.append(zv.ravel().take(k).astype(np.float32))
             pix.append((pv[:, None] * w + pu).ravel().take(k))
