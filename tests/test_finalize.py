@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import cv2
@@ -84,6 +85,37 @@ def test_resume_rewrites_only_the_missing_png(tmp_path, make_session):
     cut.write_bytes(before[cut][2][:-20])
     r = finalize(made.path, workers=1, progress=False)
     assert (r.written, r.skipped) == (1, 5) and cut.read_bytes() == before[cut][2]
+
+
+def test_progress_is_for_the_whole_take_with_an_eta(tmp_path, make_session, capsys):
+    """A resumed run's bar counts the frames kept from before as done: its fraction and ETA are
+    the session's, not only what this run has left."""
+    made = make_session(tmp_path, dataset=False)
+    finalize(made.path, workers=1, progress=False)
+    for cam, n in (("cam0", 2), ("cam1", 3)):
+        (made.path / depth_relpath(cam, n)).unlink()
+    capsys.readouterr()
+    r = finalize(made.path, workers=1, progress=True)
+    assert (r.written, r.skipped) == (2, 4)
+    bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()
+    first, last = bar[0], bar[-1]
+    assert f"finalize {made.path.name}" in first and " 4/6 " in first
+    assert " 6/6 " in last and "camera-frame" in last
+    assert re.search(r"\[\d\d:\d\d<\d\d:\d\d", last)        # elapsed<remaining: the ETA
+
+
+def test_pngs_record_the_writer_that_made_them(tmp_path, make_session):
+    """The default PNGs are capture.png's, and the record says which deflate made them (the
+    bytes differ between ISA-L and zlib); --png-compression still means OpenCV's."""
+    from capture.png import deflate_name
+    made = make_session(tmp_path, dataset=False)
+    finalize(made.path, workers=1, progress=False)
+    png = json.loads((made.path / FINALIZE_NAME).read_text())["params"]["png"]
+    assert png == {"library": "station", "deflate": deflate_name(), "rgb": {"level": 1, "filter": "SUB"},
+                   "depth": {"level": 1, "filter": "UP"}}
+    finalize(made.path, workers=1, progress=False, png_compression=3)
+    png = json.loads((made.path / FINALIZE_NAME).read_text())["params"]["png"]
+    assert png["library"] == "cv2" and png["rgb"]["compression"] == 3
 
 
 def test_byte_identical_across_copies_and_worker_counts(tmp_path, make_session):
