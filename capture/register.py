@@ -3,8 +3,13 @@
 Pure functions on arrays, driven by a lens model and depth→colour transform alone (no SDK):
 the unit's factory calibration, or a calibration's (a ``FactoryCalibration`` built from
 calibration.json by :mod:`capture.finalize_calibration`), so a session can be finalized offline
-and again after a recalibration. Maps are cached per calibration because
+and again after a recalibration. Maps and depth rays are cached per calibration because
 computing them costs more than applying them.
+
+Registration rasterises with a numba kernel where numba is installed (about 30 ms a 640×576
+frame into 1080p here) and with NumPy otherwise (about 100 ms); both give the same bytes as the
+first version, kept as ``bench/_baseline_register.py`` (about 400 ms), which
+``tests/test_register.py`` checks on every path.
 """
 from __future__ import annotations
 
@@ -115,9 +120,10 @@ def register_depth(depth_mm: np.ndarray, factory: FactoryCalibration, K_color_ne
 
     The result is byte-identical to the first version's (kept as
     ``bench/_baseline_register.py``, checked by ``tests/test_register.py``): every number is
-    computed by the same float64/float32 operations in the same order, only the candidate
-    pixels are enumerated per triangle box shape instead of by masking every triangle sixteen
-    times, and the z-buffer's minimum is taken without ``np.minimum.at`` over every candidate.
+    computed by the same float64/float32 operations in the same order. Only the order of work
+    differs: a compiled loop over the cells (numba), or, without numba, the candidate pixels
+    enumerated per triangle box shape instead of by masking every triangle sixteen times and
+    the z-buffer's minimum taken without ``np.minimum.at`` over every candidate.
     """
     if depth_mm.dtype != np.uint16 or depth_mm.shape != (factory.depth.height_px, factory.depth.width_px):
         raise ValueError(f"depth must be uint16 of shape {(factory.depth.height_px, factory.depth.width_px)}, "
@@ -156,6 +162,13 @@ def register_depth(depth_mm: np.ndarray, factory: FactoryCalibration, K_color_ne
     # Each 2×2 cell of depth pixels is two triangles, (00, 01, 10) and (11, 10, 01); a colour
     # pixel whose centre falls inside one gets that triangle's depth interpolated
     # barycentrically, as the SDK's own transformation rasterises its depth mesh.
+    kernels = _compiled_kernels()
+    if kernels is not None:
+        zbuf = np.full(h * w, np.inf, np.float32)
+        out = np.empty(h * w, np.uint16)
+        kernels[0](p00, W, uf, vf, zf, w, h, _SPAN_PX, zbuf)
+        kernels[1](zbuf, out)
+        return out.reshape(h, w)
     pix, zval = [], []
     for a, b, c in ((p00, p00 + 1, p00 + W), (p00 + W + 1, p00 + W, p00 + 1)):
         _raster_triangles(uf[a], vf[a], zf[a], uf[b], vf[b], zf[b], uf[c], vf[c], zf[c], w, h, pix, zval)
@@ -224,3 +237,86 @@ def _raster_triangles(au, av, az, bu, bv, bz, cu, cv, cz, w: int, h: int, pix: l
             zval.append(zv.ravel().take(k).astype(np.float32))
             pix.append((pv[:, None] * w + pu).ravel().take(k))
         start += n
+
+
+# --------------------------------------------------------------------------------------------
+# the same rasterisation compiled (numba), when numba is installed
+# --------------------------------------------------------------------------------------------
+
+#: False: always the NumPy path (tests compare both with the baseline).
+USE_NUMBA = True
+_KERNELS: list = []
+
+
+def _compiled_kernels():
+    """(rasterise, to millimetres) compiled by numba (or loaded from its cache) on first use;
+    None without numba or with :data:`USE_NUMBA` off."""
+    if not USE_NUMBA:
+        return None
+    if not _KERNELS:
+        try:
+            import numba
+        except ImportError:
+            _KERNELS.append(None)
+        else:
+            def jit(f):
+                try:
+                    return numba.njit(cache=True, nogil=True)(f)
+                except RuntimeError:          # nowhere to write numba's cache: compile per process
+                    return numba.njit(nogil=True)(f)
+            _KERNELS.append((jit(_raster_cells), jit(_to_mm)))
+    return _KERNELS[0]
+
+
+def _to_mm(zbuf, out):  # pragma: no cover - runs compiled
+    """float32 metres → uint16 mm as ``np.clip(np.round(z * 1e3), 0, 65535)``; +inf → 0."""
+    for i in range(zbuf.size):
+        z = zbuf[i]
+        if z == np.inf:
+            out[i] = 0
+        else:
+            m = np.rint(z * np.float32(1000.0))
+            out[i] = 0 if m < 0 else (65535 if m > 65535 else np.uint16(m))
+
+
+def _raster_cells(p00, W, uf, vf, zf, w, h, span, zbuf):  # pragma: no cover - runs compiled
+    """Both triangles of every cell ``p00`` into ``zbuf`` (float32, +inf = empty), one loop.
+
+    Every number is the NumPy path's (and the first version's): float64 operations on the same
+    operands in the same order, no fused multiply-add (numba does not contract without
+    fastmath), the depth rounded to float32 before the z-buffer comparison."""
+    for i in range(p00.size):
+        p = p00[i]
+        for t in range(2):
+            if t == 0:
+                a, b, c = p, p + 1, p + W
+            else:
+                a, b, c = p + W + 1, p + W, p + 1
+            au, av, bu, bv, cu, cv = uf[a], vf[a], uf[b], vf[b], uf[c], vf[c]
+            e_bu, e_bv, e_cu, e_cv = bu - au, bv - av, cu - au, cv - av
+            d = e_bu * e_cv - e_cu * e_bv
+            if not abs(d) > 1e-12:
+                continue
+            u0 = int(np.ceil(min(min(au, bu), cu)))
+            v0 = int(np.ceil(min(min(av, bv), cv)))
+            u1 = int(np.floor(max(max(au, bu), cu)))
+            v1 = int(np.floor(max(max(av, bv), cv)))
+            az, bz, cz = np.float64(zf[a]), np.float64(zf[b]), np.float64(zf[c])
+            for dv in range(span):
+                pv = v0 + dv
+                if pv > v1 or pv < 0 or pv >= h:
+                    continue
+                dvf = np.float64(pv) - av
+                for du in range(span):
+                    pu = u0 + du
+                    if pu > u1 or pu < 0 or pu >= w:
+                        continue
+                    duf = np.float64(pu) - au
+                    l1 = (duf * e_cv - e_cu * dvf) / d
+                    l2 = (e_bu * dvf - duf * e_bv) / d
+                    l0 = 1 - l1 - l2
+                    if l0 >= -1e-6 and l1 >= -1e-6 and l2 >= -1e-6:
+                        z = np.float32(l0 * az + l1 * bz + l2 * cz)
+                        k = pv * w + pu
+                        if z < zbuf[k]:
+                            zbuf[k] = z

@@ -1,7 +1,8 @@
 """Depth registration: byte for byte today's (bench/_baseline_register.py), and right on a plane.
 
-The fast register_depth enumerates candidate pixels differently but must compute every number
-as the first version did; these scenes reach every branch of it: boxes of every shape up to
+Both fast paths (a numba kernel, and NumPy where numba is missing) enumerate candidate pixels
+differently but must compute every number as the first version did; these scenes reach every
+branch of them: boxes of every shape up to
 the 4-pixel cap (colour finer and coarser than depth), cells cut by the image border and
 beyond it, depth edges (cells not filled), holes, grazing surfaces, z-buffer conflicts
 (surfaces behind surfaces) and pixels that round past 65535 mm.
@@ -19,10 +20,20 @@ import pytest
 
 from calibrate.camera import optimal_intrinsics
 from capture.device import FactoryCalibration, Intrinsics
+import capture.register as register
 from capture.register import depth_rays, load_depth_rays, register_depth, save_depth_rays
 
 BENCH = Path(__file__).resolve().parents[1] / "bench"
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "azure_kinect"
+
+
+@pytest.fixture(params=["numpy", "numba"])
+def path(request, monkeypatch):
+    """Each test runs on both implementations: the compiled kernel and the NumPy fallback."""
+    if request.param == "numba":
+        pytest.importorskip("numba")
+    monkeypatch.setattr(register, "USE_NUMBA", request.param == "numba")
+    return request.param
 
 
 def _baseline():
@@ -66,7 +77,7 @@ def _scene(depth_px, seed: int) -> np.ndarray:
 @pytest.mark.parametrize("color_px, depth_px", [((96, 64), (40, 36)),    # colour 2.4× finer: 2–4 px boxes
                                                 ((48, 27), (64, 56)),    # colour coarser: 0–1 px boxes
                                                 ((200, 112), (32, 28))])  # 6× finer: boxes capped at 4
-def test_byte_identical_to_the_baseline_on_synthetic_scenes(color_px, depth_px):
+def test_byte_identical_to_the_baseline_on_synthetic_scenes(color_px, depth_px, path):
     base = _baseline()
     f, K_opt = _rig(color_px, depth_px)
     for seed in range(3):
@@ -78,7 +89,7 @@ def test_byte_identical_to_the_baseline_on_synthetic_scenes(color_px, depth_px):
         np.testing.assert_array_equal(got, want)
 
 
-def test_byte_identical_where_the_colour_view_cuts_the_depth_and_surfaces_overlap():
+def test_byte_identical_where_the_colour_view_cuts_the_depth_and_surfaces_overlap(path):
     """Turned so part of the depth image lands beyond each border of the colour image, and
     strongly enough that surfaces fold behind others (the z-buffer decides); the far plane
     rounds past 65535 mm."""
@@ -92,7 +103,7 @@ def test_byte_identical_where_the_colour_view_cuts_the_depth_and_surfaces_overla
         np.testing.assert_array_equal(register_depth(depth, f, K_opt, (80, 60)), want)
 
 
-def test_a_fronto_parallel_plane_registers_to_its_depth_plus_the_offset():
+def test_a_fronto_parallel_plane_registers_to_its_depth_plus_the_offset(path):
     """Analytic: no distortion, depth→colour a pure shift along z of 20 mm, the same K: a plane
     at z = 1500 mm is a plane at 1520 mm in the colour camera, filled everywhere but the border."""
     K = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])
@@ -104,8 +115,23 @@ def test_a_fronto_parallel_plane_registers_to_its_depth_plus_the_offset():
     assert np.all(inner == 1520)
 
 
+def test_depth_beyond_the_uint16_range_is_clipped_to_65535(path):
+    """The same plane 1 m farther from the colour camera than the 65 m it is from the depth
+    camera: 66 m does not fit in uint16 mm and saturates, as the first version did."""
+    K = np.array([[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]])
+    lens = Intrinsics(64, 48, K, np.zeros(8))
+    d2c = np.eye(4)
+    d2c[2, 3] = 1.0
+    depth = np.full((48, 64), 65000, np.uint16)
+    depth[:, :32] = 64000                   # 65 m in the colour camera: fits
+    f = FactoryCalibration(lens, lens, d2c)
+    got = register_depth(depth, f, K, (64, 48))
+    np.testing.assert_array_equal(got, _baseline().register_depth(depth, f, K, (64, 48)))
+    assert np.all(got[3:-3, 36:-3] == 65535) and np.all(got[3:-3, 3:28] == 65000)
+
+
 @pytest.mark.skipif(not (REAL / "depth_0000.png").is_file(), reason="../shared/data/real/azure_kinect is absent")
-def test_byte_identical_to_the_baseline_on_the_real_kinect_frame():
+def test_byte_identical_to_the_baseline_on_the_real_kinect_frame(path):
     from capture.mkv import kinect_calibration
     f = kinect_calibration(json.loads((REAL / "calibration.json").read_text()), "720P", "NFOV_UNBINNED")
     depth = cv2.imread(str(REAL / "depth_0000.png"), cv2.IMREAD_UNCHANGED)
