@@ -31,6 +31,7 @@ def _install_baseline() -> None:
     fin.undistort_color = base.undistort_color
     fin._png_settings = lambda png_compression: {"library": "cv2", **{k: dict(v) for k, v in fin.CV2_PNG.items()}}
     fin._share_rays = lambda pool, make, tmp: {}      # then, every worker computed every camera's rays
+    fin._warm_up = lambda: None                       # and there was no kernel to compile
 
 
 if CODE == "baseline":

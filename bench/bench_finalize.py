@@ -2,7 +2,7 @@
 "Capture (issue 3)" → "Finalize"; issue 15).
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_finalize.py [--session DIR] [--repeat 5]
-        [--tile 2] [--workers N] [--runs 2] [--calibration C] [--cameras cam0] [--json FILE]
+        [--tiles 1,3] [--runs 1] [--take 1800] [--workers N] [--calibration C] [--cameras cam0] [--json FILE]
 
 The baseline is today's code as of commit caa7eec: ``bench/_baseline_register.py`` (the
 registration and undistortion of then, verbatim) and OpenCV's PNG settings of then
@@ -21,11 +21,14 @@ same frame: read the spool, decode the MJPEG, undistort, register the depth, enc
 write them. The first call (remap tables, depth rays) is reported apart from the median of the
 rest. Each pair is checked equal: registered depth byte for byte, PNGs decoded pixel for pixel.
 
-Throughput: every journaled frameset of the source, its spool hard-linked ``--tile`` times into a
-fresh session, finalized by a fresh process (``bench/_finalize_run.py``) with the baseline and
-with the current code, ``--runs`` times each in the order B C C B …; framesets/s = framesets /
-wall time of the whole ``finalize`` call (pool start and finalize.json included); the ratio is
-the baseline's median wall time over the current's. Peak memory: the resident set of the process
+Throughput: every journaled frameset of the source, its spool hard-linked ``tile`` times into a
+fresh session, for each of ``--tiles``, finalized by a fresh process (``bench/_finalize_run.py``)
+with the baseline and with the current code, ``--runs`` times each in the order B C C B …;
+framesets/s = framesets / wall time of the whole ``finalize`` call (pool start and
+finalize.json included); the ratio is the baseline's median wall time over the current's. From
+two tiles, each code's fixed cost (starting the pool, depth rays, kernels) and its cost per
+frameset, T = fixed + per · framesets, and from them the time of a ``--take``-frameset take
+(default 1800: 60 s at 30 fps), where the fixed cost no longer matters. Peak memory: the resident set of the process
 and its workers together, sampled every 50 ms (psutil), and the largest single process's peak
 (``ru_maxrss`` of the children). After the runs every PNG of a baseline output is decoded and
 compared with the current output's: depth equal pixel for pixel, colour equal pixel for pixel.
@@ -253,42 +256,64 @@ def _compare_outputs(a: Path, b: Path) -> dict:
             "max_depth_difference_mm": worst_mm}
 
 
-def throughput(source: Path, work: Path, copies: int, workers: int | None, runs: int,
-               calibration: Path | None) -> tuple[list[dict], dict]:
-    rows = {c: [] for c in CODES}
-    order = [CODES[0], CODES[1], CODES[1], CODES[0]] * ((runs + 1) // 2)
-    order = order[:2 * runs]
+def throughput(source: Path, work: Path, tiles: list[int], workers: int | None, runs: int,
+               calibration: Path | None, take_framesets: int) -> tuple[list[dict], list[dict], dict]:
+    """Whole-call wall times per code and tile; from two tiles, each code's fixed cost (pool
+    start, rays, kernels) and its cost per frameset, and the projected take."""
+    rows = {(c, t): [] for c in CODES for t in tiles}
     kept = {}
-    framesets = camera_frames = 0
-    for k, code in enumerate(order):
-        d = work / f"tiled_{k}_{code}"
-        framesets, camera_frames = tiled_session(source, d, copies)
-        r = _timed_run(code, d, workers, calibration)
-        assert r["finalized"] and r["written"] == camera_frames, r
-        rows[code].append(r)
-        if code not in kept:
-            kept[code] = d          # the first output of each code, compared below
-        else:
-            shutil.rmtree(d)
+    sizes = {}
+    for tile in tiles:
+        order = ([CODES[0], CODES[1], CODES[1], CODES[0]] * runs)[:2 * runs]
+        for k, code in enumerate(order):
+            d = work / f"tiled_{tile}_{k}_{code}"
+            sizes[tile] = tiled_session(source, d, tile)
+            r = _timed_run(code, d, workers, calibration)
+            assert r["finalized"] and r["written"] == sizes[tile][1], r
+            rows[code, tile].append(r)
+            if code not in kept:
+                kept[code] = d          # the first output of each code, compared below
+            else:
+                shutil.rmtree(d)
     same = _compare_outputs(kept["baseline"], kept["current"])
     for d in kept.values():
         shutil.rmtree(d)
-    med = {c: median([r["wall_s"] for r in rows[c]]) for c in CODES}
-    out = [{"code": c, "workers": rows[c][0]["workers"], "framesets": framesets, "camera_frames": camera_frames,
-            "wall_s_each": [round(r["wall_s"], 2) for r in rows[c]], "median_s": med[c],
-            "framesets_per_s": framesets / med[c], "speed-up": med["baseline"] / med[c],
-            "peak_rss_total_MB": max(r["peak_rss_total_MB"] for r in rows[c]),
-            "peak_rss_one_process_MB": max(r["peak_rss_one_process_MB"] for r in rows[c])} for c in CODES]
-    return out, same
+    med = {key: median([r["wall_s"] for r in v]) for key, v in rows.items()}
+    table = []
+    for tile in tiles:
+        for c in CODES:
+            rs = rows[c, tile]
+            table.append({"code": c, "workers": rs[0]["workers"], "framesets": sizes[tile][0],
+                          "camera_frames": sizes[tile][1], "wall_s_each": [round(r["wall_s"], 2) for r in rs],
+                          "median_s": med[c, tile], "framesets_per_s": sizes[tile][0] / med[c, tile],
+                          "speed-up": med["baseline", tile] / med[c, tile],
+                          "peak_rss_total_MB": max(r["peak_rss_total_MB"] for r in rs),
+                          "peak_rss_one_process_MB": max(r["peak_rss_one_process_MB"] for r in rs)})
+    model = []
+    if len(tiles) >= 2:
+        lo, hi = min(tiles), max(tiles)
+        n_lo, n_hi = sizes[lo][0], sizes[hi][0]
+        for c in CODES:
+            per = (med[c, hi] - med[c, lo]) / (n_hi - n_lo)
+            fixed = med[c, lo] - per * n_lo
+            model.append({"code": c, "fixed_s": fixed, "s_per_frameset": per, "framesets_per_s": 1 / per,
+                          f"take_{take_framesets}_min": (fixed + per * take_framesets) / 60})
+        for r in model:
+            r["speed-up per frameset"] = model[0]["s_per_frameset"] / r["s_per_frameset"]
+            r["speed-up on the take"] = model[0][f"take_{take_framesets}_min"] / r[f"take_{take_framesets}_min"]
+    return table, model, same
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--session", type=Path, default=None, help="a session with a spool (default: the real MKV, imported)")
     ap.add_argument("--repeat", type=int, default=5, help="stage timings: repeats after the first call")
-    ap.add_argument("--tile", type=int, default=2, help="throughput: the source's framesets this many times over")
+    ap.add_argument("--tiles", default="1,3",
+                    help="throughput: the source's framesets this many times over, one session each (comma list; "
+                         "two or more give the fixed and per-frameset costs)")
+    ap.add_argument("--take", type=int, default=1800, help="framesets of the take to project (60 s at 30 fps)")
     ap.add_argument("--workers", type=int, default=None, help="finalize's workers (default: finalize's, every core)")
-    ap.add_argument("--runs", type=int, default=2, help="throughput: finalize runs per code")
+    ap.add_argument("--runs", type=int, default=1, help="throughput: finalize runs per code and tile")
     ap.add_argument("--cameras", default=None, help="comma list for the stage split (default: every camera)")
     ap.add_argument("--calibration", type=Path, default=None,
                     help="register and undistort with this calibration.json (as finalize --calibration)")
@@ -312,23 +337,26 @@ def main() -> None:
         cams = a.cameras.split(",") if a.cameras else list(s.journal()[0]["cameras"])
         (tmp / "png").mkdir()
         stages = {c: stage_times(source, c, n, a.repeat, tmp / "png", a.calibration) for c in cams}
-        t_rows, same = throughput(Path(source), tmp, a.tile, a.workers, a.runs, a.calibration)
+        tiles = [int(t) for t in a.tiles.split(",")]
+        t_rows, model, same = throughput(Path(source), tmp, tiles, a.workers, a.runs, a.calibration, a.take)
     rows = [r for c in cams for r in stages[c]["rows"]]
     table = [{"camera": r["camera"], "stage": r["stage"],
               "baseline_ms": f"{1e3 * r['baseline_median_s']:.1f} ({1e3 * r['baseline_range_s'][0]:.0f}–{1e3 * r['baseline_range_s'][1]:.0f})",
               "current_ms": f"{1e3 * r['current_median_s']:.1f} ({1e3 * r['current_range_s'][0]:.0f}–{1e3 * r['current_range_s'][1]:.0f})",
               "first_call_ms": f"{1e3 * r['baseline_first_s']:.0f} / {1e3 * r['current_first_s']:.0f}",
               "ratio": r["ratio"]} for r in rows]
-    result = {"machine": machine(), "source": what, "frame": n, "repeat": a.repeat, "tile": a.tile,
+    result = {"machine": machine(), "source": what, "frame": n, "repeat": a.repeat, "tiles": tiles, "take": a.take,
               "calibration": str(a.calibration) if a.calibration else None, "deflate": deflate_name(),
               "sizes": {c: stages[c]["sizes"] for c in cams}, "equal_per_frame": {c: stages[c]["equal"] for c in cams},
               "stages": rows, "stage_runs_s": {c: stages[c]["runs_s"] for c in cams},
-              "throughput": t_rows, "outputs_compared": same}
+              "throughput": t_rows, "cost_model": model, "outputs_compared": same}
     emit(result, [("stages per camera-frame, median ms (range); first call baseline / current", table,
                    ["camera", "stage", "baseline_ms", "current_ms", "first_call_ms", "ratio"]),
                   ("finalize throughput", t_rows, ["code", "workers", "framesets", "camera_frames", "wall_s_each",
                                                    "median_s", "framesets_per_s", "speed-up", "peak_rss_total_MB",
                                                    "peak_rss_one_process_MB"]),
+                  (f"fixed and per-frameset cost (from the two tiles), a {a.take}-frameset take", model,
+                   list(model[0]) if model else []),
                   ("baseline output against current output", [same], list(same))], a.json)
 
 

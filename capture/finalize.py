@@ -84,6 +84,7 @@ from capture.device import Intrinsics
 from capture.finalize_calibration import (CameraGeometry, calibration_geometry, factory_geometry,
                                           geometry_digest)
 from capture.register import load_depth_rays, register_depth, save_depth_rays, undistort_color
+from capture.register import warm_up as _warm_up
 from capture.png import deflate_name, encode_png
 from capture.integrity import decode_jpeg, digest as _digest, file_digest as _file_digest, png_problem
 from capture.reconcile import account
@@ -271,8 +272,9 @@ def _init_worker(root: str, png: dict, geometry: dict[str, CameraGeometry]) -> N
     cv2.setNumThreads(1)          # one frame per core; OpenCV's own threads would oversubscribe
     try:
         _setup(Path(root), png, geometry)
+        _warm_up()                # the registration kernel, before the first frame's clock starts
     except Exception as e:        # a Pool whose initializer raises respawns it forever: report instead
-        _W["init_error"] = f"worker could not open the session: {type(e).__name__}: {e}"
+        _W["init_error"] = f"worker could not start (open the session, load the kernel): {type(e).__name__}: {e}"
 
 
 def _setup(root: Path, png: dict, geometry: dict[str, CameraGeometry]) -> None:

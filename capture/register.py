@@ -22,7 +22,8 @@ from calibrate.camera import pixel_rays
 
 from .device import FactoryCalibration, Intrinsics
 
-__all__ = ["undistort_color", "register_depth", "depth_rays", "save_depth_rays", "load_depth_rays"]
+__all__ = ["undistort_color", "register_depth", "depth_rays", "save_depth_rays", "load_depth_rays",
+           "warm_up"]
 
 
 def _key(intr: Intrinsics) -> tuple:
@@ -266,6 +267,17 @@ def _compiled_kernels():
                     return numba.njit(nogil=True)(f)
             _KERNELS.append((jit(_raster_cells), jit(_to_mm)))
     return _KERNELS[0]
+
+
+def warm_up() -> None:
+    """Compile the kernels now (or load them from numba's cache: about a second either way),
+    so that a worker's first frame is not its slow one."""
+    kernels = _compiled_kernels()
+    if kernels is not None:
+        zbuf = np.full(1, np.inf, np.float32)
+        kernels[0](np.zeros(0, np.int64), 2, np.zeros(4), np.zeros(4), np.zeros(4, np.float32), 1, 1,
+                   _SPAN_PX, zbuf)
+        kernels[1](zbuf, np.empty(1, np.uint16))
 
 
 def _to_mm(zbuf, out):  # pragma: no cover - runs compiled
