@@ -304,6 +304,35 @@ def throughput(source: Path, work: Path, tiles: list[int], workers: int | None, 
     return table, model, same
 
 
+def thread_scaling(source: Path, work: Path, tile: int, threads: list[int], calibration: Path | None) -> list[dict]:
+    """The current per-frame work (``_make_frame``) in this one process on 1, 2, … threads
+    (cv2, the numba kernel, isal and NumPy release the GIL), on the tiled session, after every
+    camera's rays, maps and the kernel are warm; each count twice, in alternating order."""
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+    import capture.finalize as fin
+    from capture.session import open_session
+    d = work / "threads"
+    framesets, frames = tiled_session(source, d, tile)
+    s = open_session(d)
+    fin._setup(d, fin._png_settings(None), geometry(s, calibration))
+    fin._warm_up()
+    tasks = [(c, r["index"]) for r in s.journal() for c in r["cameras"]]
+    for cam in s.camera_names:
+        assert fin._make_frame(cam, next(n for c, n in tasks if c == cam)) is None
+    rows = {t: [] for t in threads}
+    for t in threads + threads[::-1]:
+        lap, cpu = now(), time.process_time()
+        with ThreadPoolExecutor(t) as ex:
+            assert all(why is None for why in ex.map(lambda f: fin._make_frame(*f), tasks))
+        rows[t].append((now() - lap, time.process_time() - cpu))
+    fin._W.clear()
+    shutil.rmtree(d)
+    return [{"threads": t, "camera_frames": frames, "wall_s_each": [round(w, 2) for w, _ in rows[t]],
+             "cpu_s_each": [round(c, 2) for _, c in rows[t]], "median_wall_s": median([w for w, _ in rows[t]]),
+             "speed-up": median([w for w, _ in rows[threads[0]]]) / median([w for w, _ in rows[t]])} for t in threads]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--session", type=Path, default=None, help="a session with a spool (default: the real MKV, imported)")
@@ -313,10 +342,13 @@ def main() -> None:
                          "two or more give the fixed and per-frameset costs)")
     ap.add_argument("--take", type=int, default=1800, help="framesets of the take to project (60 s at 30 fps)")
     ap.add_argument("--workers", type=int, default=None, help="finalize's workers (default: finalize's, every core)")
-    ap.add_argument("--runs", type=int, default=1, help="throughput: finalize runs per code and tile")
+    ap.add_argument("--runs", type=int, default=1, help="throughput: finalize runs per code and tile (0: none)")
     ap.add_argument("--cameras", default=None, help="comma list for the stage split (default: every camera)")
     ap.add_argument("--calibration", type=Path, default=None,
                     help="register and undistort with this calibration.json (as finalize --calibration)")
+    ap.add_argument("--threads", default=None,
+                    help="also: the current per-frame work on these thread counts in one process (comma list), "
+                         "on the session tiled by the first of --tiles")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     cv2.setNumThreads(1)
@@ -338,7 +370,10 @@ def main() -> None:
         (tmp / "png").mkdir()
         stages = {c: stage_times(source, c, n, a.repeat, tmp / "png", a.calibration) for c in cams}
         tiles = [int(t) for t in a.tiles.split(",")]
-        t_rows, model, same = throughput(Path(source), tmp, tiles, a.workers, a.runs, a.calibration, a.take)
+        t_rows, model, same = (throughput(Path(source), tmp, tiles, a.workers, a.runs, a.calibration, a.take)
+                               if a.runs > 0 else ([], [], {}))
+        thr = (thread_scaling(Path(source), tmp, tiles[0], [int(t) for t in a.threads.split(",")], a.calibration)
+               if a.threads else [])
     rows = [r for c in cams for r in stages[c]["rows"]]
     table = [{"camera": r["camera"], "stage": r["stage"],
               "baseline_ms": f"{1e3 * r['baseline_median_s']:.1f} ({1e3 * r['baseline_range_s'][0]:.0f}–{1e3 * r['baseline_range_s'][1]:.0f})",
@@ -349,15 +384,17 @@ def main() -> None:
               "calibration": str(a.calibration) if a.calibration else None, "deflate": deflate_name(),
               "sizes": {c: stages[c]["sizes"] for c in cams}, "equal_per_frame": {c: stages[c]["equal"] for c in cams},
               "stages": rows, "stage_runs_s": {c: stages[c]["runs_s"] for c in cams},
-              "throughput": t_rows, "cost_model": model, "outputs_compared": same}
-    emit(result, [("stages per camera-frame, median ms (range); first call baseline / current", table,
+              "throughput": t_rows, "cost_model": model, "outputs_compared": same, "threads": thr}
+    tables = [("stages per camera-frame, median ms (range); first call baseline / current", table,
                    ["camera", "stage", "baseline_ms", "current_ms", "first_call_ms", "ratio"]),
                   ("finalize throughput", t_rows, ["code", "workers", "framesets", "camera_frames", "wall_s_each",
                                                    "median_s", "framesets_per_s", "speed-up", "peak_rss_total_MB",
                                                    "peak_rss_one_process_MB"]),
                   (f"fixed and per-frameset cost (from the two tiles), a {a.take}-frameset take", model,
                    list(model[0]) if model else []),
-                  ("baseline output against current output", [same], list(same))], a.json)
+                  ("baseline output against current output", [same] if same else [], list(same)),
+                  ("current per-frame work on threads, one process", thr, list(thr[0]) if thr else [])]
+    emit(result, [t for t in tables if t[1]], a.json)
 
 
 if __name__ == "__main__":
