@@ -54,8 +54,8 @@ reached the spool; they are reported under ``absent_at_capture`` and do not bloc
 
 PNG encoding: by default :mod:`capture.png` (one filter per kind in NumPy, ISA-L's deflate at
 level 1: SUB for colour, UP for depth), which ``bench/bench_finalize.py`` measured at a quarter
-of OpenCV's time for the same size or smaller on the demo's 1080p capture (colour 32 against
-126 ms, depth 14 against 85 ms). The record says ``"library": "station"`` and which
+to a sixth of OpenCV's time for the same size or smaller on the demo's 1080p capture
+(docs/benchmarks.md, "Finalize"). The record says ``"library": "station"`` and which
 ``"deflate"`` made the files ("isal", or "zlib" where the ``isal`` package is missing: same
 pixels, other bytes, so a run in the other environment re-makes the frames). With
 ``png_compression`` the PNGs are OpenCV's at that level, as before. OpenCV's settings that were

@@ -6,10 +6,10 @@ calibration.json by :mod:`capture.finalize_calibration`), so a session can be fi
 and again after a recalibration. Maps and depth rays are cached per calibration because
 computing them costs more than applying them.
 
-Registration rasterises with a numba kernel where numba is installed (about 30 ms a 640×576
-frame into 1080p here) and with NumPy otherwise (about 100 ms); both give the same bytes as the
-first version, kept as ``bench/_baseline_register.py`` (about 400 ms), which
-``tests/test_register.py`` checks on every path.
+Registration rasterises with a numba kernel where numba is installed and with NumPy otherwise
+(8–9× and about 3× faster than the first version on the demo's 1080p capture,
+docs/benchmarks.md "Finalize"); both give the same bytes as the first version, kept as
+``bench/_baseline_register.py``, which ``tests/test_register.py`` checks on every path.
 """
 from __future__ import annotations
 
