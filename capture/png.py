@@ -23,7 +23,7 @@ import zlib
 import cv2
 import numpy as np
 
-try:                                   # optional: the same PNG, four times slower without it
+try:                                   # optional: the same pixels, four times slower without it
     from isal import isal_zlib as _isal
 except ImportError:                    # pragma: no cover - depends on the environment
     _isal = None
