@@ -1,0 +1,218 @@
+"""One frame's representation read from disk (the processed output's own files, or a cloud
+fused from ``rgbd/`` when nothing was processed), reduced to a point budget, and a prefetcher
+that reads the next frames while one plays.
+
+A frame whose files are missing or damaged is still a frame: :class:`FrameContent` then holds
+what could be read and ``missing`` says what could not and why, so playback goes on.
+"""
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["FrameContent", "reduce_points", "load_frame", "read_mesh_ply", "read_splats", "Prefetcher",
+           "THUMB_WIDTH_PX", "DEFAULT_POINT_BUDGET"]
+
+#: Width of the colour images drawn in the frustums (enough to recognise a view, cheap to send).
+THUMB_WIDTH_PX = 320
+#: Points sent per frame at most: ~1.4 M points of a 4-camera 1080p frame are ~20 MB a frame,
+#: which neither the websocket nor a laptop's GPU keeps up with at 30 fps.
+DEFAULT_POINT_BUDGET = 200_000
+SH_C0 = 0.28209479177387814
+
+
+@dataclass
+class FrameContent:
+    n: int
+    kind: str
+    points: np.ndarray | None = None
+    """(N, 3) float32 world metres (ptcl, or the splats' centres)."""
+    colors: np.ndarray | None = None
+    """(N, 3) uint8 RGB."""
+    total_points: int = 0
+    """Points on disk before the budget."""
+    mesh: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
+    """(vertices (V, 3), faces (F, 3), vertex colours (V, 3) uint8 RGB or None)."""
+    splats: dict[str, np.ndarray] | None = None
+    """centers (N, 3), covariances (N, 3, 3), rgbs (N, 3) 0–1, opacities (N, 1) 0–1."""
+    images: dict[str, np.ndarray] = field(default_factory=dict)
+    """camera → its colour image, RGB, :data:`THUMB_WIDTH_PX` wide."""
+    missing: dict[str, str] = field(default_factory=dict)
+    """what could not be read (a camera, or the kind) → why."""
+
+
+def reduce_points(points: np.ndarray, colors: np.ndarray, budget: int, seed: int = 0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``budget`` of the points, drawn uniformly without replacement; the same seed
+    draws the same subset of a cloud of the same size, so a still scene does not shimmer."""
+    n = len(points)
+    if budget <= 0 or n <= budget:
+        return points, colors
+    keep = np.sort(np.random.default_rng(seed).choice(n, budget, replace=False))
+    return points[keep], colors[keep]
+
+
+def read_mesh_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Vertices, triangles and vertex colours (RGB) of a binary little-endian mesh PLY as
+    :func:`process.texture.write_mesh_ply` writes it (vertex element, then triangles)."""
+    from process.ply import _NUMPY, _header
+    from process.scene import ProcessError
+    path = Path(path)
+    with open(path, "rb") as f:
+        fmt, elements = _header(f, path)
+        if fmt != "binary_little_endian" or len(elements) < 2 or elements[1][0] != "face":
+            raise ProcessError(f"{path}: a binary little-endian PLY with vertices then faces expected")
+        _, nv, vprops = elements[0]
+        vdt = np.dtype([(k, _NUMPY[t].newbyteorder("<")) for k, t, _ in vprops])
+        v = np.frombuffer(f.read(vdt.itemsize * nv), vdt, count=nv)
+        _, nf, fprops = elements[1]
+        if len(fprops) != 1 or fprops[0][2] is None:
+            raise ProcessError(f"{path}: faces must be one vertex_indices list")
+        _, it, lc = fprops[0]
+        fdt = np.dtype([("n", _NUMPY[lc].newbyteorder("<")), ("i", _NUMPY[it].newbyteorder("<"), (3,))])
+        raw = f.read(fdt.itemsize * nf)
+        if len(raw) < fdt.itemsize * nf:
+            raise ProcessError(f"{path}: truncated: {nf} faces promised")
+        faces = np.frombuffer(raw, fdt, count=nf)
+    if nf and np.any(faces["n"] != 3):
+        raise ProcessError(f"{path}: only triangles are read")
+    V = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float32)
+    C = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8) if "red" in v.dtype.names else None
+    return V, faces["i"].astype(np.int32), C
+
+
+def read_splats(path: str | Path) -> dict[str, np.ndarray]:
+    """A 3D Gaussian Splatting PLY (the reference layout, docs: opacity a logit, scales logs,
+    rotation w first, DC colour through SH C0) as viser draws it."""
+    from process.ply import read_ply
+    f = read_ply(path)
+    centers = np.stack([f["x"], f["y"], f["z"]], 1).astype(np.float32)
+    q = np.stack([f[f"rot_{i}"] for i in range(4)], 1).astype(np.float64)
+    q /= np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+    w, x, y, z = q.T
+    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                  np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                  np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], 1)
+    s2 = np.exp(2 * np.stack([f[f"scale_{i}"] for i in range(3)], 1).astype(np.float64))
+    cov = np.einsum("nij,nj,nkj->nik", R, s2, R).astype(np.float32)
+    rgb = np.clip(0.5 + SH_C0 * np.stack([f[f"f_dc_{i}"] for i in range(3)], 1), 0, 1).astype(np.float32)
+    opacity = (1 / (1 + np.exp(-f["opacity"].astype(np.float64)))).astype(np.float32)[:, None]
+    return {"centers": centers, "covariances": cov, "rgbs": rgb, "opacities": opacity}
+
+
+def _thumb(bgr: np.ndarray) -> np.ndarray:
+    import cv2
+    h, w = bgr.shape[:2]
+    if w > THUMB_WIDTH_PX:
+        bgr = cv2.resize(bgr, (THUMB_WIDTH_PX, max(1, round(h * THUMB_WIDTH_PX / w))), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def load_frame(target, n: int, kind: str, point_budget: int = DEFAULT_POINT_BUDGET) -> FrameContent:
+    """Frame ``n`` of ``target`` (:class:`gui.viewer.sources.Target`) as ``kind``; what is
+    missing is recorded in ``missing``, never raised."""
+    import cv2
+    from process.scene import ProcessError
+    scene = target.scene
+    out = FrameContent(n, kind)
+    views = []
+    for cam in scene.cameras:
+        try:
+            v = scene.view(cam, n)
+        except ProcessError as e:
+            out.missing[cam] = str(e).removeprefix(f"{cam} frame {n}: ")
+            path = scene.root / "rgbd" / cam / "rgb" / f"{n}.png"
+            img = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
+            if img is not None:
+                out.images[cam] = _thumb(img)
+            continue
+        views.append(v)
+        out.images[cam] = _thumb(v.color)
+    source = target.kinds.get(kind, "")
+    try:
+        if kind == "ptcl" and not source.startswith("fused"):
+            _read_ptcl(out, Path(source) / f"{n}.ply", point_budget)
+        elif kind == "ptcl":
+            from process.ptcl import fuse
+            if not views:
+                raise ProcessError("no camera has a usable colour and depth image")
+            cloud = fuse(views)
+            out.total_points = len(cloud)
+            out.points, out.colors = reduce_points(cloud.points, np.ascontiguousarray(cloud.colors[:, ::-1]),
+                                                   point_budget)
+        elif kind == "mesh":
+            path = Path(source) / f"{n}.ply"
+            if not path.is_file():
+                raise ProcessError(f"{path} is not there")
+            out.mesh = read_mesh_ply(path)
+        elif kind == "splat":
+            path = Path(source) / f"point_cloud_{n}.ply"
+            if not path.is_file():
+                raise ProcessError(f"{path} is not there")
+            s = read_splats(path)
+            out.total_points = len(s["centers"])
+            if point_budget > 0 and len(s["centers"]) > point_budget:
+                keep = np.sort(np.random.default_rng(0).choice(len(s["centers"]), point_budget, replace=False))
+                s = {k: v[keep] for k, v in s.items()}
+            out.splats = s
+        else:
+            raise ProcessError(f"no {kind} outputs")
+    except (ProcessError, OSError, ValueError) as e:
+        out.missing[kind] = str(e)
+    return out
+
+
+def _read_ptcl(out: FrameContent, path: Path, budget: int) -> None:
+    from process.ply import read_ply
+    from process.scene import ProcessError
+    if not path.is_file():
+        raise ProcessError(f"{path} is not there")
+    f = read_ply(path)
+    pts = np.stack([f["x"], f["y"], f["z"]], 1).astype(np.float32)
+    cols = (np.stack([f["red"], f["green"], f["blue"]], 1).astype(np.uint8) if "red" in f
+            else np.full((len(pts), 3), 200, np.uint8))
+    out.total_points = len(pts)
+    out.points, out.colors = reduce_points(pts, cols, budget)
+
+
+class Prefetcher:
+    """Frames read ahead on worker threads (reading and decoding PNG/PLY release the GIL),
+    kept in a small LRU so scrubbing back is instant."""
+
+    def __init__(self, load, *, workers: int = 2, keep: int = 16):
+        self._load = load
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="viewer-load")
+        self._cache: OrderedDict[tuple, Future] = OrderedDict()
+        self._keep = keep
+        self._lock = threading.Lock()
+
+    def request(self, key: tuple) -> Future:
+        with self._lock:
+            fut = self._cache.get(key)
+            if fut is None:
+                fut = self._pool.submit(self._load, *key)
+                self._cache[key] = fut
+            self._cache.move_to_end(key)
+            while len(self._cache) > self._keep:
+                self._cache.popitem(last=False)
+            return fut
+
+    def get(self, key: tuple, timeout_s: float | None = None):
+        return self.request(key).result(timeout=timeout_s)
+
+    def ready(self, key: tuple) -> bool:
+        with self._lock:
+            fut = self._cache.get(key)
+        return fut is not None and fut.done()
+
+    def clear(self) -> None:
+        with self._lock:
+            self._cache.clear()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
