@@ -31,6 +31,10 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"points (or splats) sent per frame at most (default {DEFAULT_POINT_BUDGET})")
     p.add_argument("--look-through", default=None, metavar="VIEW",
                    help="open the browser's view through this camera or pose variant (e.g. cam0, cam1:up)")
+    p.add_argument("--calibration", default=None,
+                   help="calibration.json whose poses place the cameras (default: what PATH records)")
+    p.add_argument("--camera-pose", default=None, metavar="DIR",
+                   help="a camera_pose folder for the poses (published scenes keep it beside the scenes)")
     p.add_argument("--play", action="store_true", help="start playing")
     p.add_argument("--control", choices=["stdin"], default=None,
                    help="also take commands on stdin, one a line: 'frame N', 'step [K]', 'play', 'pause', 'quit'; "
@@ -45,7 +49,7 @@ def _view(args: argparse.Namespace) -> int:
     from .sources import ViewerError, open_target
     if args.point_budget < 1:
         raise ViewerError(f"--point-budget {args.point_budget}: must be ≥ 1")
-    target = open_target(args.paths, kind=args.kind)
+    target = open_target(args.paths, kind=args.kind, calibration=args.calibration, camera_pose=args.camera_pose)
     try:
         target.frames = parse_frames(args.frames, target.frames)
     except ValueError as e:

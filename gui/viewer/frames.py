@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FrameContent", "reduce_points", "load_frame", "read_mesh_ply", "read_splats", "Prefetcher",
+__all__ = ["FrameContent", "reduce_points", "load_frame", "reduce_mesh", "point_spacing_m", "read_mesh_ply", "read_splats", "Prefetcher",
            "THUMB_WIDTH_PX", "DEFAULT_POINT_BUDGET"]
 
 #: Width of the colour images drawn in the frustums (enough to recognise a view, cheap to send).
@@ -55,6 +55,59 @@ def reduce_points(points: np.ndarray, colors: np.ndarray, budget: int, seed: int
         return points, colors
     keep = np.sort(np.random.default_rng(seed).choice(n, budget, replace=False))
     return points[keep], colors[keep]
+
+
+def point_spacing_m(points: np.ndarray, sample: int = 2000, seed: int = 0) -> float | None:
+    """Median distance from a point to its nearest neighbour (None for fewer than 2 points): the
+    size a point must be drawn at for a surface to look closed."""
+    if points is None or len(points) < 2:
+        return None
+    from scipy.spatial import cKDTree
+    pts = np.asarray(points, np.float64)
+    idx = np.random.default_rng(seed).choice(len(pts), min(sample, len(pts)), replace=False)
+    d, _ = cKDTree(pts).query(pts[idx], k=2)
+    return float(np.median(d[:, 1]))
+
+
+def reduce_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, budget: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """At most about ``budget`` triangles, by vertex clustering: vertices merged per cell of a
+    grid (position and colour averaged), triangles that collapse or repeat dropped. The cell is
+    chosen from the surface area A, since a surface meshed at spacing s has about 2·A/s²
+    triangles; quadric decimation keeps shape better but takes minutes on the TSDF meshes."""
+    if budget <= 0 or len(faces) <= budget:
+        return vertices, faces, colors
+    V = vertices.astype(np.float64)
+    tri = V[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    cell = max(np.sqrt(2.0 * area / budget), 1e-9)
+    for _ in range(8):          # the estimate is rough on ragged surfaces: grow the cell until it fits
+        q = np.floor((V - V.min(0)) / cell).astype(np.int64)
+        dims = q.max(0) + 1
+        _, inverse, counts = np.unique((q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2],
+                                       return_inverse=True, return_counts=True)
+        inverse = inverse.ravel()
+        F = inverse[faces]
+        F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
+        # Duplicates found on sorted indices, but the kept triangles keep their own winding.
+        S = np.sort(F, axis=1).astype(np.int64)
+        m = len(counts)
+        key = (S[:, 0] * m + S[:, 1]) * m + S[:, 2] if m < 2**21 else None
+        _, first = (np.unique(key, return_index=True) if key is not None
+                    else np.unique(S, axis=0, return_index=True))
+        F = F[np.sort(first)]
+        if len(F) <= budget:
+            break
+        cell *= 1.25
+    newV = np.zeros((len(counts), 3))
+    np.add.at(newV, inverse, V)
+    newV /= counts[:, None]
+    newC = None
+    if colors is not None:
+        acc = np.zeros((len(counts), 3))
+        np.add.at(acc, inverse, colors.astype(np.float64))
+        newC = np.clip(np.round(acc / counts[:, None]), 0, 255).astype(np.uint8)
+    return newV.astype(np.float32), F.astype(np.int32), newC
 
 
 def read_mesh_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -149,7 +202,10 @@ def load_frame(target, n: int, kind: str, point_budget: int = DEFAULT_POINT_BUDG
             path = Path(source) / f"{n}.ply"
             if not path.is_file():
                 raise ProcessError(f"{path} is not there")
-            out.mesh = read_mesh_ply(path)
+            V, F, C = read_mesh_ply(path)
+            out.total_points = len(F)
+            # A triangle costs about what a point does to send and draw (three indices, shared vertices).
+            out.mesh = reduce_mesh(V, F, C, point_budget)
         elif kind == "splat":
             path = Path(source) / f"point_cloud_{n}.ply"
             if not path.is_file():

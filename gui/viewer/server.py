@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .frames import DEFAULT_POINT_BUDGET, FrameContent, Prefetcher, load_frame
+from .frames import DEFAULT_POINT_BUDGET, FrameContent, Prefetcher, load_frame, point_spacing_m
 from .sources import Target, ViewerError
 from .timeline import Timeline, missing_marks
 
@@ -103,6 +103,8 @@ class Viewer:
         pair = d[np.triu_indices(len(spread), 1)] if len(spread) > 1 else np.array([2.0])
         self.frustum_scale_m = float(np.clip(0.1 * np.median(pair), 0.05, 0.4))
         self.point_size_m = 0.01
+        self.hidden_camera: str | None = None
+        """The camera looked through: its own frustum and image would fill the view."""
 
     # --- set-up -----------------------------------------------------------------------------------
     def start(self) -> "Viewer":
@@ -118,6 +120,14 @@ class Viewer:
         up = up / max(np.linalg.norm(up), 1e-9)
         self.up = up
         self.server.scene.set_up_direction(tuple(up))
+        first = self.prefetch.get(self._key(self.timeline.frame))
+        spacing = point_spacing_m(first.points if first.points is not None else
+                                  (first.splats or {}).get("centers"))
+        if spacing is not None:
+            # 1.5 spacings: neighbouring points overlap, so a surface reads as closed.
+            self.point_size_m = float(np.clip(1.5 * spacing, 0.001, 0.1))
+        if self.look_through in self.target.cameras:
+            self.hidden_camera = self.look_through
         self._gui()
         self._static()
         first = self.show_index(0)
@@ -279,7 +289,7 @@ class Viewer:
                 node = scene.add_camera_frustum(f"/cameras/{cam}", self._fov(cam), w / h, scale=self.frustum_scale_m,
                                                 color=_MISSING_RGB if missing else (30, 30, 30),
                                                 thickness=0.004, image=c.images.get(cam), wxyz=wxyz, position=pos,
-                                                visible=bool(self.g_cams.value))
+                                                visible=bool(self.g_cams.value) and cam != self.hidden_camera)
                 node.on_click(lambda e, cam=cam: self._look_through(t.scene.pose_at(cam, self.timeline.frame), cam))
                 scene.add_label(f"/cameras/{cam}/label", cam + (" (missing)" if missing else ""),
                                 visible=bool(self.g_cams.value))
@@ -383,7 +393,10 @@ class Viewer:
     def _look_selected(self) -> None:
         s, v = str(self.g_set.value), str(self.g_view.value)
         if s == "cameras":
+            self.hidden_camera = v
             self._look_through(self.target.scene.pose_at(v, self.timeline.frame), v)
+            if self.shown is not None:
+                self._draw(self.shown.content)
         else:
             i = self.target.variant_labels[s].index(v)
             self._look_through(self.target.variants[s][i], self.target.cameras[0])

@@ -104,6 +104,7 @@ class _Found:
     geometry: Path | None = None
     out_root: Path | None = None
     align: Path | None = None
+    camera_pose: Path | None = None
 
 
 def _classify(path: Path, found: _Found) -> None:
@@ -132,6 +133,11 @@ def _classify(path: Path, found: _Found) -> None:
                 found.calibration = cal
                 if found.align is None and (cal.parent / "align.json").is_file():
                     found.align = cal.parent
+        elif found.camera_pose is None and poses.endswith("_config.json"):
+            # A camera_pose folder's intrinsics/<scene>_config.json: the run was given --camera-pose.
+            cfg = _resolve(poses, rec)
+            if cfg is not None:
+                found.camera_pose = cfg.parent.parent
         if not _is_session(path):
             return
     if _is_session(path):
@@ -182,17 +188,25 @@ def _tags(align_dir: Path) -> list[tuple[int, np.ndarray]]:
     return out
 
 
-def open_target(paths: list[str | os.PathLike], kind: str | None = None) -> Target:
+def open_target(paths: list[str | os.PathLike], kind: str | None = None, *,
+                calibration: str | os.PathLike | None = None, camera_pose: str | os.PathLike | None = None) -> Target:
     """Read what ``paths`` hold (module docstring) into one :class:`Target`; a
-    :class:`ViewerError` names the path when one holds nothing the viewer shows."""
+    :class:`ViewerError` names the path when one holds nothing the viewer shows. ``calibration``
+    / ``camera_pose`` place the cameras instead of what the paths say (as ``station-process``
+    takes them)."""
     from process.scene import ProcessError, open_scene
     found = _Found()
     for p in paths:
         _classify(Path(p), found)
     if found.session is None:
         raise ViewerError(f"{paths[0]}: the session it was made from cannot be found (give its folder too)")
+    if calibration is not None:
+        found.calibration, found.camera_pose = Path(calibration), None
+    elif camera_pose is not None:
+        found.calibration, found.camera_pose = None, Path(camera_pose)
     try:
-        scene = open_scene(found.session, calibration=found.calibration)
+        scene = open_scene(found.session, calibration=found.calibration,
+                           camera_pose=None if found.calibration is not None else found.camera_pose)
     except (ProcessError, ValueError) as e:
         raise ViewerError(str(e)) from None
     from capture.session import open_session
