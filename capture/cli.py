@@ -41,6 +41,14 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--check-calibration", default=None, metavar="CALIBRATION",
                    help="check this calibration.json on recent framesets in the background and warn when a "
                         "camera moves (station-calibrate check does the same afterwards)")
+    r.add_argument("--preview-port", type=int, default=None, metavar="PORT",
+                   help="serve a live 3D preview (a low-resolution fused cloud of the newest frameset, a few "
+                        "times a second) at http://HOST:PORT/; it drops preview frames, never capture frames. "
+                        "Cameras are placed by --check-calibration's file, else --preview-calibration, else "
+                        "(--rig sim) the source's poses")
+    r.add_argument("--preview-host", default="127.0.0.1", help="address the preview listens on (default this machine)")
+    r.add_argument("--preview-calibration", default=None, metavar="CALIBRATION",
+                   help="calibration.json whose poses place the preview's cameras")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
 
     v = sub.add_parser("recover", help="make a crashed recording consistent and finalizable",
@@ -107,6 +115,9 @@ def _record(args) -> int:
     rig = _rig(args)
     config = getattr(rig, "config", None)
     live = _live_check(args.check_calibration) if args.check_calibration else None
+    preview = None
+    if args.preview_port is not None:
+        live, preview = _with_preview(args, live)
     res = record(rig, args.session, seconds=args.seconds, name=args.name, scene=args.scene,
                  capture_settings=config.capture_settings() if config is not None else None,
                  progress=not args.quiet, ir=args.ir or bool(getattr(config, "ir", False)), live_check=live)
@@ -114,9 +125,67 @@ def _record(args) -> int:
                       "dropped_by_host": res.dropped_by_host, "missing_per_camera": res.missing,
                       "seconds": round(res.seconds, 2), "spool_mb_per_s": round(res.spool_mb_per_s, 1),
                       "stop_reason": res.stop_reason,
-                      **({"calibration_check": res.live_check.summary()} if res.live_check is not None else {})},
+                      **({"calibration_check": res.live_check.summary()}
+                         if getattr(res.live_check, "summary", None) is not None else {}),
+                      **({"preview": preview["live"].summary()} if preview and preview.get("live") else {})},
                      indent=1))
+    if preview is not None:
+        preview["server"].close()
     return 0
+
+
+def _preview_poses(args) -> dict:
+    """world→camera per camera for the preview: the calibration named, or a sim source's own."""
+    import numpy as np
+    cal = args.check_calibration or args.preview_calibration
+    if cal:
+        from calibrate.compare import load_calibration
+        return {c["name"]: np.asarray(c["world_to_camera"], float) for c in load_calibration(cal)["cameras"]}
+    if args.rig == "sim" and args.source:
+        from .session import open_session
+        s = open_session(args.source)
+        return {c: s.cameras[c].world_to_camera for c in s.camera_names if s.cameras[c].world_to_camera is not None}
+    return {}
+
+
+def _with_preview(args, live):
+    """The recorder's per-frameset hook extended with the live preview: its server starts now
+    (a port in use stops the command before anything is recorded); the preview itself is made
+    once the rig is open. Returns the hook and {"server", "live"}."""
+    from .preview import LivePreview, PreviewServer
+    poses = _preview_poses(args)
+    server = PreviewServer(args.preview_port, args.preview_host)
+    state = {"server": server, "live": None}
+    print(f"station-capture record: live preview at {server.url}", file=sys.stderr, flush=True)
+
+    def make(info):
+        missing = [c.name for c in info.cameras if c.name not in poses]
+        if missing:
+            print(f"station-capture record: preview: no pose for {missing} (give --preview-calibration); "
+                  "they are drawn in their own frame", file=sys.stderr, flush=True)
+        checker = live(info) if live is not None else None
+        state["live"] = LivePreview(info, server, poses)
+        return _Both(checker, state["live"])
+    return make, state
+
+
+class _Both:
+    """The calibration check and the preview behind the recorder's one hook (each offer returns
+    at once); ``summary`` is the calibration check's, as the recorder reports it."""
+
+    def __init__(self, checker, preview):
+        self.checker, self.preview = checker, preview
+        if checker is not None:
+            self.summary = checker.summary
+
+    def offer(self, fs) -> bool:
+        took = self.checker.offer(fs) if self.checker is not None else False
+        return self.preview.offer(fs) or took
+
+    def close(self) -> None:
+        if self.checker is not None:
+            self.checker.close()
+        self.preview.close()
 
 
 def _report(command: str, problems: list[str]) -> int:

@@ -9,7 +9,6 @@ replays it), which is what makes a headless screenshot of the current frame poss
 """
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -30,17 +29,10 @@ _MISSING_RGB = (220, 40, 40)
 def check_port(host: str, port: int) -> None:
     """A :class:`ViewerError` when ``port`` cannot be listened on: viser would quietly take the
     next free one and the operator's URL would show nothing (or someone else's server)."""
-    if not 0 < port < 65536:
-        raise ViewerError(f"--port {port}: must be 1–65535")
-    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    # SO_REUSEADDR lets the probe bind over a closed server's TIME_WAIT, never over a listener.
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    try:
-        s.bind((host, port))
-    except OSError as e:
-        raise ViewerError(f"port {port} on {host} is in use ({e.strerror}); pick another with --port") from None
-    finally:
-        s.close()
+    from capture.preview import port_problem
+    why = port_problem(host, port)
+    if why:
+        raise ViewerError(f"--port: {why}; pick another")
 
 
 def pose_of(world_to_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

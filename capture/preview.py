@@ -1,0 +1,252 @@
+"""The live 3D preview while recording: a low-resolution fused cloud of the newest frameset,
+served to the browser (viser) a few times a second.
+
+It must never slow the capture. The recorder (or the GUI's live tab) only *offers* framesets:
+:meth:`LivePreview.offer` returns at once, takes a frameset only when the preview is due
+(``rate_hz``) and its one-slot queue is free, and otherwise drops it — preview frames are
+dropped, never capture frames. The cloud is made on the preview's own thread from the raw
+frames (MJPEG colour decoded at 1/4 or 1/8 size, depth registered into a small undistorted
+colour camera through the unit's calibration, as finalize does at full size), so a 4-camera
+frameset costs a few milliseconds of work that mostly runs outside the GIL (OpenCV, numpy).
+
+This module uses viser directly: capture never imports the GUI.
+"""
+from __future__ import annotations
+
+import queue
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["PreviewError", "port_problem", "PreviewServer", "LivePreview", "preview_cloud", "SmallCamera",
+           "small_camera"]
+
+
+class PreviewError(ValueError):
+    """Bad preview settings (a port in use), one line."""
+
+
+def port_problem(host: str, port: int) -> str | None:
+    """Why ``port`` cannot be listened on, or None. (viser itself would quietly take the next
+    free port, and the URL the operator was given would show nothing.)"""
+    if not 0 < port < 65536:
+        return f"port {port}: must be 1–65535"
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    # SO_REUSEADDR lets the probe bind over a closed server's TIME_WAIT, never over a listener.
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        s.bind((host, port))
+    except OSError as e:
+        return f"port {port} on {host} is in use ({e.strerror})"
+    finally:
+        s.close()
+    return None
+
+
+@dataclass(frozen=True)
+class SmallCamera:
+    """What the preview needs of a unit, computed once: the depth camera's z = 1 rays at every
+    ``step``-th pixel, and the colour lens scaled to the JPEG decoded at 1/``reduce``."""
+    rays: np.ndarray
+    step: int
+    reduce: int
+    K_color: np.ndarray
+    dist_color: np.ndarray
+    size_color_px: tuple[int, int]
+
+
+def small_camera(factory, depth_step: int = 4, color_width_px: int = 240) -> SmallCamera:
+    """The preview's view of a unit: every ``depth_step``-th raw depth pixel, and colour from
+    the JPEG decoded at the largest 1/2ⁿ that is still ``color_width_px`` wide (libjpeg decodes
+    at 1/2, 1/4, 1/8 almost for free). Registering the depth into a small colour camera, as
+    finalize does, costs ~0.3 s a camera (it rasterises every raw pixel): far too slow here."""
+    from .register import depth_rays
+    c = factory.color
+    reduce = 1
+    while reduce < 8 and c.width_px // (reduce * 2) >= color_width_px:
+        reduce *= 2
+    rays, ok = depth_rays(factory.depth)
+    rays = np.where(ok[..., None], rays, np.nan)[::depth_step, ::depth_step]
+    K = c.K.copy()
+    K[:2] /= reduce
+    # Pixel centres: OpenCV's are at integer coordinates; 1/n decoding averages n×n blocks.
+    K[:2, 2] = (c.K[:2, 2] + 0.5) / reduce - 0.5
+    return SmallCamera(np.ascontiguousarray(rays, np.float32), depth_step, reduce, K, np.asarray(c.dist, np.float64),
+                       (-(-c.width_px // reduce), -(-c.height_px // reduce)))
+
+
+def preview_cloud(fs, info, poses: dict[str, np.ndarray], cameras: dict[str, SmallCamera],
+                  depth_max_m: float = 8.0) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) float32 and RGB colours (N, 3) uint8 of every camera of frameset
+    ``fs`` with colour and raw depth: each kept depth pixel back-projected through the depth
+    lens, moved to the colour camera (the unit's depth→colour), coloured where it projects
+    into the colour image (through its lens), moved to the world by the colour camera's pose."""
+    import cv2
+    from .device import DepthGeometry
+    pts, cols = [], []
+    flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+             8: cv2.IMREAD_REDUCED_COLOR_8}
+    for cam, f in fs.frames.items():
+        sc = cameras.get(cam)
+        if (sc is None or f.color is None or f.depth is None or getattr(f, "error", None)
+                or f.depth_geometry != DepthGeometry.DEPTH_CAMERA):
+            continue
+        if f.color_is_encoded:
+            img = cv2.imdecode(np.frombuffer(f.color, np.uint8), flags[sc.reduce])
+        else:
+            img = cv2.resize(np.asarray(f.color)[:, :, :3], sc.size_color_px, interpolation=cv2.INTER_AREA)
+        if img is None:
+            continue
+        z = f.depth[::sc.step, ::sc.step].astype(np.float32) * np.float32(1e-3)
+        keep = (z > 0) & (z <= depth_max_m) & np.isfinite(sc.rays[..., 0])
+        p = sc.rays[keep] * z[keep][:, None]
+        T = info.camera(cam).factory.depth_to_color
+        p = p @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+        p = p[p[:, 2] > 1e-3]
+        if not len(p):
+            continue
+        uv, _ = cv2.projectPoints(p.astype(np.float64), np.zeros(3), np.zeros(3), sc.K_color, sc.dist_color)
+        uv = np.round(uv.reshape(-1, 2)).astype(np.int64)
+        h, w = img.shape[:2]
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        p, uv = p[inside], uv[inside]
+        W = poses.get(cam, np.eye(4))
+        pts.append((p - W[:3, 3].astype(np.float32)) @ W[:3, :3].astype(np.float32))
+        cols.append(img[uv[:, 1], uv[:, 0]][:, ::-1])
+    if not pts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+    return np.concatenate(pts).astype(np.float32), np.ascontiguousarray(np.concatenate(cols))
+
+
+class PreviewServer:
+    """A viser server on ``host:port``; a :class:`PreviewError` when the port is in use."""
+
+    def __init__(self, port: int, host: str = "127.0.0.1", label: str = "station-capture: live preview"):
+        why = port_problem(host, port)
+        if why:
+            raise PreviewError(f"--preview-port: {why}; pick another")
+        import viser
+        self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+        if self.server.get_port() != port:        # taken between the probe and the bind
+            self.server.stop()
+            raise PreviewError(f"--preview-port: port {port} on {host} is in use; pick another")
+        self.host, self.port = host, port
+        self.status = self.server.gui.add_markdown("waiting for the first frameset…")
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
+
+    def close(self) -> None:
+        self.server.stop()
+
+
+@dataclass
+class PreviewStats:
+    offered: int = 0
+    sent: int = 0
+    skipped_rate: int = 0
+    skipped_busy: int = 0
+    errors: list[str] = field(default_factory=list)
+    make_ms: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        ms = sorted(self.make_ms)
+        return {"offered": self.offered, "sent": self.sent, "skipped_rate": self.skipped_rate,
+                "skipped_busy": self.skipped_busy, "errors": self.errors[:5],
+                "median_make_ms": round(ms[len(ms) // 2], 1) if ms else None}
+
+
+class LivePreview:
+    """Offer framesets with :meth:`offer` (never blocks); at most ``rate_hz`` of them become a
+    cloud of every ``depth_step``-th raw depth pixel of each camera on the preview server. ``poses``: world→camera per camera
+    (cameras without one are drawn in their own frame)."""
+
+    def __init__(self, info, server: PreviewServer, poses: dict[str, np.ndarray] | None = None, *,
+                 rate_hz: float = 4.0, depth_step: int = 4, point_size_m: float | None = None):
+        self.info = info
+        self.server = server
+        self.poses = {k: np.asarray(v, np.float64) for k, v in (poses or {}).items()}
+        self.period_s = 1.0 / rate_hz
+        self.cameras = {c.name: small_camera(c.factory, depth_step) for c in info.cameras}
+        self.stats = PreviewStats()
+        self.point_size_m = point_size_m
+        self._next_s = 0.0
+        self._q: queue.Queue = queue.Queue(maxsize=1)
+        self._thread = threading.Thread(target=self._loop, name="live-preview", daemon=True)
+        self._drawn_frustums = False
+        self._thread.start()
+
+    def offer(self, fs) -> bool:
+        """Take ``fs`` if a preview is due and the preview thread is free; True if taken."""
+        self.stats.offered += 1
+        now = time.monotonic()
+        if now < self._next_s:
+            self.stats.skipped_rate += 1
+            return False
+        try:
+            self._q.put_nowait(fs)
+        except queue.Full:
+            self.stats.skipped_busy += 1
+            return False
+        self._next_s = now + self.period_s
+        return True
+
+    def wait(self) -> None:
+        """Block until the frameset in hand is drawn (tests; the recorder never waits)."""
+        self._q.join()
+
+    def summary(self) -> dict:
+        return {"url": self.server.url, **self.stats.to_dict()}
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        self._q.put(None)
+        self._thread.join(timeout=timeout_s)
+
+    def _frustums(self) -> None:
+        import viser.transforms as vtf
+        for c in self.info.cameras:
+            col = c.factory.color
+            T = self.poses.get(c.name, np.eye(4))
+            R_wc = T[:3, :3].T
+            w, h = col.width_px, col.height_px
+            self.server.server.scene.add_camera_frustum(
+                f"/live/cameras/{c.name}", float(2 * np.arctan(h / (2 * col.K[1, 1]))), w / h, scale=0.2,
+                thickness=0.004, wxyz=vtf.SO3.from_matrix(R_wc).wxyz, position=-R_wc @ T[:3, 3])
+            self.server.server.scene.add_label(f"/live/cameras/{c.name}/label", c.name)
+
+    def _loop(self) -> None:
+        while True:
+            fs = self._q.get()
+            if fs is None:
+                self._q.task_done()
+                return
+            try:
+                t0 = time.perf_counter()
+                pts, cols = preview_cloud(fs, self.info, self.poses, self.cameras)
+                if self.point_size_m is None and len(pts) > 1:
+                    # The spacing of the kept depth pixels at the median distance, 1.5× so they overlap.
+                    c0 = self.info.cameras[0]
+                    fx_kept = c0.factory.depth.K[0, 0] / self.cameras[c0.name].step
+                    centres = np.array([-T[:3, :3].T @ T[:3, 3] for T in self.poses.values()] or [np.zeros(3)])
+                    some = pts[:: max(1, len(pts) // 500)]
+                    z = float(np.median(np.min(np.linalg.norm(some[:, None] - centres[None], axis=2), axis=1)))
+                    self.point_size_m = float(np.clip(1.5 * z / fx_kept, 0.003, 0.1))
+                scene = self.server.server.scene
+                with self.server.server.atomic():
+                    if not self._drawn_frustums:
+                        self._frustums()
+                        self._drawn_frustums = True
+                    scene.add_point_cloud("/live/cloud", pts, cols, point_size=self.point_size_m or 0.02,
+                                          point_shape="rounded", point_shading="flat")
+                    self.server.status.content = (f"**frameset {fs.index}**: {len(pts):,} points from "
+                                                  f"{len(fs.frames)} cameras; {self.stats.sent + 1} sent")
+                self.stats.sent += 1
+                self.stats.make_ms.append((time.perf_counter() - t0) * 1e3)
+            except Exception as e:          # the preview must never take the recording down with it
+                self.stats.errors.append(f"frameset {fs.index}: {type(e).__name__}: {e}")
+            finally:
+                self._q.task_done()
