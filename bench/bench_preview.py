@@ -64,7 +64,7 @@ class Drain:
         self._thread.join(timeout=5)
 
 
-def record_once(source: Path, seconds: float, preview: bool, calibration: Path | None) -> dict:
+def record_once(source: Path, seconds: float, preview: bool, calibration: Path | None, client: bool = True) -> dict:
     out = Path(tempfile.mkdtemp())
     cmd = [sys.executable, "-m", "capture", "record", "--rig", "sim", "--source", str(source),
            "--session", str(out / "rec"), "--seconds", str(seconds), "--quiet"]
@@ -74,7 +74,7 @@ def record_once(source: Path, seconds: float, preview: bool, calibration: Path |
         cmd += ["--preview-port", str(port)]
         if calibration is not None:
             cmd += ["--preview-calibration", str(calibration)]
-        drain = Drain(port)
+        drain = Drain(port) if client else None
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     finally:
@@ -85,12 +85,15 @@ def record_once(source: Path, seconds: float, preview: bool, calibration: Path |
     rep = json.loads(r.stdout[r.stdout.index("{"): r.stdout.rindex("}") + 1])
     journal = [json.loads(line) for line in (out / "rec" / "frames.jsonl").read_text().splitlines()]
     shutil.rmtree(out)
+    bad = [j["index"] for j in journal if j["status"] != "complete"]
     res = {"preview": preview, "framesets": rep["framesets"], "dropped_by_host": rep["dropped_by_host"],
+           "incomplete_at": [bad[0], bad[-1]] if bad else None,
            "incomplete": sum(1 for j in journal if j["status"] != "complete"), "spool_mb_per_s": rep["spool_mb_per_s"]}
     if preview:
         res |= {"preview_sent": rep["preview"]["sent"], "preview_median_make_ms": rep["preview"]["median_make_ms"],
                 "preview_skipped_busy": rep["preview"]["skipped_busy"], "preview_errors": rep["preview"]["errors"],
-                "client_mb": round(drain.bytes / 1e6, 1), "client_messages": drain.messages}
+                "client_mb": round(drain.bytes / 1e6, 1) if drain else None,
+                "client_messages": drain.messages if drain else None}
     return res
 
 
@@ -102,13 +105,14 @@ def main() -> int:
                    help="calibration.json placing the preview's cameras (default: the source's poses)")
     p.add_argument("--seconds", type=float, default=20)
     p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--no-client", action="store_true", help="no websocket client on the preview")
     a = p.parse_args()
     if not (a.source / "session.json").exists():
         sys.exit(f"{a.source}: no session there (run `make demo` first or pass --source)")
     runs = []
     for _ in range(a.repeat):
         for preview in (False, True):
-            runs.append(record_once(a.source, a.seconds, preview, a.calibration))
+            runs.append(record_once(a.source, a.seconds, preview, a.calibration, client=not a.no_client))
             print(json.dumps(runs[-1]), flush=True)
     print(json.dumps({"seconds": a.seconds, "source": str(a.source), "runs": runs}, indent=1))
     return 0

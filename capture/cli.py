@@ -46,6 +46,8 @@ def _parser() -> argparse.ArgumentParser:
                         "times a second) at http://HOST:PORT/; it drops preview frames, never capture frames. "
                         "Cameras are placed by --check-calibration's file, else --preview-calibration, else "
                         "(--rig sim) the source's poses")
+    r.add_argument("--preview-rate", type=float, default=2.0, metavar="HZ",
+                   help="preview clouds per second at most (default 2)")
     r.add_argument("--preview-host", default="127.0.0.1", help="address the preview listens on (default this machine)")
     r.add_argument("--preview-calibration", default=None, metavar="CALIBRATION",
                    help="calibration.json whose poses place the preview's cameras")
@@ -129,8 +131,6 @@ def _record(args) -> int:
                          if getattr(res.live_check, "summary", None) is not None else {}),
                       **({"preview": preview["live"].summary()} if preview and preview.get("live") else {})},
                      indent=1))
-    if preview is not None:
-        preview["server"].close()
     return 0
 
 
@@ -149,14 +149,17 @@ def _preview_poses(args) -> dict:
 
 
 def _with_preview(args, live):
-    """The recorder's per-frameset hook extended with the live preview: its server starts now
-    (a port in use stops the command before anything is recorded); the preview itself is made
-    once the rig is open. Returns the hook and {"server", "live"}."""
-    from .preview import LivePreview, PreviewServer
+    """The recorder's per-frameset hook extended with the live preview: a port in use stops the
+    command before anything is recorded; the preview starts once the rig is open (it needs the
+    units' lenses). Returns the hook and {"live": the preview, once made}."""
+    from .preview import LivePreview, PreviewError, port_problem
+    if not args.preview_rate > 0:
+        raise PreviewError(f"--preview-rate {args.preview_rate}: must be > 0")
+    why = port_problem(args.preview_host, args.preview_port)
+    if why:
+        raise PreviewError(f"--preview-port: {why}; pick another")
     poses = _preview_poses(args)
-    server = PreviewServer(args.preview_port, args.preview_host)
-    state = {"server": server, "live": None}
-    print(f"station-capture record: live preview at {server.url}", file=sys.stderr, flush=True)
+    state = {"live": None}
 
     def make(info):
         missing = [c.name for c in info.cameras if c.name not in poses]
@@ -164,7 +167,9 @@ def _with_preview(args, live):
             print(f"station-capture record: preview: no pose for {missing} (give --preview-calibration); "
                   "they are drawn in their own frame", file=sys.stderr, flush=True)
         checker = live(info) if live is not None else None
-        state["live"] = LivePreview(info, server, poses)
+        state["live"] = LivePreview(info, args.preview_port, poses, host=args.preview_host,
+                                    rate_hz=args.preview_rate)
+        print(f"station-capture record: live preview at {state['live'].url}", file=sys.stderr, flush=True)
         return _Both(checker, state["live"])
     return make, state
 

@@ -3,26 +3,23 @@ served to the browser (viser) a few times a second.
 
 It must never slow the capture. The recorder (or the GUI's live tab) only *offers* framesets:
 :meth:`LivePreview.offer` returns at once, takes a frameset only when the preview is due
-(``rate_hz``) and its one-slot queue is free, and otherwise drops it — preview frames are
-dropped, never capture frames. The cloud is made on the preview's own thread from the raw
-frames (MJPEG colour decoded at 1/4 or 1/8 size, depth registered into a small undistorted
-colour camera through the unit's calibration, as finalize does at full size), so a 4-camera
-frameset costs a few milliseconds of work that mostly runs outside the GIL (OpenCV, numpy).
+(``rate_hz``) and the preview is free, and otherwise drops it — preview frames are dropped,
+never capture frames. The cloud is made in a child process at low priority from the raw frames
+(MJPEG colour decoded at 1/8 size, every 4th raw depth pixel back-projected through the unit's
+depth lens and depth→colour, as finalize does at full size).
 
 This module uses viser directly: capture never imports the GUI.
 """
 from __future__ import annotations
 
-import queue
 import socket
-import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PreviewError", "port_problem", "PreviewServer", "LivePreview", "preview_cloud", "SmallCamera",
-           "small_camera"]
+__all__ = ["PreviewError", "port_problem", "PreviewServer", "LivePreview", "preview_cloud", "preview_frames",
+           "PreviewFrame", "SmallCamera", "small_camera"]
 
 
 class PreviewError(ValueError):
@@ -78,29 +75,48 @@ def small_camera(factory, depth_step: int = 4, color_width_px: int = 240) -> Sma
                        (-(-c.width_px // reduce), -(-c.height_px // reduce)))
 
 
-def preview_cloud(fs, info, poses: dict[str, np.ndarray], cameras: dict[str, SmallCamera],
-                  depth_max_m: float = 8.0) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) float32 and RGB colours (N, 3) uint8 of every camera of frameset
-    ``fs`` with colour and raw depth: each kept depth pixel back-projected through the depth
-    lens, moved to the colour camera (the unit's depth→colour), coloured where it projects
-    into the colour image (through its lens), moved to the world by the colour camera's pose."""
-    import cv2
+@dataclass
+class PreviewFrame:
+    """What the preview takes of a camera-frame: the colour as delivered (MJPEG bytes or BGR)
+    and every ``step``-th raw depth pixel (a small copy: the recorder's frames are not held)."""
+    color: bytes | np.ndarray
+    depth: np.ndarray
+
+
+def preview_frames(fs, step: int) -> dict[str, PreviewFrame]:
+    """The cameras of frameset ``fs`` the preview can use (colour and raw depth), reduced."""
     from .device import DepthGeometry
+    out = {}
+    for cam, f in fs.frames.items():
+        if (f.color is None or f.depth is None or getattr(f, "error", None)
+                or f.depth_geometry != DepthGeometry.DEPTH_CAMERA):
+            continue
+        color = bytes(f.color) if f.color_is_encoded else np.asarray(f.color)
+        out[cam] = PreviewFrame(color, np.ascontiguousarray(f.depth[::step, ::step]))
+    return out
+
+
+def preview_cloud(frames: dict[str, PreviewFrame], info, poses: dict[str, np.ndarray],
+                  cameras: dict[str, SmallCamera], depth_max_m: float = 8.0) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) float32 and RGB colours (N, 3) uint8 of ``frames``
+    (:func:`preview_frames`): each kept depth pixel back-projected through the depth lens,
+    moved to the colour camera (the unit's depth→colour), coloured where it projects into the
+    colour image (through its lens), moved to the world by the colour camera's pose."""
+    import cv2
     pts, cols = [], []
     flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
              8: cv2.IMREAD_REDUCED_COLOR_8}
-    for cam, f in fs.frames.items():
+    for cam, f in frames.items():
         sc = cameras.get(cam)
-        if (sc is None or f.color is None or f.depth is None or getattr(f, "error", None)
-                or f.depth_geometry != DepthGeometry.DEPTH_CAMERA):
+        if sc is None:
             continue
-        if f.color_is_encoded:
+        if isinstance(f.color, (bytes, bytearray)):
             img = cv2.imdecode(np.frombuffer(f.color, np.uint8), flags[sc.reduce])
         else:
             img = cv2.resize(np.asarray(f.color)[:, :, :3], sc.size_color_px, interpolation=cv2.INTER_AREA)
-        if img is None:
+        if img is None or f.depth.shape != sc.rays.shape[:2]:
             continue
-        z = f.depth[::sc.step, ::sc.step].astype(np.float32) * np.float32(1e-3)
+        z = f.depth.astype(np.float32) * np.float32(1e-3)
         keep = (z > 0) & (z <= depth_max_m) & np.isfinite(sc.rays[..., 0])
         p = sc.rays[keep] * z[keep][:, None]
         T = info.camera(cam).factory.depth_to_color
@@ -144,67 +160,139 @@ class PreviewServer:
         self.server.stop()
 
 
-@dataclass
-class PreviewStats:
-    offered: int = 0
-    sent: int = 0
-    skipped_rate: int = 0
-    skipped_busy: int = 0
-    errors: list[str] = field(default_factory=list)
-    make_ms: list[float] = field(default_factory=list)
-
-    def to_dict(self) -> dict:
-        ms = sorted(self.make_ms)
-        return {"offered": self.offered, "sent": self.sent, "skipped_rate": self.skipped_rate,
-                "skipped_busy": self.skipped_busy, "errors": self.errors[:5],
-                "median_make_ms": round(ms[len(ms) // 2], 1) if ms else None}
-
-
 class LivePreview:
     """Offer framesets with :meth:`offer` (never blocks); at most ``rate_hz`` of them become a
-    cloud of every ``depth_step``-th raw depth pixel of each camera on the preview server. ``poses``: world→camera per camera
-    (cameras without one are drawn in their own frame)."""
+    cloud of every ``depth_step``-th raw depth pixel of each camera, served at
+    ``http://host:port/``. ``poses``: world→camera per camera (cameras without one are drawn in
+    their own frame).
 
-    def __init__(self, info, server: PreviewServer, poses: dict[str, np.ndarray] | None = None, *,
-                 rate_hz: float = 4.0, depth_step: int = 4, point_size_m: float | None = None):
-        self.info = info
-        self.server = server
-        self.poses = {k: np.asarray(v, np.float64) for k, v in (poses or {}).items()}
+    The cloud is made and served by a child process at lower CPU priority (``nice`` +10): on
+    the preview's own thread the recorder lost 83 of 600 framesets to it on this 2-core machine
+    (GIL and CPU), in a child none (docs/benchmarks.md, "Live preview"). The recorder's side is
+    a rate check, a copy of every 4th depth pixel and a put into a one-slot queue.
+    """
+
+    def __init__(self, info, port: int, poses: dict[str, np.ndarray] | None = None, *, host: str = "127.0.0.1",
+                 rate_hz: float = 2.0, depth_step: int = 8, start_timeout_s: float = 60.0):
+        import multiprocessing as mp
+        why = port_problem(host, port)
+        if why:
+            raise PreviewError(f"--preview-port: {why}; pick another")
+        self.host, self.port = host, port
         self.period_s = 1.0 / rate_hz
-        self.cameras = {c.name: small_camera(c.factory, depth_step) for c in info.cameras}
-        self.stats = PreviewStats()
-        self.point_size_m = point_size_m
+        self.depth_step = depth_step
+        self.offered = self.taken = self.skipped_rate = self.skipped_busy = 0
         self._next_s = 0.0
-        self._q: queue.Queue = queue.Queue(maxsize=1)
-        self._thread = threading.Thread(target=self._loop, name="live-preview", daemon=True)
-        self._drawn_frustums = False
-        self._thread.start()
+        ctx = mp.get_context("spawn")
+        self._q = ctx.Queue(maxsize=1)
+        self._done = ctx.Value("i", 0)
+        self._result, child_end = ctx.Pipe(duplex=False)
+        poses = {k: np.asarray(v, np.float64) for k, v in (poses or {}).items()}
+        self._proc = ctx.Process(target=_child, args=(self._q, child_end, self._done, info, poses, host, port,
+                                                      depth_step), name="live-preview", daemon=True)
+        self._proc.start()
+        child_end.close()
+        if not self._result.poll(start_timeout_s):
+            self._proc.kill()
+            raise PreviewError(f"--preview-port: the preview did not start in {start_timeout_s:g} s")
+        started = self._result.recv()
+        if started != "ok":
+            self._proc.join(timeout=5)
+            raise PreviewError(str(started))
+        self._final: dict | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
 
     def offer(self, fs) -> bool:
-        """Take ``fs`` if a preview is due and the preview thread is free; True if taken."""
-        self.stats.offered += 1
+        """Take ``fs`` if a preview is due and the preview is free; True if taken."""
+        import queue
+        self.offered += 1
         now = time.monotonic()
         if now < self._next_s:
-            self.stats.skipped_rate += 1
+            self.skipped_rate += 1
+            return False
+        if self.taken - self._done.value > 0:        # the child has not finished the last one
+            self.skipped_busy += 1
             return False
         try:
-            self._q.put_nowait(fs)
+            self._q.put_nowait((fs.index, preview_frames(fs, self.depth_step)))
         except queue.Full:
-            self.stats.skipped_busy += 1
+            self.skipped_busy += 1
             return False
+        self.taken += 1
         self._next_s = now + self.period_s
         return True
 
-    def wait(self) -> None:
-        """Block until the frameset in hand is drawn (tests; the recorder never waits)."""
-        self._q.join()
+    def wait(self, timeout_s: float = 60.0) -> None:
+        """Until every frameset taken is drawn (tests; the recorder never waits)."""
+        t0 = time.monotonic()
+        while self._done.value < self.taken and time.monotonic() - t0 < timeout_s and self._proc.is_alive():
+            time.sleep(0.01)
 
     def summary(self) -> dict:
-        return {"url": self.server.url, **self.stats.to_dict()}
+        child = self._final or {}
+        return {"url": self.url, "offered": self.offered, "sent": child.get("sent", self._done.value),
+                "skipped_rate": self.skipped_rate, "skipped_busy": self.skipped_busy,
+                "errors": child.get("errors", []), "median_make_ms": child.get("median_make_ms")}
 
     def close(self, timeout_s: float = 10.0) -> None:
-        self._q.put(None)
-        self._thread.join(timeout=timeout_s)
+        if self._final is not None:
+            return
+        try:
+            self._q.put(None, timeout=timeout_s)
+            if self._result.poll(timeout_s):
+                self._final = self._result.recv()
+        except (OSError, EOFError, ValueError):
+            pass
+        self._final = self._final or {}
+        self._proc.join(timeout=timeout_s)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join()
+        self._q.close()
+        self._q.join_thread()
+        self._result.close()
+
+
+def _child(q, result, done, info, poses, host, port, depth_step) -> None:
+    """The preview process: serve, then turn each frameset it is given into the cloud."""
+    import os
+    os.nice(10)
+    try:
+        server = PreviewServer(port, host)
+        cameras = {c.name: small_camera(c.factory, depth_step) for c in info.cameras}
+    except Exception as e:
+        result.send(str(e) if isinstance(e, PreviewError) else f"--preview-port: {type(e).__name__}: {e}")
+        return
+    result.send("ok")
+    view = _PreviewScene(server, info, poses, cameras)
+    errors, make_ms = [], []
+    while True:
+        item = q.get()
+        if item is None:
+            break
+        index, frames = item
+        try:
+            t0 = time.perf_counter()
+            view.draw(index, frames)
+            make_ms.append((time.perf_counter() - t0) * 1e3)
+        except Exception as e:          # the preview must never take the recording down with it
+            errors.append(f"frameset {index}: {type(e).__name__}: {e}")
+        with done.get_lock():
+            done.value += 1
+    ms = sorted(make_ms)
+    result.send({"sent": len(make_ms), "errors": errors[:5], "median_make_ms": round(ms[len(ms) // 2], 1) if ms else None})
+    server.close()
+
+
+class _PreviewScene:
+    def __init__(self, server: PreviewServer, info, poses, cameras):
+        self.server, self.info, self.poses, self.cameras = server, info, poses, cameras
+        self.point_size_m: float | None = None
+        self.sent = 0
+        self._frustums()
 
     def _frustums(self) -> None:
         import viser.transforms as vtf
@@ -212,41 +300,25 @@ class LivePreview:
             col = c.factory.color
             T = self.poses.get(c.name, np.eye(4))
             R_wc = T[:3, :3].T
-            w, h = col.width_px, col.height_px
             self.server.server.scene.add_camera_frustum(
-                f"/live/cameras/{c.name}", float(2 * np.arctan(h / (2 * col.K[1, 1]))), w / h, scale=0.2,
-                thickness=0.004, wxyz=vtf.SO3.from_matrix(R_wc).wxyz, position=-R_wc @ T[:3, 3])
+                f"/live/cameras/{c.name}", float(2 * np.arctan(col.height_px / (2 * col.K[1, 1]))),
+                col.width_px / col.height_px, scale=0.2, thickness=0.004, wxyz=vtf.SO3.from_matrix(R_wc).wxyz,
+                position=-R_wc @ T[:3, 3])
             self.server.server.scene.add_label(f"/live/cameras/{c.name}/label", c.name)
 
-    def _loop(self) -> None:
-        while True:
-            fs = self._q.get()
-            if fs is None:
-                self._q.task_done()
-                return
-            try:
-                t0 = time.perf_counter()
-                pts, cols = preview_cloud(fs, self.info, self.poses, self.cameras)
-                if self.point_size_m is None and len(pts) > 1:
-                    # The spacing of the kept depth pixels at the median distance, 1.5× so they overlap.
-                    c0 = self.info.cameras[0]
-                    fx_kept = c0.factory.depth.K[0, 0] / self.cameras[c0.name].step
-                    centres = np.array([-T[:3, :3].T @ T[:3, 3] for T in self.poses.values()] or [np.zeros(3)])
-                    some = pts[:: max(1, len(pts) // 500)]
-                    z = float(np.median(np.min(np.linalg.norm(some[:, None] - centres[None], axis=2), axis=1)))
-                    self.point_size_m = float(np.clip(1.5 * z / fx_kept, 0.003, 0.1))
-                scene = self.server.server.scene
-                with self.server.server.atomic():
-                    if not self._drawn_frustums:
-                        self._frustums()
-                        self._drawn_frustums = True
-                    scene.add_point_cloud("/live/cloud", pts, cols, point_size=self.point_size_m or 0.02,
-                                          point_shape="rounded", point_shading="flat")
-                    self.server.status.content = (f"**frameset {fs.index}**: {len(pts):,} points from "
-                                                  f"{len(fs.frames)} cameras; {self.stats.sent + 1} sent")
-                self.stats.sent += 1
-                self.stats.make_ms.append((time.perf_counter() - t0) * 1e3)
-            except Exception as e:          # the preview must never take the recording down with it
-                self.stats.errors.append(f"frameset {fs.index}: {type(e).__name__}: {e}")
-            finally:
-                self._q.task_done()
+    def draw(self, index: int, frames: dict) -> None:
+        pts, cols = preview_cloud(frames, self.info, self.poses, self.cameras)
+        if self.point_size_m is None and len(pts) > 1:
+            # The spacing of the kept depth pixels at the median distance, 1.5× so they overlap.
+            c0 = self.info.cameras[0]
+            fx_kept = c0.factory.depth.K[0, 0] / self.cameras[c0.name].step
+            centres = np.array([-T[:3, :3].T @ T[:3, 3] for T in self.poses.values()] or [np.zeros(3)])
+            some = pts[:: max(1, len(pts) // 500)]
+            z = float(np.median(np.min(np.linalg.norm(some[:, None] - centres[None], axis=2), axis=1)))
+            self.point_size_m = float(np.clip(1.5 * z / fx_kept, 0.003, 0.1))
+        self.sent += 1
+        with self.server.server.atomic():
+            self.server.server.scene.add_point_cloud("/live/cloud", pts, cols, point_size=self.point_size_m or 0.02,
+                                                     point_shape="rounded", point_shading="flat")
+            self.server.status.content = (f"**frameset {index}**: {len(pts):,} points from {len(frames)} cameras; "
+                                          f"{self.sent} drawn")

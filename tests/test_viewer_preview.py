@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 
 from capture.cli import main as capture_main
 from capture.device import CameraFrame, DepthGeometry, FrameSet
-from capture.preview import LivePreview, PreviewError, PreviewServer, preview_cloud, small_camera
+from capture.preview import LivePreview, PreviewError, PreviewServer, preview_cloud, preview_frames, small_camera
 from capture.session import open_session
 from process.ptcl import backproject
 from process.scene import View
@@ -48,8 +48,8 @@ def test_preview_cloud_lies_on_the_finalized_surface_with_its_colours(small_sim)
     K = s.rgbd_intrinsics()
     for cam in s.camera_names:
         # Identity pose: the preview's points in the colour camera, as finalize's registered depth.
-        one = FrameSet(0, {cam: fs.frames[cam]})
-        pts, cols = preview_cloud(one, s.rig, {}, {cam: small_camera(s.rig.camera(cam).factory)})
+        one = preview_frames(FrameSet(0, {cam: fs.frames[cam]}), 4)
+        pts, cols = preview_cloud(one, s.rig, {}, {cam: small_camera(s.rig.camera(cam).factory, 4)})
         view = View(cam, 1, s.read_rgb(cam, 1), s.read_depth(cam, 1), K[cam], np.eye(4))
         ref, ref_bgr = backproject(view)
         # Every 4th raw depth pixel each way, less those outside the colour camera's view.
@@ -66,18 +66,18 @@ def test_preview_cloud_lies_on_the_finalized_surface_with_its_colours(small_sim)
 def test_preview_takes_framesets_only_when_due_and_draws_them(small_sim):
     s = open_session(small_sim)
     poses = {c: np.eye(4) for c in s.camera_names}
-    server = PreviewServer(_free_port())
+    port = _free_port()
+    p = LivePreview(s.rig, port, poses, rate_hz=0.001)
     try:
-        p = LivePreview(s.rig, server, poses, rate_hz=0.001)
         fs = _frameset(s)
         assert p.offer(fs) is True
         assert p.offer(fs) is False          # not due again for 1000 s
         p.wait()
-        p.close()
-        assert p.stats.sent == 1 and p.stats.skipped_rate == 1 and p.stats.errors == []
-        assert p.summary()["url"] == server.url
     finally:
-        server.close()
+        p.close()
+    rep = p.summary()
+    assert rep["sent"] == 1 and rep["skipped_rate"] == 1 and rep["errors"] == [] and rep["offered"] == 2
+    assert rep["url"] == f"http://127.0.0.1:{port}/"
 
 
 def test_record_with_preview_records_every_frameset(small_sim, tmp_path, capsys):
