@@ -14,7 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from PyQt6.QtCore import QTimer
-from PyQt6.QtWidgets import QApplication, QHBoxLayout, QMainWindow, QTabWidget, QWidget
+from PyQt6.QtWidgets import (QApplication, QCheckBox, QGroupBox, QHBoxLayout, QLabel, QMainWindow, QSpinBox,
+                             QTabWidget, QVBoxLayout, QWidget)
 
 from capture.device import Rig
 
@@ -64,6 +65,8 @@ class GuiConfig:
         Processes for finalize (default every core).
     refresh_ms : int
         How often the window polls the rig's state and redraws, ms.
+    preview_port : int
+        The port the live tab's 3D preview is offered on (the operator turns it on).
     """
     rig: str = "sim"
     source: Path | None = None
@@ -76,6 +79,7 @@ class GuiConfig:
     previous_calibration: Path | None = None
     finalize_workers: int | None = None
     refresh_ms: int = 100
+    preview_port: int = 8081
 
     @property
     def board_spec(self) -> str:
@@ -124,7 +128,12 @@ class MainWindow(QMainWindow):
         self.record_panel = RecordPanel(self.session_root)
         self.record_panel.setMaximumWidth(460)
         ll.addWidget(self.previews, 1)
-        ll.addWidget(self.record_panel)
+        side = QVBoxLayout()
+        side.addWidget(self.record_panel, 1)
+        side.addWidget(self._preview_box())
+        ll.addLayout(side)
+        self.preview = None
+        self._preview_seq = -1
         self.calibration = CalibrationPanel(self.feed, config.board_spec, self.session_root / "calibrations",
                                             previous=config.previous_calibration,
                                             set_ir=getattr(self.rig, "set_ir", None))
@@ -145,6 +154,56 @@ class MainWindow(QMainWindow):
         self.timer = QTimer(self)
         self.timer.timeout.connect(self.tick)
         self.timer.start(config.refresh_ms)
+
+    def _preview_box(self) -> QGroupBox:
+        box = QGroupBox("3D preview in the browser")
+        lay = QHBoxLayout(box)
+        self.preview_check = QCheckBox("serve on port")
+        self.preview_port = QSpinBox()
+        self.preview_port.setRange(1, 65535)
+        self.preview_port.setValue(self.config.preview_port)
+        self.preview_label = QLabel("")
+        self.preview_label.setOpenExternalLinks(True)
+        self.preview_label.setWordWrap(True)
+        self.preview_check.toggled.connect(lambda on: self.start_preview() if on else self.stop_preview())
+        lay.addWidget(self.preview_check)
+        lay.addWidget(self.preview_port)
+        lay.addWidget(self.preview_label, 1)
+        box.setMaximumWidth(460)
+        return box
+
+    def start_preview(self, port: int | None = None):
+        """The live 3D preview (:class:`capture.preview.LivePreview`, a child process) of the
+        newest frameset, placed by the calibration in use; a port in use is said in the box."""
+        import numpy as np
+        from capture.preview import LivePreview, PreviewError
+        self.stop_preview()
+        port = port or self.preview_port.value()
+        poses = {}
+        cal = self._calibration_in_use()
+        if cal is not None:
+            from calibrate.compare import load_calibration
+            try:
+                poses = {c["name"]: np.asarray(c["world_to_camera"], float) for c in load_calibration(cal)["cameras"]}
+            except (OSError, ValueError) as e:
+                self.preview_label.setText(f"{cal}: {e}; cameras drawn in their own frames")
+        try:
+            self.preview = LivePreview(self.feed.info, port, poses)
+        except PreviewError as e:
+            self.preview_label.setText(str(e))
+            self.preview_check.blockSignals(True)
+            self.preview_check.setChecked(False)
+            self.preview_check.blockSignals(False)
+            return None
+        self.preview_label.setText(f'<a href="{self.preview.url}">{self.preview.url}</a>'
+                                   + ("" if poses else " (no calibration yet: each camera in its own frame)"))
+        return self.preview
+
+    def stop_preview(self) -> None:
+        if self.preview is not None:
+            self.preview.close()
+            self.preview = None
+            self.preview_label.setText("")
 
     # ---- tabs -------------------------------------------------------------------------------
 
@@ -207,6 +266,13 @@ class MainWindow(QMainWindow):
     def tick(self) -> None:
         now = time.monotonic()
         tab = self.current_tab()
+        if self.preview is not None:
+            # Whatever the tab, streaming or recording: offer() returns at once and takes only
+            # what the preview has time for.
+            seq, fs, _ = self.feed.snapshot()
+            if fs is not None and seq != self._preview_seq:
+                self._preview_seq = seq
+                self.preview.offer(fs)
         if tab == "live":
             seq, fs, stats = self.feed.snapshot()
             self.previews.update_from(seq, fs, stats, now_s=now)
@@ -245,6 +311,8 @@ class MainWindow(QMainWindow):
         self.rig.close()
         self.calibration.shutdown()
         self.lights.close_port()
+        self.stop_preview()
+        self.browser.close_viewer()
 
     def closeEvent(self, event) -> None:
         self.shutdown()

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import cv2
-from PyQt6.QtCore import Qt
+from PyQt6.QtCore import Qt, QTimer
 from PyQt6.QtWidgets import (QCheckBox, QFileDialog, QGridLayout, QGroupBox, QHBoxLayout, QLabel,
                              QLineEdit, QListWidget, QPlainTextEdit, QPushButton, QRadioButton,
                              QSlider, QSplitter, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
@@ -77,6 +77,17 @@ class SessionBrowser(QWidget):
         opener.addWidget(self.path_edit, 1)
         opener.addWidget(open_button)
         opener.addWidget(pick_button)
+        self.view_button = QPushButton("Open in 3D viewer")
+        self.view_button.setToolTip("station-view: the cameras, the frame's cloud/mesh/splats, pose variants and "
+                                    "a timeline, in the web browser")
+        self.view_button.setEnabled(False)
+        self.view_button.clicked.connect(self.open_in_viewer)
+        opener.addWidget(self.view_button)
+        self.viewer_label = QLabel("")
+        self.viewer_label.setOpenExternalLinks(True)
+        self.viewer = None
+        self.open_browser = True
+        """Open the viewer's URL in the desktop's web browser (tests turn it off)."""
         self.summary_label = QLabel("No session open.")
         self.summary_label.setWordWrap(True)
 
@@ -123,6 +134,7 @@ class SessionBrowser(QWidget):
         right = QVBoxLayout()
         right.addLayout(opener)
         right.addWidget(self.summary_label)
+        right.addWidget(self.viewer_label)
         right.addWidget(frames_box)
         lower = QSplitter(Qt.Orientation.Horizontal)
         lower.addWidget(journal_box)
@@ -159,6 +171,7 @@ class SessionBrowser(QWidget):
             return False
         self.session = s
         self.journal = journal
+        self.view_button.setEnabled(bool(s.frame_numbers))
         self.path_edit.setText(str(path))
         self.from_spool = not s.frame_numbers and s.has_spool
         if self.from_spool:
@@ -193,6 +206,38 @@ class SessionBrowser(QWidget):
         self._fill_journal()
         self._fill_calibration()
         return True
+
+    def open_in_viewer(self) -> None:
+        """The open session in ``station-view`` (a child process on a free port), at the frame
+        shown here; its URL goes in the label and to the web browser once it serves."""
+        from .viewer.launch import ViewerProcess
+        self.close_viewer()
+        if self.session is None:
+            return
+        self.viewer = ViewerProcess([self.session.root])
+        self.viewer_label.setText(f"starting the 3D viewer on port {self.viewer.port}…")
+        self._poll_viewer()
+
+    def _poll_viewer(self) -> None:
+        v = self.viewer
+        if v is None:
+            return
+        if not v.ready.is_set():
+            QTimer.singleShot(200, self._poll_viewer)
+            return
+        if v.url is None:
+            self.viewer_label.setText(f"The 3D viewer did not start: {v.error}")
+            return
+        self.viewer_label.setText(f'3D viewer: <a href="{v.url}">{v.url}</a>')
+        if self.open_browser:
+            import webbrowser
+            webbrowser.open(v.url)
+
+    def close_viewer(self) -> None:
+        if self.viewer is not None:
+            self.viewer.stop()
+            self.viewer = None
+            self.viewer_label.setText("")
 
     def _slider_moved(self, i: int) -> None:
         if 0 <= i < len(self.frames):

@@ -105,3 +105,88 @@ def test_record_preview_port_in_use_is_one_line_and_records_nothing(small_sim, t
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"port {port}" in err[0] and "in use" in err[0]
     assert not rec.exists()
+
+
+@pytest.fixture(scope="module")
+def posed_sim(small_sim, tmp_path_factory):
+    """``small_sim`` with its cameras' true poses in its own camera_pose/ (as a calibrated
+    session has them), so the viewer can place them."""
+    import shutil
+    root = tmp_path_factory.mktemp("posed") / "sim"
+    shutil.copytree(small_sim, root)
+    shutil.copytree(root / "ground_truth" / "camera_pose", root / "camera_pose")
+    return root
+
+
+@pytest.fixture
+def window(small_sim, tmp_path):
+    import os
+    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    from PyQt6.QtWidgets import QApplication
+    from gui.app import GuiConfig, MainWindow, make_rig
+    app = QApplication.instance() or QApplication(["test-viewer"])
+    config = GuiConfig(rig="sim", source=small_sim, session_root=tmp_path / "sessions", tab="sessions")
+    rig = make_rig(config)
+    rig.open()
+    w = MainWindow(config, rig)
+    yield app, w
+    w.shutdown()
+
+
+def _pump(app, pred, timeout_s: float, what: str) -> None:
+    import time
+    t0 = time.monotonic()
+    while not pred():
+        if time.monotonic() - t0 > timeout_s:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        app.processEvents()
+        time.sleep(0.02)
+
+
+def test_gui_live_tab_streams_the_preview(window):
+    app, w = window
+    port = _free_port()
+    p = w.start_preview(port)
+    assert p is not None and w.preview_label.text().count(f":{port}/") >= 1
+    _pump(app, lambda: (w.tick(), p._done.value >= 1)[1], 60, "the first preview cloud")
+    w.stop_preview()
+    assert p.summary()["sent"] >= 1 and p.summary()["errors"] == []
+
+
+def test_gui_live_tab_preview_port_in_use_is_said(window):
+    app, w = window
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.listen()
+        port = sock.getsockname()[1]
+        assert w.start_preview(port) is None
+    assert f"port {port}" in w.preview_label.text() and "in use" in w.preview_label.text()
+    assert not w.preview_check.isChecked()
+
+
+def test_session_browser_opens_the_session_in_the_viewer(window, posed_sim):
+    import urllib.request
+    app, w = window
+    b = w.browser
+    b.open_browser = False
+    assert b.open(posed_sim) and b.view_button.isEnabled()
+    b.open_in_viewer()
+    _pump(app, lambda: b.viewer.ready.is_set() and "3D viewer:" in b.viewer_label.text(), 90, "the viewer to serve")
+    url = b.viewer.url
+    assert url == f"http://127.0.0.1:{b.viewer.port}/"
+    with urllib.request.urlopen(url, timeout=10) as r:
+        assert r.status == 200 and b"<html" in r.read().lower()
+    proc = b.viewer.proc
+    b.close_viewer()
+    assert proc.poll() is not None and b.viewer_label.text() == ""
+
+
+def test_session_browser_says_why_the_viewer_did_not_start(window, small_sim):
+    app, w = window
+    b = w.browser
+    b.open_browser = False
+    assert b.open(small_sim)               # no poses: the viewer refuses, with why
+    b.open_in_viewer()
+    _pump(app, lambda: b.viewer.ready.is_set() and "did not start" in b.viewer_label.text(), 90, "the viewer's error")
+    assert "world_to_camera" in b.viewer_label.text()
+    b.close_viewer()
