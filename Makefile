@@ -6,9 +6,9 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo_out
 
-.PHONY: setup demo test test-all bench clean
+.PHONY: setup demo test test-all bench clean syslibs browser
 
-setup: $(STAMP) syslibs
+setup: $(STAMP) syslibs browser
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,19 @@ syslibs:
 	      || { echo "could not install libusb-1.0-0; run: sudo apt-get install -y libusb-1.0-0"; exit 1; }; \
 	  else \
 	    echo "open3d needs libusb-1.0; run: sudo apt-get install -y libusb-1.0-0"; exit 1; \
+	  fi; \
+	fi
+
+# The viewer's browser test renders in headless Chromium (Debian's chromium package); install
+# it when we can, else say how. Never fails: without it that test is skipped with the reason.
+browser:
+	@if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing chromium (the viewer's browser test needs it)"; \
+	    (apt-get install -y -q chromium >/dev/null 2>&1 || (apt-get update -q >/dev/null && apt-get install -y -q chromium >/dev/null)) \
+	      || echo "could not install chromium; the browser test will be skipped (run: sudo apt-get install -y chromium)"; \
+	  else \
+	    echo "no chromium: the viewer's browser test will be skipped (run: sudo apt-get install -y chromium)"; \
 	  fi; \
 	fi
 

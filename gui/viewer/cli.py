@@ -35,6 +35,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="calibration.json whose poses place the cameras (default: what PATH records)")
     p.add_argument("--camera-pose", default=None, metavar="DIR",
                    help="a camera_pose folder for the poses (published scenes keep it beside the scenes)")
+    p.add_argument("--show-views", default=None, metavar="SET",
+                   help="draw a pose variant set's frustums from the start (original, shifted, interpolated, random)")
     p.add_argument("--play", action="store_true", help="start playing")
     p.add_argument("--control", choices=["stdin"], default=None,
                    help="also take commands on stdin, one a line: 'frame N', 'step [K]', 'play', 'pause', 'quit'; "
@@ -56,7 +58,7 @@ def _view(args: argparse.Namespace) -> int:
         raise ViewerError(f"{args.paths[0]}: {e}") from None
     kind = args.kind or "ptcl"
     viewer = Viewer(target, kind=kind, host=args.host, port=args.port, point_budget=args.point_budget,
-                    look_through=args.look_through)
+                    look_through=args.look_through, show_views=args.show_views)
     if args.look_through is not None:
         viewer._named_pose(args.look_through)       # a bad name is an error before anything starts
     viewer.start()
@@ -91,11 +93,9 @@ def _control(viewer, done: threading.Event) -> None:
                 c = viewer.show_index(viewer.timeline.frames.index(int(words[1])))
             elif words[0] == "step":
                 c = viewer.step(int(words[1]) if len(words) > 1 else 1)
-            elif words[0] == "play":
-                viewer.toggle_play() if not viewer.timeline.playing else None
-                c = viewer.shown.content
-            elif words[0] == "pause":
-                viewer.timeline.pause()
+            elif words[0] in ("play", "pause"):
+                if viewer.timeline.playing != (words[0] == "play"):
+                    viewer.toggle_play()
                 c = viewer.shown.content
             else:
                 print(f"error: unknown command {words[0]!r}", flush=True)

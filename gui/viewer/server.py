@@ -70,7 +70,7 @@ class Viewer:
 
     def __init__(self, target: Target, *, kind: str = "ptcl", host: str = "127.0.0.1", port: int = 8080,
                  point_budget: int = DEFAULT_POINT_BUDGET, look_through: str | None = None,
-                 on_shown=None):
+                 show_views: str | None = None, on_shown=None):
         if kind not in target.kinds:
             raise ViewerError(f"--kind {kind}: not available ({', '.join(target.kinds)})")
         self.target = target
@@ -78,6 +78,10 @@ class Viewer:
         self.host, self.port = host, port
         self.point_budget = point_budget
         self.look_through = look_through
+        if show_views is not None and show_views not in target.variants:
+            raise ViewerError(f"--show-views {show_views}: no such pose set here "
+                              f"(have {', '.join(target.variants) or 'none: run station-process run … --outputs views'})")
+        self.show_views = show_views
         self.on_shown = on_shown
         self.timeline = Timeline(list(target.frames), target.fps)
         self.missing = scan_missing(target, kind)
@@ -122,6 +126,10 @@ class Viewer:
             self.hidden_camera = self.look_through
         self._gui()
         self._static()
+        if self.show_views is not None:
+            self.g_set.value = self.show_views
+            self.g_show_set.value = True
+            self._set_changed()
         first = self.show_index(0)
         self._initial_camera(first)
         self._player = threading.Thread(target=self._play_loop, name="viewer-play", daemon=True)
@@ -147,8 +155,11 @@ class Viewer:
         centres = np.array(list(self._centres.values()))
         middle = (np.median(first.points, 0) if first.points is not None and len(first.points)
                   else centres.mean(0))
-        radius = max(1.0, float(np.max(np.linalg.norm(centres - centres.mean(0), axis=1))))
-        eye = centres.mean(0) + self.up * 1.2 * radius + (centres[0] - centres.mean(0)) * 0.8
+        # Inside the rig, halfway from its middle to the first camera and a little above the
+        # cameras: a room seen from outside is its ceiling and walls.
+        eye = centres.mean(0) + 0.5 * (centres[0] - centres.mean(0)) + 0.3 * self.up
+        if len(centres) == 1:
+            eye = centres[0] + 0.3 * self.up
         cam.position = tuple(eye)
         cam.look_at = tuple(middle)
         cam.up = tuple(self.up)
@@ -175,10 +186,7 @@ class Viewer:
                 self._mesh_node = scene.add_mesh_trimesh("/photogrammetry", mesh)
             except (OSError, ValueError) as e:
                 t.notes.append(f"{t.mesh_path}: cannot be drawn ({e})")
-        for tag_id, c in t.tags:
-            segs = np.stack([c, np.roll(c, -1, 0)], 1)
-            scene.add_line_segments(f"/tags/{tag_id}", segs, (255, 140, 0), thickness=0.01)
-            scene.add_label(f"/tags/{tag_id}/label", f"tag {tag_id}", position=tuple(c.mean(0)))
+        self._draw_tags(True)
         for set_name, poses in t.variants.items():
             for i, T in enumerate(poses):
                 wxyz, pos = pose_of(T)
@@ -188,6 +196,13 @@ class Viewer:
                                                 scale=0.6 * self.frustum_scale_m, color=(40, 90, 230),
                                                 thickness=0.003, wxyz=wxyz, position=pos, visible=False)
                 node.on_click(lambda e, s=set_name, i=i: self._look_through(self.target.variants[s][i], cam))
+
+    def _draw_tags(self, visible: bool) -> None:
+        for tag_id, corners in self.target.tags:
+            segs = np.stack([corners, np.roll(corners, -1, 0)], 1)
+            self.server.scene.add_line_segments(f"/tags/{tag_id}", segs, (255, 140, 0), thickness=0.01, visible=visible)
+            self.server.scene.add_label(f"/tags/{tag_id}/label", f"tag {tag_id}", position=tuple(corners.mean(0)),
+                                        visible=visible)
 
     def _gui(self) -> None:
         gui, t = self.server.gui, self.target
@@ -312,12 +327,12 @@ class Viewer:
 
     # --- controls ---------------------------------------------------------------------------------
     def _step(self, by: int) -> None:
-        self.timeline.pause()
-        self.g_play.label = "play"
-        self.show(self.timeline.step(by))
+        self.step(by)
 
     def step(self, by: int = 1) -> FrameContent:
+        """Pause and go ``by`` frames on (or back)."""
         self.timeline.pause()
+        self.g_play.label = "play"
         return self.show(self.timeline.step(by))
 
     def toggle_play(self) -> None:
@@ -360,12 +375,7 @@ class Viewer:
         elif prefix == "/photogrammetry" and hasattr(self, "_mesh_node"):
             self._mesh_node.visible = bool(on)
         elif prefix == "/tags":
-            for tag_id, _ in self.target.tags:
-                self.server.scene.add_label(f"/tags/{tag_id}/label", f"tag {tag_id}", visible=bool(on),
-                                            position=tuple(_.mean(0)))
-                segs = np.stack([_, np.roll(_, -1, 0)], 1)
-                self.server.scene.add_line_segments(f"/tags/{tag_id}", segs, (255, 140, 0), thickness=0.01,
-                                                    visible=bool(on))
+            self._draw_tags(bool(on))
 
     def _set_changed(self) -> None:
         s = str(self.g_set.value)
