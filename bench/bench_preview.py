@@ -1,6 +1,8 @@
-"""The recorder's drops with and without the live 3D preview (``record --preview-port``).
+"""The recorder's drops with and without the live 3D preview (``record --preview-port``), and
+how long the viewer takes to load a frame.
 
     .venv/bin/python bench/bench_preview.py [--source SESSION] [--seconds 20] [--repeat 1]
+    .venv/bin/python bench/bench_preview.py --viewer-frames PATH… [--kinds ptcl,mesh,splat]
 
 Records SECONDS through the sim rig (real-size frames replayed in real time, as
 ``bench_record.py``) twice per repeat: plainly, then with ``--preview-port``, while a websocket
@@ -97,6 +99,32 @@ def record_once(source: Path, seconds: float, preview: bool, calibration: Path |
     return res
 
 
+def viewer_frames(paths: list[str], kinds: list[str], budget: int) -> dict:
+    """Per kind, the time ``station-view`` takes to read a frame from disk and cut it to the
+    budget (what the prefetch threads do while a frame plays), each frame once."""
+    sys.path.insert(0, str(ROOT))
+    from gui.viewer.frames import load_frame
+    from gui.viewer.sources import open_target
+    t = open_target(paths)
+    out = {}
+    for kind in kinds:
+        if kind not in t.kinds:
+            continue
+        times, sizes = [], []
+        for n in t.frames:
+            t0 = time.perf_counter()
+            c = load_frame(t, n, kind, budget)
+            if kind in c.missing:
+                continue
+            times.append(time.perf_counter() - t0)
+            sizes.append(c.total_points)
+        if times:
+            out[kind] = {"frames": len(times), "median_load_ms": round(1e3 * sorted(times)[len(times) // 2]),
+                         "max_load_ms": round(1e3 * max(times)), "on_disk": max(sizes), "budget": budget,
+                         "source": t.kinds[kind]}
+    return out
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--source", type=Path, default=ROOT / "demo_out" / "lab_capture",
@@ -106,7 +134,14 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=20)
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--no-client", action="store_true", help="no websocket client on the preview")
+    p.add_argument("--viewer-frames", nargs="+", default=None, metavar="PATH",
+                   help="instead: time the viewer's frame loads on these paths (as station-view takes them)")
+    p.add_argument("--kinds", default="ptcl,mesh,splat")
+    p.add_argument("--budget", type=int, default=200_000)
     a = p.parse_args()
+    if a.viewer_frames:
+        print(json.dumps(viewer_frames(a.viewer_frames, a.kinds.split(","), a.budget), indent=1))
+        return 0
     if not (a.source / "session.json").exists():
         sys.exit(f"{a.source}: no session there (run `make demo` first or pass --source)")
     runs = []

@@ -9,9 +9,12 @@ show the left colour and the right the right one. Frame 3 has cam1's files remov
 says it is missing and still draws cam0's part.
 
 Chromium is run with ``--virtual-time-budget``: headless Chromium then runs the page's timers on
-virtual time and takes the screenshot once that much virtual time has passed (or the page is
-idle), which gives viser's websocket client time to connect, receive the scene and draw it;
-15 s of virtual time takes a few seconds of wall time here.
+virtual time and takes the screenshot once that much virtual time has passed, which gives
+viser's websocket client time to connect, receive the scene and draw it; 15 s of virtual time
+takes a few seconds of wall time here. On a loaded machine the budget can run out before the
+scene has arrived (seen: a blank canvas at a load average of 8 on 2 cores), so a picture that
+does not show the frame yet is taken again with twice the budget, up to 60 s; what is asserted
+is always the last picture.
 """
 from __future__ import annotations
 
@@ -66,14 +69,32 @@ def walls(tmp_path_factory):
     return made
 
 
-def screenshot(url: str, out: Path) -> np.ndarray:
+def screenshot(url: str, out: Path, budget_ms: int = 15000) -> np.ndarray:
     """The page as headless Chromium draws it (BGR)."""
     cmd = [CHROMIUM, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-           "--window-size=1280,800", "--virtual-time-budget=15000", "--hide-scrollbars",
+           "--window-size=1280,800", f"--virtual-time-budget={budget_ms}", "--hide-scrollbars",
            f"--user-data-dir={out.parent / 'chromium-profile'}", f"--screenshot={out}", url]
-    subprocess.run(cmd, check=True, capture_output=True, timeout=90)
+    subprocess.run(cmd, check=True, capture_output=True, timeout=120)
     img = cv2.imread(str(out), cv2.IMREAD_COLOR)
     assert img is not None, f"chromium wrote no screenshot to {out}"
+    return img
+
+
+def regions(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right of the screen's middle, clear of the GUI panel (its right third) and of
+    the wall's edges: through cam0 the wall fills its field of view."""
+    h, w = img.shape[:2]
+    return (img[h // 4: 3 * h // 4, w // 8: w // 2 - w // 16],
+            img[h // 4: 3 * h // 4, w // 2 + w // 16: 5 * w // 8])
+
+
+def shot_of_frame(url: str, out: Path, n: int) -> np.ndarray:
+    """A screenshot once it shows frame ``n``'s colours on both halves (or the last try's)."""
+    for budget_ms in (15000, 30000, 60000):
+        img = screenshot(url, out, budget_ms)
+        left, right = regions(img)
+        if share(left, COLOURS[n][0]) > 0.6 and share(right, COLOURS[n][1]) > 0.6:
+            break
     return img
 
 
@@ -131,19 +152,16 @@ def test_browser_shows_the_cloud_where_the_camera_sees_it_and_the_timeline_advan
         v.expect("station-view: http")
         assert v.expect("shown") == "shown 1"
         url = f"http://127.0.0.1:{port}/"
-        shots = {1: screenshot(url, tmp_path / "frame1.png")}
+        shots = {1: shot_of_frame(url, tmp_path / "frame1.png", 1)}
         assert v.send("frame 2") == "shown 2"
-        shots[2] = screenshot(url, tmp_path / "frame2.png")
+        shots[2] = shot_of_frame(url, tmp_path / "frame2.png", 2)
         # Frame 3 lacks cam1's files: said so, and cam0's wall is still drawn.
         assert v.send("step") == "shown 3 missing cam1"
-        shots[3] = screenshot(url, tmp_path / "frame3.png")
+        shots[3] = shot_of_frame(url, tmp_path / "frame3.png", 3)
     finally:
         v.close()
     for n, img in shots.items():
-        h, w = img.shape[:2]
-        # Left and right of the screen's middle, clear of the GUI panel (its right third) and of
-        # the wall's edges: through cam0 the wall fills its field of view.
-        left, right = img[h // 4: 3 * h // 4, w // 8: w // 2 - w // 16], img[h // 4: 3 * h // 4, w // 2 + w // 16: 5 * w // 8]
+        left, right = regions(img)
         (lc, rc), others = COLOURS[n], [c for k, cs in COLOURS.items() if k != n for c in cs]
         assert share(left, lc) > 0.6, f"frame {n}: the left of the view is not cam0's left colour {lc}"
         assert share(right, rc) > 0.6, f"frame {n}: the right of the view is not cam0's right colour {rc}"
