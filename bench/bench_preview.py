@@ -99,7 +99,7 @@ def record_once(source: Path, seconds: float, preview: bool, calibration: Path |
     return res
 
 
-def viewer_frames(paths: list[str], kinds: list[str], budget: int) -> dict:
+def viewer_frames(paths: list[str], kinds: list[str], budget: int, images: bool = True) -> dict:
     """Per kind, the time ``station-view`` takes to read a frame from disk and cut it to the
     budget (what the prefetch threads do while a frame plays), each frame once."""
     sys.path.insert(0, str(ROOT))
@@ -113,7 +113,7 @@ def viewer_frames(paths: list[str], kinds: list[str], budget: int) -> dict:
         times, sizes = [], []
         for n in t.frames:
             t0 = time.perf_counter()
-            c = load_frame(t, n, kind, budget)
+            c = load_frame(t, n, kind, budget, images)
             if kind in c.missing:
                 continue
             times.append(time.perf_counter() - t0)
@@ -121,7 +121,7 @@ def viewer_frames(paths: list[str], kinds: list[str], budget: int) -> dict:
         if times:
             out[kind] = {"frames": len(times), "median_load_ms": round(1e3 * sorted(times)[len(times) // 2]),
                          "max_load_ms": round(1e3 * max(times)), "on_disk": max(sizes), "budget": budget,
-                         "source": t.kinds[kind]}
+                         "source": t.kinds[kind], "camera_images": images}
     return out
 
 
@@ -138,9 +138,10 @@ def main() -> int:
                    help="instead: time the viewer's frame loads on these paths (as station-view takes them)")
     p.add_argument("--kinds", default="ptcl,mesh,splat")
     p.add_argument("--budget", type=int, default=200_000)
+    p.add_argument("--no-images", action="store_true", help="--viewer-frames: without the cameras' images")
     a = p.parse_args()
     if a.viewer_frames:
-        print(json.dumps(viewer_frames(a.viewer_frames, a.kinds.split(","), a.budget), indent=1))
+        print(json.dumps(viewer_frames(a.viewer_frames, a.kinds.split(","), a.budget, not a.no_images), indent=1))
         return 0
     if not (a.source / "session.json").exists():
         sys.exit(f"{a.source}: no session there (run `make demo` first or pass --source)")

@@ -44,8 +44,11 @@ def test_processed_output_is_found_and_its_clouds_read_as_written(processed):
     assert c.missing == {}
     np.testing.assert_array_equal(c.points, np.stack([ply["x"], ply["y"], ply["z"]], 1))
     np.testing.assert_array_equal(c.colors, np.stack([ply["red"], ply["green"], ply["blue"]], 1))
-    # The colour images, RGB, as the frustums show them.
+    # The colour images, RGB, as the frustums show them; or none, and the same cloud.
     np.testing.assert_array_equal(c.images["cam1"], made.rgb["cam1", 2][:, :, ::-1])
+    bare = load_frame(t, 2, "ptcl", point_budget=10**9, images=False)
+    assert bare.images == {} and bare.missing == {}
+    np.testing.assert_array_equal(bare.points, c.points)
     # Pose variants as process.views wrote them: N, 4N, N, and the random set.
     assert {k: len(v) for k, v in t.variants.items()} == {"original": 2, "shifted": 8, "interpolated": 1, "random": 5}
     np.testing.assert_allclose(t.variants["original"], made.world_to_camera)

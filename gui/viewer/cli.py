@@ -37,6 +37,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="a camera_pose folder for the poses (published scenes keep it beside the scenes)")
     p.add_argument("--show-views", default=None, metavar="SET",
                    help="draw a pose variant set's frustums from the start (original, shifted, interpolated, random)")
+    p.add_argument("--no-images", action="store_true",
+                   help="no colour images in the frustums (decoding them is most of a frame's load)")
     p.add_argument("--play", action="store_true", help="start playing")
     p.add_argument("--control", choices=["stdin"], default=None,
                    help="also take commands on stdin, one a line: 'frame N', 'step [K]', 'play', 'pause', 'quit'; "
@@ -58,7 +60,8 @@ def _view(args: argparse.Namespace) -> int:
         raise ViewerError(f"{args.paths[0]}: {e}") from None
     kind = args.kind or "ptcl"
     viewer = Viewer(target, kind=kind, host=args.host, port=args.port, point_budget=args.point_budget,
-                    look_through=args.look_through, show_views=args.show_views)
+                    look_through=args.look_through, show_views=args.show_views,
+                    images=not args.no_images)
     if args.look_through is not None:
         viewer._named_pose(args.look_through)       # a bad name is an error before anything starts
     viewer.start()

@@ -48,12 +48,15 @@ class FrameContent:
 
 def reduce_points(points: np.ndarray, colors: np.ndarray, budget: int, seed: int = 0
                   ) -> tuple[np.ndarray, np.ndarray]:
-    """At most ``budget`` of the points, drawn uniformly without replacement; the same seed
-    draws the same subset of a cloud of the same size, so a still scene does not shimmer."""
+    """At most ``budget`` of the points, each kept with the same probability (a little over
+    budget/n, the excess cut); the same seed keeps the same subset of a cloud of the same size,
+    so a still scene does not shimmer. A Bernoulli draw, not ``choice(replace=False)``: that
+    permutes all n (30 ms for 1.4 M points here)."""
     n = len(points)
     if budget <= 0 or n <= budget:
         return points, colors
-    keep = np.sort(np.random.default_rng(seed).choice(n, budget, replace=False))
+    p = min(1.0, budget / n * 1.01 + 3 * np.sqrt(budget) / n)
+    keep = np.flatnonzero(np.random.default_rng(seed).random(n, dtype=np.float32) < p)[:budget]
     return points[keep], colors[keep]
 
 
@@ -166,29 +169,43 @@ def _thumb(bgr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
-def load_frame(target, n: int, kind: str, point_budget: int = DEFAULT_POINT_BUDGET) -> FrameContent:
+def load_frame(target, n: int, kind: str, point_budget: int = DEFAULT_POINT_BUDGET,
+               images: bool = True) -> FrameContent:
     """Frame ``n`` of ``target`` (:class:`gui.viewer.sources.Target`) as ``kind``; what is
-    missing is recorded in ``missing``, never raised."""
+    missing is recorded in ``missing``, never raised. ``images``: also the cameras' colour
+    images for the frustums (decoding four 1080p PNGs is most of a processed frame's load)."""
     import cv2
     from process.scene import ProcessError
     scene = target.scene
     out = FrameContent(n, kind)
+    source = target.kinds.get(kind, "")
+    fused = kind == "ptcl" and source.startswith("fused")
     views = []
     for cam in scene.cameras:
-        try:
-            v = scene.view(cam, n)
-        except ProcessError as e:
-            out.missing[cam] = str(e).removeprefix(f"{cam} frame {n}: ")
-            path = scene.root / "rgbd" / cam / "rgb" / f"{n}.png"
-            img = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
-            if img is not None:
-                out.images[cam] = _thumb(img)
+        if fused:
+            try:
+                v = scene.view(cam, n)
+            except ProcessError as e:
+                out.missing[cam] = str(e).removeprefix(f"{cam} frame {n}: ")
+            else:
+                views.append(v)
+                out.images[cam] = _thumb(v.color)
+                continue
+        elif n not in scene.camera_frames[cam]:
+            out.missing[cam] = "no rgb image for this frame"
+        # Only the colour for the frustum's image: the processed output is what is drawn.
+        path = scene.root / "rgbd" / cam / "rgb" / f"{n}.png"
+        if not images:
+            if not path.is_file() and cam not in out.missing:
+                out.missing[cam] = "no rgb image for this frame"
             continue
-        views.append(v)
-        out.images[cam] = _thumb(v.color)
-    source = target.kinds.get(kind, "")
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR) if path.is_file() else None
+        if img is not None:
+            out.images[cam] = _thumb(img)
+        elif cam not in out.missing:
+            out.missing[cam] = f"{path} cannot be read"
     try:
-        if kind == "ptcl" and not source.startswith("fused"):
+        if kind == "ptcl" and not fused:
             _read_ptcl(out, Path(source) / f"{n}.ply", point_budget)
         elif kind == "ptcl":
             from process.ptcl import fuse
@@ -213,7 +230,8 @@ def load_frame(target, n: int, kind: str, point_budget: int = DEFAULT_POINT_BUDG
             s = read_splats(path)
             out.total_points = len(s["centers"])
             if point_budget > 0 and len(s["centers"]) > point_budget:
-                keep = np.sort(np.random.default_rng(0).choice(len(s["centers"]), point_budget, replace=False))
+                idx = np.arange(len(s["centers"]))
+                keep, _ = reduce_points(idx, idx, point_budget)
                 s = {k: v[keep] for k, v in s.items()}
             out.splats = s
         else:

@@ -70,7 +70,7 @@ class Viewer:
 
     def __init__(self, target: Target, *, kind: str = "ptcl", host: str = "127.0.0.1", port: int = 8080,
                  point_budget: int = DEFAULT_POINT_BUDGET, look_through: str | None = None,
-                 show_views: str | None = None, on_shown=None):
+                 show_views: str | None = None, images: bool = True, on_shown=None):
         if kind not in target.kinds:
             raise ViewerError(f"--kind {kind}: not available ({', '.join(target.kinds)})")
         self.target = target
@@ -85,7 +85,8 @@ class Viewer:
         self.on_shown = on_shown
         self.timeline = Timeline(list(target.frames), target.fps)
         self.missing = scan_missing(target, kind)
-        self.prefetch = Prefetcher(lambda n, k, b: load_frame(target, n, k, b))
+        self.images = images
+        self.prefetch = Prefetcher(lambda n, k, b, i: load_frame(target, n, k, b, i))
         self.shown: Shown | None = None
         self.late = 0
         self._draw_lock = threading.RLock()
@@ -221,6 +222,8 @@ class Viewer:
             self.g_budget = gui.add_number("point budget", self.point_budget, min=1000, max=5_000_000, step=1000)
             self.g_size = gui.add_slider("point size (m)", 0.001, 0.1, 0.001, self.point_size_m)
             self.g_cams = gui.add_checkbox("cameras", True)
+            self.g_images = gui.add_checkbox("camera images", self.images,
+                                             hint="decoding them is most of a frame's load: off plays faster")
             self.g_mesh = gui.add_checkbox("photogrammetry mesh", True, disabled=t.mesh_path is None)
             self.g_tags = gui.add_checkbox("AprilTags", True, disabled=not t.tags)
         with gui.add_folder("Views"):
@@ -239,6 +242,7 @@ class Viewer:
         self.g_budget.on_update(lambda _: self._set_budget(int(self.g_budget.value)))
         self.g_size.on_update(lambda _: self._set_point_size(float(self.g_size.value)))
         self.g_cams.on_update(lambda _: self._set_visible("/cameras", self.g_cams.value))
+        self.g_images.on_update(lambda _: self._set_images(bool(self.g_images.value)))
         self.g_mesh.on_update(lambda _: self._set_visible("/photogrammetry", self.g_mesh.value))
         self.g_tags.on_update(lambda _: self._set_visible("/tags", self.g_tags.value))
         self.g_set.on_update(lambda _: self._set_changed())
@@ -253,7 +257,7 @@ class Viewer:
 
     # --- frames ---------------------------------------------------------------------------------
     def _key(self, n: int) -> tuple:
-        return (n, self.kind, self.point_budget)
+        return (n, self.kind, self.point_budget, self.images)
 
     def show_index(self, index: int) -> FrameContent:
         n = self.timeline.scrub(index, time.monotonic())
@@ -361,6 +365,11 @@ class Viewer:
     def _set_budget(self, budget: int) -> None:
         if budget > 0 and budget != self.point_budget:
             self.point_budget = budget
+            self.show(self.timeline.frame)
+
+    def _set_images(self, on: bool) -> None:
+        if on != self.images:
+            self.images = on
             self.show(self.timeline.frame)
 
     def _set_point_size(self, size_m: float) -> None:
