@@ -296,6 +296,17 @@ class _PreviewScene:
 
     def _frustums(self) -> None:
         import viser.transforms as vtf
+        T = np.array([self.poses.get(c.name, np.eye(4)) for c in self.info.cameras])
+        centres = np.array([-t[:3, :3].T @ t[:3, 3] for t in T])
+        up = -T[:, 1, :3].mean(0)
+        if np.linalg.norm(up) > 1e-6 and len(centres) > 1:
+            # As station-view starts: inside the rig, looking where the cameras look.
+            up /= np.linalg.norm(up)
+            cam = self.server.server.initial_camera
+            cam.position = tuple(centres.mean(0) + 0.5 * (centres[0] - centres.mean(0)) + 0.3 * up)
+            cam.look_at = tuple((centres + 2.0 * T[:, 2, :3]).mean(0))
+            cam.up = tuple(up)
+            self.server.server.scene.set_up_direction(tuple(up))
         for c in self.info.cameras:
             col = c.factory.color
             T = self.poses.get(c.name, np.eye(4))
