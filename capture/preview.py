@@ -173,7 +173,7 @@ class LivePreview:
     """
 
     def __init__(self, info, port: int, poses: dict[str, np.ndarray] | None = None, *, host: str = "127.0.0.1",
-                 rate_hz: float = 2.0, depth_step: int = 8, start_timeout_s: float = 60.0):
+                 rate_hz: float = 2.0, depth_step: int = 8, start_timeout_s: float = 60.0, wait: bool = True):
         import multiprocessing as mp
         why = port_problem(host, port)
         if why:
@@ -192,14 +192,28 @@ class LivePreview:
                                                       depth_step), name="live-preview", daemon=True)
         self._proc.start()
         child_end.close()
-        if not self._result.poll(start_timeout_s):
-            self._proc.kill()
-            raise PreviewError(f"--preview-port: the preview did not start in {start_timeout_s:g} s")
-        started = self._result.recv()
-        if started != "ok":
-            self._proc.join(timeout=5)
-            raise PreviewError(str(started))
         self._final: dict | None = None
+        self._state = "starting"
+        if wait:
+            if not self._result.poll(start_timeout_s):
+                self._proc.kill()
+                raise PreviewError(f"--preview-port: the preview did not start in {start_timeout_s:g} s")
+            if self.state != "ok":
+                self._proc.join(timeout=5)
+                raise PreviewError(self._state)
+
+    @property
+    def state(self) -> str:
+        """"starting", "ok", or why it could not start (``wait=False`` lets a window poll this
+        instead of waiting the second or two a child process takes to start)."""
+        if self._state == "starting" and self._result.poll(0):
+            try:
+                self._state = str(self._result.recv())
+            except (EOFError, OSError):
+                self._state = "--preview-port: the preview process ended before it started"
+        elif self._state == "starting" and not self._proc.is_alive():
+            self._state = "--preview-port: the preview process ended before it started"
+        return self._state
 
     @property
     def url(self) -> str:
@@ -209,6 +223,8 @@ class LivePreview:
         """Take ``fs`` if a preview is due and the preview is free; True if taken."""
         import queue
         self.offered += 1
+        if self._state != "ok" and self.state != "ok":
+            return False
         now = time.monotonic()
         if now < self._next_s:
             self.skipped_rate += 1
@@ -241,9 +257,10 @@ class LivePreview:
         if self._final is not None:
             return
         try:
-            self._q.put(None, timeout=timeout_s)
-            if self._result.poll(timeout_s):
-                self._final = self._result.recv()
+            if self.state == "ok":
+                self._q.put(None, timeout=timeout_s)
+                if self._result.poll(timeout_s):
+                    self._final = self._result.recv()
         except (OSError, EOFError, ValueError):
             pass
         self._final = self._final or {}

@@ -134,6 +134,7 @@ class MainWindow(QMainWindow):
         ll.addLayout(side)
         self.preview = None
         self._preview_seq = -1
+        self._preview_note = ""
         self.calibration = CalibrationPanel(self.feed, config.board_spec, self.session_root / "calibrations",
                                             previous=config.previous_calibration,
                                             set_ir=getattr(self.rig, "set_ir", None))
@@ -188,16 +189,39 @@ class MainWindow(QMainWindow):
             except (OSError, ValueError) as e:
                 self.preview_label.setText(f"{cal}: {e}; cameras drawn in their own frames")
         try:
-            self.preview = LivePreview(self.feed.info, port, poses)
+            # Not waiting for the child to start: tick() shows the URL, or why it failed.
+            self.preview = LivePreview(self.feed.info, port, poses, wait=False)
         except PreviewError as e:
-            self.preview_label.setText(str(e))
-            self.preview_check.blockSignals(True)
-            self.preview_check.setChecked(False)
-            self.preview_check.blockSignals(False)
+            self._preview_failed(str(e))
             return None
-        self.preview_label.setText(f'<a href="{self.preview.url}">{self.preview.url}</a>'
-                                   + ("" if poses else " (no calibration yet: each camera in its own frame)"))
+        self._preview_note = "" if poses else " (no calibration yet: each camera in its own frame)"
+        self.preview_label.setText(f"starting the preview on port {port}…")
         return self.preview
+
+    def _preview_failed(self, why: str) -> None:
+        self.preview_label.setText(why)
+        self.preview_check.blockSignals(True)
+        self.preview_check.setChecked(False)
+        self.preview_check.blockSignals(False)
+
+    def _preview_tick(self) -> None:
+        p = self.preview
+        state = p.state
+        if state == "starting":
+            return
+        if state != "ok":
+            self.preview = None
+            p.close()
+            self._preview_failed(state)
+            return
+        if "starting" in self.preview_label.text():
+            self.preview_label.setText(f'<a href="{p.url}">{p.url}</a>{self._preview_note}')
+        # Whatever the tab, streaming or recording: offer() returns at once and takes only
+        # what the preview has time for.
+        seq, fs, _ = self.feed.snapshot()
+        if fs is not None and seq != self._preview_seq:
+            self._preview_seq = seq
+            p.offer(fs)
 
     def stop_preview(self) -> None:
         if self.preview is not None:
@@ -267,12 +291,7 @@ class MainWindow(QMainWindow):
         now = time.monotonic()
         tab = self.current_tab()
         if self.preview is not None:
-            # Whatever the tab, streaming or recording: offer() returns at once and takes only
-            # what the preview has time for.
-            seq, fs, _ = self.feed.snapshot()
-            if fs is not None and seq != self._preview_seq:
-                self._preview_seq = seq
-                self.preview.offer(fs)
+            self._preview_tick()
         if tab == "live":
             seq, fs, stats = self.feed.snapshot()
             self.previews.update_from(seq, fs, stats, now_s=now)

@@ -147,8 +147,9 @@ def test_gui_live_tab_streams_the_preview(window):
     app, w = window
     port = _free_port()
     p = w.start_preview(port)
-    assert p is not None and w.preview_label.text().count(f":{port}/") >= 1
+    assert p is not None and "starting" in w.preview_label.text()
     _pump(app, lambda: (w.tick(), p._done.value >= 1)[1], 60, "the first preview cloud")
+    assert f"http://127.0.0.1:{port}/" in w.preview_label.text()
     w.stop_preview()
     assert p.summary()["sent"] >= 1 and p.summary()["errors"] == []
 
