@@ -41,9 +41,11 @@ from pathlib import Path
 import numpy as np
 
 from .scene import ProcessError, View
-from .texture import TextureConfig, texture_mesh, write_mesh_ply, write_textured_obj
+from .texture import (TextureConfig, project_vertices, texture_indexed, vertex_colors, write_mesh_ply,
+                      write_textured_obj)
 
-__all__ = ["MeshConfig", "MeshError", "tsdf_mesh", "make_mesh", "run_isolated", "usable_depth"]
+__all__ = ["MeshConfig", "MeshError", "tsdf_mesh", "make_mesh", "run_isolated", "usable_depth", "resolve_device",
+           "recycle_freed_memory", "peak_rss_gb"]
 
 _BLOCK_RES = 16               # voxels per block edge: Open3D's default, and what its kernels are tuned for
 _INVALID_DEPTH_MM = 65535     # uint16 saturation: some writers mark "no measurement" with it
@@ -132,9 +134,70 @@ def _stage(text: str) -> None:
         print(f"@stage {text}", file=_stage_stream, flush=True)
 
 
+def recycle_freed_memory() -> bool:
+    """Make glibc keep freed memory for reuse instead of returning it to the kernel (no mmap
+    for large blocks, no trimming). The mesh path allocates and frees arrays of hundreds of MB
+    many times; each fresh mmap is page-faulted in and zeroed again, which on this machine made
+    copying into a new 400 MB array 16× slower than into a recycled one (0.81 s against
+    0.05 s). Only for a short-lived process (the child): its resident size never shrinks
+    until it exits. False where the C library has no ``mallopt``."""
+    import ctypes
+    try:
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_max = -1, -4
+    return bool(mallopt(m_mmap_max, 0)) and bool(mallopt(m_trim_threshold, 2 ** 31 - 1))
+
+
+def _peak_rss_reset() -> None:
+    """Start a new peak-RSS window (Linux ≥ 4.0: writing 5 to clear_refs resets VmHWM)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
+
+
+def peak_rss_gb() -> float:
+    """Peak resident set of this process since the last :func:`_peak_rss_reset` (VmHWM), GB."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024 / 1e9
+    except OSError:
+        pass
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+
+
+class _Stages:
+    """Wall time and peak RSS of each named stage (``with stages("texture"): …``)."""
+
+    def __init__(self):
+        self.time_s: dict[str, float] = {}
+        self.peak_gb: dict[str, float] = {}
+
+    def __call__(self, name: str):
+        import contextlib
+
+        @contextlib.contextmanager
+        def stage():
+            _peak_rss_reset()
+            t = time.perf_counter()
+            try:
+                yield
+            finally:
+                self.time_s[name] = self.time_s.get(name, 0.0) + time.perf_counter() - t
+                self.peak_gb[name] = max(self.peak_gb.get(name, 0.0), peak_rss_gb())
+        return stage()
+
+
 def _child(workdir: str) -> None:
     global _stage_stream
     _stage_stream = sys.stdout
+    recycle_freed_memory()
     with open(Path(workdir) / "in.pkl", "rb") as f:
         fn, args = pickle.load(f)
     result = fn(*args)
@@ -181,13 +244,37 @@ def run_isolated(fn, args: tuple, what: str):
 
 # --------------------------------------------------------------------------- fusion
 
-def _grid(o3d, voxel_m: float, block_count: int):
+def _grid(o3d, voxel_m: float, block_count: int, device):
     o3c = o3d.core
-    # uint16 weight and colour: 12 bytes a voxel instead of 20 with float32, and Open3D's fast
-    # path for uint16 depth + uint8 colour images.
-    return o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32, o3c.uint16, o3c.uint16),
-                                         ((1), (1), (3)), voxel_m, _BLOCK_RES, max(int(block_count), 1),
-                                         o3c.Device("CPU:0"))
+    # No colour: integrating it took 3.7× the time of the geometry alone and made extraction
+    # 1.7× slower (one 4 k-block chunk of the 5 mm lab); vertex colours come from the views
+    # instead (process.texture.vertex_colors), which the texture pass projects into anyway.
+    # Open3D takes a colourless grid's weight as float32 only.
+    return o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight"), (o3c.float32, o3c.float32), ((1), (1)), voxel_m,
+                                         _BLOCK_RES, max(int(block_count), 1), device)
+
+
+def resolve_device(name: str | None) -> str:
+    """``auto`` → ``cuda:0`` when Open3D was built with CUDA and sees a GPU, else ``cpu``;
+    ``cpu`` / ``cuda:N`` checked against what this Open3D can use (a :class:`MeshError` naming
+    the device otherwise). Returns Open3D's spelling (``CPU:0``, ``CUDA:0``)."""
+    import open3d as o3d
+    text = (name or "cpu").strip().lower()
+    has_cuda = o3d.core.cuda.is_available()
+    if text == "auto":
+        return "CUDA:0" if has_cuda else "CPU:0"
+    if text in ("cpu", "cpu:0"):
+        return "CPU:0"
+    kind, _, index = text.partition(":")
+    if kind != "cuda" or not (index or "0").isdigit():
+        raise MeshError(f"--device {name!r}: expected auto, cpu or cuda:N")
+    if not has_cuda:
+        raise MeshError(f"--device {name}: this Open3D ({o3d.__version__}) has no CUDA device "
+                        "(a CPU-only build, no NVIDIA driver, or no GPU); use --device cpu or auto")
+    n = o3d.core.cuda.device_count()
+    if int(index or 0) >= n:
+        raise MeshError(f"--device {name}: only {n} CUDA device(s) here (cuda:0…cuda:{n - 1})")
+    return f"CUDA:{int(index or 0)}"
 
 
 def _block_box_mask(blocks: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -202,8 +289,8 @@ def _compact(vertices: np.ndarray, triangles: np.ndarray, *extra: np.ndarray):
     return (vertices[used], remap[triangles], *(e[used] for e in extra))
 
 
-def _weld_seams(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, voxel_m: float,
-                chunk_voxels: int, origin_voxels: np.ndarray):
+def _weld_seams(vertices: np.ndarray, triangles: np.ndarray, voxel_m: float, chunk_voxels: int,
+                origin_voxels: np.ndarray):
     """Merge the duplicate vertices that neighbouring chunks both made on their shared faces.
 
     A vertex shared across a chunk face lies on a voxel edge in that face, so one of its
@@ -215,7 +302,7 @@ def _weld_seams(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray,
     on_face = np.any(np.abs(g - np.round(g / chunk_voxels) * chunk_voxels) < 1e-2, axis=1)
     idx = np.nonzero(on_face)[0].astype(np.int32)
     if len(idx) == 0:
-        return vertices, triangles, colors, 0
+        return vertices, triangles, 0
     _, first, inverse = np.unique(vertices[idx].view(np.int32), axis=0, return_index=True, return_inverse=True)
     remap = np.arange(len(vertices), dtype=np.int32)
     remap[idx] = idx[first[inverse.ravel()]]
@@ -228,8 +315,8 @@ def _weld_seams(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray,
     degenerate = touched[(t[:, 0] == t[:, 1]) | (t[:, 1] == t[:, 2]) | (t[:, 0] == t[:, 2])]
     if len(degenerate):
         triangles = np.delete(triangles, degenerate, axis=0)
-    v, t, c = _compact(vertices, triangles, colors)
-    return v, t, c, int(merged.sum())
+    v, t = _compact(vertices, triangles)
+    return v, t, int(merged.sum())
 
 
 def _triangle_areas_m2(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -239,28 +326,42 @@ def _triangle_areas_m2(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarra
     return 0.5 * np.linalg.norm(np.cross(ab, ac), axis=1)
 
 
-def _remove_small_components(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, min_area_m2: float):
+def _vertex_graph(triangles: np.ndarray, n: int):
+    """The triangles' edges (0–1, 1–2) as a CSR adjacency of ``n`` vertices, duplicates kept
+    (connected components do not mind them): scipy's own COO→CSR pass, without the
+    sort-and-sum of duplicates ``tocsr()`` adds, which was most of this step's time."""
+    from scipy.sparse import coo_matrix, csr_matrix
+    rows = np.concatenate([triangles[:, 0], triangles[:, 1]]).astype(np.int32)
+    cols = np.concatenate([triangles[:, 1], triangles[:, 2]]).astype(np.int32)
+    data = np.ones(len(rows), np.int8)
+    try:
+        from scipy.sparse._sparsetools import coo_tocsr
+    except ImportError:                                  # a scipy that moved it: the public, slower way
+        return coo_matrix((data, (rows, cols)), shape=(n, n)).tocsr()
+    indptr = np.empty(n + 1, np.int32)
+    indices = np.empty(len(rows), np.int32)
+    out = np.empty(len(rows), np.int8)
+    coo_tocsr(n, n, len(rows), rows, cols, data, indptr, indices, out)
+    return csr_matrix((out, indices, indptr), shape=(n, n))
+
+
+def _remove_small_components(vertices: np.ndarray, triangles: np.ndarray, min_area_m2: float):
     """Drop connected components (triangles sharing vertices) smaller than ``min_area_m2``.
 
     scipy's connected components, not Open3D's ``cluster_connected_triangles``: on the
     16.5 M-triangle 5 mm lab mesh Open3D took 127 s and ~9 GB (its edge map), this ~5 s."""
     if min_area_m2 <= 0 or len(triangles) == 0:
-        return vertices, triangles, colors, 0, 0
-    from scipy.sparse import coo_matrix
+        return vertices, triangles, 0, 0
     from scipy.sparse.csgraph import connected_components
-    n = len(vertices)
-    rows = np.concatenate([triangles[:, 0], triangles[:, 1]])
-    cols = np.concatenate([triangles[:, 1], triangles[:, 2]])
-    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n)).tocsr()
-    n_comp, label = connected_components(graph, directed=False)
+    n_comp, label = connected_components(_vertex_graph(triangles, len(vertices)), directed=False)
     tri_label = label[triangles[:, 0]]
     area = np.bincount(tri_label, _triangle_areas_m2(vertices, triangles), n_comp)
     small = area < min_area_m2
     drop = small[tri_label]
     if not drop.any():
-        return vertices, triangles, colors, 0, 0
-    v, t, c = _compact(vertices, triangles[~drop], colors)
-    return v, t, c, int(small.sum()), int(drop.sum())
+        return vertices, triangles, 0, 0
+    v, t = _compact(vertices, triangles[~drop])
+    return v, t, int(small.sum()), int(drop.sum())
 
 
 def _chunk_origin(blocks: np.ndarray, chunk_blocks: int) -> np.ndarray:
@@ -275,31 +376,34 @@ def _chunk_origin(blocks: np.ndarray, chunk_blocks: int) -> np.ndarray:
     return origin
 
 
-def _fuse(depths: list[np.ndarray], colors: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray],
-          cfg: MeshConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    """The chunked fusion and extraction (see the module docstring); runs in the child when
-    ``cfg.isolate``. Returns float32 vertices, int32 triangles, uint8 BGR colours, stats."""
+def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], cfg: MeshConfig,
+          device: str = "CPU:0", stages: _Stages | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The chunked fusion and extraction (see the module docstring) on Open3D's ``device``;
+    runs in the child when ``cfg.isolate``. Returns float32 vertices, int32 triangles, uint8
+    stats (with ``stages``: their times and peak RSS recorded there too)."""
     import open3d as o3d
     o3c = o3d.core
+    dev = o3c.Device(device)
+    stages = stages or _Stages()
     times: dict[str, float] = {}
     t0 = time.perf_counter()
     trunc = float(cfg.trunc_voxels)
     images, intrinsics, extrinsics, view_blocks = [], [], [], []
-    scratch = _grid(o3d, cfg.voxel_m, 1)
-    for d, c, K, T in zip(depths, colors, Ks, poses):
+    scratch = _grid(o3d, cfg.voxel_m, 1, dev)
+    for d, K, T in zip(depths, Ks, poses):
         Ko = np.array(K, np.float64)
         Ko[0, 2] += 0.5                                  # Open3D picks pixel floor(u): centres at +0.5
         Ko[1, 2] += 0.5
-        img_d = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d)))
-        img_c = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(c)))
+        img_d = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d)).to(dev))
+        # intrinsics and extrinsics stay on the CPU: Open3D reads them there for any device
         Kt, Tt = o3c.Tensor(Ko), o3c.Tensor(np.asarray(T, np.float64))
         _stage(f"listing the blocks of view {len(images) + 1}/{len(depths)}")
-        b = scratch.compute_unique_block_coordinates(img_d, Kt, Tt, 1000.0, cfg.depth_max_m, trunc).numpy()
+        b = scratch.compute_unique_block_coordinates(img_d, Kt, Tt, 1000.0, cfg.depth_max_m, trunc).cpu().numpy()
         if cfg.bounds_m is not None:
             lo_b = np.floor(np.asarray(cfg.bounds_m[0]) / (cfg.voxel_m * _BLOCK_RES)).astype(np.int64)
             hi_b = np.floor(np.asarray(cfg.bounds_m[1]) / (cfg.voxel_m * _BLOCK_RES)).astype(np.int64) + 1
             b = b[_block_box_mask(b, lo_b, hi_b)]
-        images.append((img_d, img_c))
+        images.append(img_d)
         intrinsics.append(Kt)
         extrinsics.append(Tt)
         view_blocks.append(b.astype(np.int64))
@@ -311,7 +415,7 @@ def _fuse(depths: list[np.ndarray], colors: list[np.ndarray], Ks: list[np.ndarra
     origin = _chunk_origin(all_blocks, cb)
     chunk_keys = np.unique(np.floor_divide(all_blocks - origin, cb), axis=0)
     weight_threshold = cfg.min_views - 0.5
-    parts_v, parts_t, parts_c = [], [], []
+    parts_v, parts_t = [], []
     n_vertices = extracted = max_blocks = max_triangles = 0
     t_int = t_ext = 0.0
     for i, key in enumerate(chunk_keys):
@@ -324,71 +428,61 @@ def _fuse(depths: list[np.ndarray], colors: list[np.ndarray], Ks: list[np.ndarra
         where = f"chunk {i + 1}/{len(chunk_keys)} ({capacity} blocks)"
         t = time.perf_counter()
         _stage(f"integrating {where}")
-        vbg = _grid(o3d, cfg.voxel_m, capacity)
-        for s, (img_d, img_c), Kt, Tt in zip(sel, images, intrinsics, extrinsics):
-            if len(s):
-                vbg.integrate(o3c.Tensor(s.astype(np.int32)), img_d, img_c, Kt, Kt, Tt, 1000.0,
-                              cfg.depth_max_m, trunc)
+        with stages("integrate"):
+            vbg = _grid(o3d, cfg.voxel_m, capacity, dev)
+            for s, img_d, Kt, Tt in zip(sel, images, intrinsics, extrinsics):
+                if len(s):
+                    vbg.integrate(o3c.Tensor(s.astype(np.int32)).to(dev), img_d, Kt, Tt, 1000.0, cfg.depth_max_m, trunc)
         t_int += time.perf_counter() - t
         t = time.perf_counter()
         _stage(f"extracting {where}")
-        mesh = vbg.extract_triangle_mesh(weight_threshold)
-        del vbg
-        v = mesh.vertex.positions.numpy()
-        tri = mesh.triangle.indices.numpy() if "indices" in mesh.triangle else np.zeros((0, 3), np.int32)
+        with stages("extract"):
+            mesh = vbg.extract_triangle_mesh(weight_threshold).cpu()
+            del vbg
+            v = mesh.vertex.positions.numpy()
+            tri = mesh.triangle.indices.numpy() if "indices" in mesh.triangle else np.zeros((0, 3), np.int32)
         t_ext += time.perf_counter() - t
         extracted += len(tri)
         max_blocks, max_triangles = max(max_blocks, capacity), max(max_triangles, len(tri))
         if len(tri):
-            col = mesh.vertex.colors.numpy()
             centroid = v[tri].mean(1, dtype=np.float64)
             cell = np.floor(centroid / cfg.voxel_m).astype(np.int64)
             keep = _block_box_mask(cell, core_lo * _BLOCK_RES, core_hi * _BLOCK_RES)
             if cfg.bounds_m is not None:
                 keep &= np.all((centroid >= cfg.bounds_m[0]) & (centroid < cfg.bounds_m[1]), axis=1)
             if keep.any():
-                cv, ct, cc = _compact(v, tri[keep], col)
+                cv, ct = _compact(v, tri[keep])
                 parts_v.append(cv)
                 parts_t.append(ct + n_vertices)
-                parts_c.append(cc)
                 n_vertices += len(cv)
     times["integrate_s"], times["extract_s"] = t_int, t_ext
 
     t = time.perf_counter()
     _stage("merging the chunks")
-    if parts_t:
-        V = np.concatenate(parts_v)
-        T = np.concatenate(parts_t)
-        C = np.concatenate(parts_c)
-    else:
-        V, T, C = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32)
-    V, T, C, welded = (_weld_seams(V, T, C, cfg.voxel_m, cb * _BLOCK_RES, origin * _BLOCK_RES) if len(chunk_keys) > 1
-                       else (V, T, C, 0))
+    with stages("merge"):
+        if parts_t:
+            V = np.concatenate(parts_v)
+            T = np.concatenate(parts_t)
+        else:
+            V, T = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
+        del parts_v, parts_t
+        V, T, welded = (_weld_seams(V, T, cfg.voxel_m, cb * _BLOCK_RES, origin * _BLOCK_RES)
+                        if len(chunk_keys) > 1 else (V, T, 0))
     times["merge_s"] = time.perf_counter() - t
     t = time.perf_counter()
     _stage(f"removing small components of {len(T)} triangles")
-    V, T, C, n_small, tri_small = _remove_small_components(V, T, C, cfg.min_component_area_m2)
+    with stages("components"):
+        V, T, n_small, tri_small = _remove_small_components(V, T, cfg.min_component_area_m2)
     times["components_s"] = time.perf_counter() - t
-    bgr = np.clip(np.round(C * 255.0), 0, 255).astype(np.uint8)       # Open3D returns colour / 255, channel order kept
     stats = {"blocks": int(len(all_blocks)), "chunks": int(len(chunk_keys)), "chunk_edge_m": cb * _BLOCK_RES * cfg.voxel_m,
              "chunk_max_blocks": int(max_blocks), "chunk_max_triangles": int(max_triangles),
              "triangles_extracted": int(extracted), "vertices_welded": int(welded),
              "components_removed": n_small, "triangles_removed_small": tri_small, "time": times}
-    return V.astype(np.float32), T.astype(np.int32), bgr, stats
+    return V.astype(np.float32, copy=False), T.astype(np.int32, copy=False), stats
 
 
-def tsdf_mesh(views: Sequence[View], config: MeshConfig | None = None
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    """Fuse ``views`` into a mesh: vertices (V, 3) float64 world metres, triangles (T, 3) int64
-    (counter-clockwise seen from the side the cameras saw), vertex colours (V, 3) uint8 BGR,
-    and stats (JSON-able: counts, per-stage times, chunks, which views were used).
-
-    Views with no usable depth are ignored (``stats["views_ignored"]``); when none is left the
-    mesh is empty and ``stats["empty"]`` says why — never an error, so a run over many frames
-    records the frame and goes on.
-    """
-    cfg = config or MeshConfig()
-    t0 = time.perf_counter()
+def _usable(views: Sequence[View], cfg: MeshConfig) -> tuple[list[View], list[np.ndarray], dict, dict]:
+    """The views with usable depth, that depth, the ignored ones with why, and the stats so far."""
     used, ignored, depths = [], {}, []
     for v in views:
         d = usable_depth(v, cfg.depth_max_m)
@@ -399,44 +493,108 @@ def tsdf_mesh(views: Sequence[View], config: MeshConfig | None = None
         depths.append(d)
     stats: dict = {"voxel_m": cfg.voxel_m, "trunc_m": cfg.voxel_m * cfg.trunc_voxels, "views_used": [v.camera for v in used],
                    "views_ignored": ignored, "isolated": cfg.isolate, "empty": None}
-    empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8))
     if not used:
         stats |= {"empty": "no view has valid depth" if views else "no views", "triangles": 0, "vertices": 0,
-                  "time": {"total_s": time.perf_counter() - t0}}
-        return (*empty, stats)
-    args = (depths, [v.color for v in used], [v.K for v in used], [v.world_to_camera for v in used], cfg)
-    if cfg.isolate:
-        V, T, C, s = run_isolated(_fuse, args, f"TSDF mesh of frame {used[0].frame} at {cfg.voxel_m * 1000:g} mm")
-    else:
-        V, T, C, s = _fuse(*args)
+                  "time": {}}
+    return used, depths, ignored, stats
+
+
+def _finish(stats: dict, s: dict, n_vertices: int, n_triangles: int) -> dict:
     stats |= s
-    stats |= {"triangles": int(len(T)), "vertices": int(len(V))}
-    if not len(T):
+    stats |= {"triangles": int(n_triangles), "vertices": int(n_vertices)}
+    if not n_triangles:
         stats["empty"] = "no surface: no voxel was observed by min_views views on both sides of a zero crossing"
+    return stats
+
+
+def tsdf_mesh(views: Sequence[View], config: MeshConfig | None = None, device: str = "cpu"
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Fuse ``views`` into a mesh: vertices (V, 3) float64 world metres, triangles (T, 3) int64
+    (counter-clockwise seen from the side the cameras saw), vertex colours (V, 3) uint8 BGR,
+    and stats (JSON-able: counts, per-stage times, chunks, which views were used).
+    ``device``: Open3D's device for the fusion (``cpu``, ``cuda:0``, ``auto``: :func:`resolve_device`).
+
+    Views with no usable depth are ignored (``stats["views_ignored"]``); when none is left the
+    mesh is empty and ``stats["empty"]`` says why — never an error, so a run over many frames
+    records the frame and goes on.
+    """
+    cfg = config or MeshConfig()
+    t0 = time.perf_counter()
+    used, depths, ignored, stats = _usable(views, cfg)
+    if not used:
+        stats["time"]["total_s"] = time.perf_counter() - t0
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8), stats
+    dev = resolve_device(device)
+    args = (depths, [v.K for v in used], [v.world_to_camera for v in used], cfg, dev)
+    if cfg.isolate:
+        V, T, s = run_isolated(_fuse, args, f"TSDF mesh of frame {used[0].frame} at {cfg.voxel_m * 1000:g} mm")
+    else:
+        V, T, s = _fuse(*args)
+    stats = _finish(stats, s, len(V), len(T))
+    stats["device"] = dev
+    V = V.astype(np.float64)
+    t = time.perf_counter()
+    C = vertex_colors([project_vertices(V, v, cfg.texture) for v in used], used)
+    stats["time"]["colors_s"] = time.perf_counter() - t
     stats["time"]["total_s"] = time.perf_counter() - t0
-    return V.astype(np.float64), T.astype(np.int64), C, stats
+    return V, T.astype(np.int64), C, stats
 
 
-def make_mesh(views: Sequence[View], config: MeshConfig | None, out_obj: str | os.PathLike) -> dict:
+def _mesh_files(used: list[View], depths: list[np.ndarray], cfg: MeshConfig, out_obj: Path, device: str,
+                stats: dict) -> dict:
+    """Fuse, texture and write (what :func:`make_mesh` runs, in the child when isolated):
+    nothing but the stats crosses back, so a 16 M-triangle mesh is never pickled."""
+    stages = _Stages()
+    t0 = time.perf_counter()
+    V, T, s = _fuse(depths, [v.K for v in used], [v.world_to_camera for v in used], cfg, device, stages)
+    stats = _finish(stats, s, len(V), len(T))
+    stats["time"]["tsdf_s"] = time.perf_counter() - t0
+    if stats["empty"]:
+        return stats
+    V = V.astype(np.float64)
+    T = T.astype(np.int64)
+    _stage(f"texturing {len(T)} triangles")
+    with stages("texture"):
+        projections = [project_vertices(V, v, cfg.texture) for v in used]
+        table, index, atlas, tex_stats = texture_indexed(V, T, used, cfg.texture, projections)
+        C = vertex_colors(projections, used)
+        del projections
+    stats["texture"] = tex_stats
+    _stage("writing the PLY")
+    with stages("write_ply"):
+        write_mesh_ply(out_obj.with_suffix(".ply"), V, T, C)
+    _stage("writing the OBJ")
+    with stages("write_obj"):
+        write_textured_obj(out_obj, V, T, table, atlas, uv_index=index)
+    stats["time"] |= {"texture_s": stages.time_s["texture"], "write_s": stages.time_s["write_ply"] + stages.time_s["write_obj"],
+                      "write_ply_s": stages.time_s["write_ply"], "write_obj_s": stages.time_s["write_obj"]}
+    stats["peak_rss_gb"] = {k: round(v, 3) for k, v in stages.peak_gb.items()}
+    return stats
+
+
+def make_mesh(views: Sequence[View], config: MeshConfig | None, out_obj: str | os.PathLike,
+              device: str = "cpu") -> dict:
     """The textured mesh of a frameset: ``<f>.obj`` + ``.mtl`` + ``.png`` (atlas of the views)
-    and ``<f>.ply`` (vertex colours) beside it; returns the stats (JSON-able). The .obj is
-    written last, so an existing .obj means the output is complete. A :class:`MeshError` when
-    there is nothing to mesh (no valid depth): an empty OBJ is no output."""
+    and ``<f>.ply`` (vertex colours) beside it; returns the stats (JSON-able: counts, per-stage
+    times and peak resident memory, the Open3D device). The .obj is written last, so an
+    existing .obj means the output is complete. A :class:`MeshError` when there is nothing to
+    mesh (no valid depth): an empty OBJ is no output. With ``config.isolate`` the whole of it —
+    fusion, texture, writing — runs in one child interpreter (:func:`run_isolated`)."""
     cfg = config or MeshConfig()
     out_obj = Path(out_obj)
     t0 = time.perf_counter()
-    V, T, C, stats = tsdf_mesh(views, cfg)
-    if stats["empty"]:
-        frame = views[0].frame if views else "?"
+    used, depths, ignored, stats = _usable(views, cfg)
+    frame = views[0].frame if views else "?"
+    if not used:
         raise MeshError(f"frame {frame}: no mesh ({stats['empty']}; ignored: {stats['views_ignored'] or 'none'})")
-    used = [v for v in views if v.camera in stats["views_used"]]
-    t = time.perf_counter()
-    uvs, atlas, tex_stats = texture_mesh(V, T, used, cfg.texture)
-    stats["time"]["texture_s"] = time.perf_counter() - t
-    stats["texture"] = tex_stats
-    t = time.perf_counter()
-    write_mesh_ply(out_obj.with_suffix(".ply"), V, T, C)
-    write_textured_obj(out_obj, V, T, uvs, atlas)
-    stats["time"]["write_s"] = time.perf_counter() - t
+    dev = resolve_device(device)
+    stats["device"] = dev
+    args = (used, depths, cfg, out_obj, dev, stats)
+    if cfg.isolate:
+        stats = run_isolated(_mesh_files, args, f"mesh of frame {used[0].frame} at {cfg.voxel_m * 1000:g} mm")
+    else:
+        stats = _mesh_files(*args)
+    if stats["empty"]:
+        raise MeshError(f"frame {frame}: no mesh ({stats['empty']}; ignored: {stats['views_ignored'] or 'none'})")
     stats["time"]["make_mesh_s"] = time.perf_counter() - t0
     return stats
