@@ -49,7 +49,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--allow-missing-cameras", action="store_true",
                    help="make a frame without a camera whose input file is damaged (recorded in process.json) "
                         "instead of failing the frame")
-    r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--device", default="cpu", metavar="auto|cpu|cuda:N",
+                   help="Open3D device for the mesh's TSDF fusion and extraction (default cpu; auto: CUDA when "
+                        "this Open3D sees a GPU, else CPU)")
+    r.add_argument("--no-progress", action="store_true",
+                   help="no progress (default: a bar on a terminal, else a line every 30 s; both with the take's ETA)")
     v = sub.add_parser("views", help="camera pose variants: original, shifted, interpolated, random",
                        description="Writes camera_pose/cam_views/<scene>/ with the SceneHub4D names, plus JSON.")
     _scene_args(v)
@@ -217,6 +221,8 @@ def _run(args):
     outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
     cfg = with_overrides(preset(args.preset), voxel_m=args.voxel, tsdf_voxel_m=args.tsdf_voxel,
                          depth_max_m=args.depth_max, sh_degree=args.sh_degree)
+    from dataclasses import replace
+    cfg = replace(cfg, device=args.device)
     if args.workers is not None and args.workers < 1:
         raise ProcessError(f"--workers {args.workers}: must be ≥ 1")
     report = run_frames(scene, frames, outputs, args.out or scene.root, cfg, workers=args.workers,

@@ -67,6 +67,10 @@ class ProcessConfig:
     splat: object | None = None
     n_random_views: int = 50
     views_seed: int = 42
+    device: str = "cpu"
+    """Open3D device of the mesh's fusion: ``cpu``, ``cuda:N`` or ``auto`` (CUDA when Open3D
+    sees one). Not part of any output's digest: the CPU and GPU meshes agree (bench/device_check.sh),
+    so a mesh made on either is kept by a re-run on the other."""
 
     @property
     def mesh_config(self):
@@ -80,7 +84,7 @@ class ProcessConfig:
         return {"ptcl": asdict(self.ptcl),
                 "mesh": asdict(self.mesh_config) if "mesh" in outputs else None,
                 "splat": asdict(self.splat_config) if "splat" in outputs else None,
-                "n_random_views": self.n_random_views, "views_seed": self.views_seed}
+                "n_random_views": self.n_random_views, "views_seed": self.views_seed, "device": self.device}
 
 
 def preset(name: str) -> ProcessConfig:
@@ -213,7 +217,7 @@ def _make(scene: Scene, n: int, todo: list[str], views, config: ProcessConfig, o
                 rec["warnings"] = rec.get("warnings", []) + ["ptcl: no valid depth in any view; the cloud is empty"]
     if "mesh" in todo:
         from .tsdf import make_mesh
-        rec["made"]["mesh"] = make_mesh(views, config.mesh_config, paths["mesh"])
+        rec["made"]["mesh"] = make_mesh(views, config.mesh_config, paths["mesh"], device=config.device)
     if "splat" in todo:
         from .splat import make_splat
         from capture.session import rgb_relpath
@@ -247,6 +251,58 @@ class RunReport:
         return {r["frame"]: r["error"] for r in self.records if r.get("error")}
 
 
+class TakeProgress:
+    """Progress over the whole take: every frame asked for counts, those already complete from
+    the start, so the rate and the ETA are for what is left of the take. On a terminal a tqdm
+    bar; otherwise (a log, a batch job) one line at most every ``every_s`` seconds and at the
+    end, which a log keeps readable where a bar's carriage returns would not."""
+
+    def __init__(self, total: int, done: int, *, enabled: bool = True, every_s: float = 30.0, stream=None):
+        import sys
+        self.total, self.done, self.kept, self.failed = total, done, done, 0
+        self.enabled, self.every_s = enabled, every_s
+        self.stream = stream or sys.stderr
+        self.t0 = time.monotonic()
+        self.last = -math.inf
+        self.bar = None
+        if enabled and getattr(self.stream, "isatty", lambda: False)():
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, initial=done, desc="take", unit="frameset", file=self.stream,
+                            smoothing=0.1, dynamic_ncols=True)
+
+    def eta_s(self) -> float | None:
+        """Seconds left at the rate of the framesets made in this run (None before the first)."""
+        made = self.done - self.kept
+        if made <= 0:
+            return None
+        return (time.monotonic() - self.t0) / made * (self.total - self.done)
+
+    def line(self) -> str:
+        from tqdm import tqdm
+        eta = self.eta_s()
+        elapsed = time.monotonic() - self.t0
+        rate = (self.done - self.kept) / elapsed if elapsed > 0 else 0.0
+        return (f"take: {self.done}/{self.total} framesets ({self.kept} already complete, {self.failed} failed), "
+                f"{rate:.3g} framesets/s, elapsed {tqdm.format_interval(elapsed)}, "
+                f"ETA {tqdm.format_interval(eta) if eta is not None else '?'}")
+
+    def update(self, rec: dict | None = None) -> None:
+        self.done += 1
+        if rec is not None and rec.get("error"):
+            self.failed += 1
+        if self.bar is not None:
+            self.bar.update()
+            if self.failed:
+                self.bar.set_postfix(failed=self.failed, refresh=False)
+        elif self.enabled and (time.monotonic() - self.last >= self.every_s or self.done == self.total):
+            print(self.line(), file=self.stream, flush=True)
+            self.last = time.monotonic()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def _pool_job(args):
     return process_frame(*args)
 
@@ -258,7 +314,6 @@ def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, c
     scheduler address (``tcp://host:port``) or a ``distributed.Client``; frames then run as
     its tasks. ``allow_missing``: make a frame without the cameras whose input files are
     damaged (recorded, with the file and why) instead of failing that frame."""
-    from tqdm import tqdm
     cfg = config or ProcessConfig()
     check_config(cfg)
     check_scene(scene)
@@ -266,6 +321,9 @@ def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, c
     if unknown:
         raise ProcessError(f"--outputs: unknown {unknown} (choose from {', '.join(OUTPUTS)})")
     out_root = Path(out_root)
+    if "mesh" in outputs and scheduler is None:
+        from .tsdf import resolve_device
+        resolve_device(cfg.device)              # a device this Open3D cannot use fails here, not per frame
     t0 = time.perf_counter()
     views_rec = None
     if "views" in outputs:
@@ -313,12 +371,12 @@ def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, c
                                  **({"time_s": rec["time_s"]} if "time_s" in rec else {})}
         if rec.get("error") and rec.get("missing_cameras"):
             records[rec["frame"]]["missing_cameras"] = rec["missing_cameras"]
-        bar.update()
+        bar.update(rec)
         save(False)
 
     n_workers = 1
     save(True)
-    bar = tqdm(total=len(jobs), desc="process", unit="frame", disable=not progress)
+    bar = TakeProgress(len(frames), len(frames) - len(jobs), enabled=progress)
     try:
         if jobs and scheduler is not None:
             n_workers = 0

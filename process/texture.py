@@ -13,9 +13,13 @@ tiled, and a corner's UV is its projected pixel in the chosen view's tile — no
 Conventions: OpenCV intrinsics (pixel centres at integer coordinates); OBJ texture coordinates
 with v up and texel centres at (i + 0.5) / size, as :mod:`align.mesh` reads them.
 
-Cost on the 16.6 M-triangle 5 mm lab (2 shared cores): view selection and UVs ~35 s; the OBJ
-(1.38 GB of text) ~23 s; the PLY < 1 s. The OBJ text is formatted column-wise with numpy
-(per million rows: faces 1.1 s, vertices 0.24 s, against 2.1 s and 1.4 s for ``np.savetxt``).
+Speed (issue 15; docs/benchmarks.md, "Mesh stage: baseline against today"). Per vertex and view
+the z-test's outcome is packed into one byte (four views to a uint32), so a triangle's test in
+every view is three gathers and two additions; the normals, which only break ties, are made
+for the triangles that have one; the UV table is indexed by (vertex, view) pairs marked in a
+bitmap, not found by sorting 3 × T corner coordinates; the OBJ's numbers come from tables of
+four ASCII digits, two lookups a number where a division per digit was. Per-element passes run
+in batches of 2²⁰ rows, so their temporaries are recycled memory, not fresh pages.
 """
 from __future__ import annotations
 
@@ -117,23 +121,25 @@ def project_vertices(vertices: np.ndarray, view: View, config: TextureConfig | N
 def vertex_colors(projections: Sequence[Projection], views: Sequence[View]) -> np.ndarray:
     """Each vertex's colour (V, 3) uint8 BGR: the mean of its nearest pixel's colour over the
     views that see it (the z-test of :func:`select_views`), else that of the view whose depth
-    is nearest to it, else mid-grey. It replaces the TSDF's own colour channel (averaged over
+    is nearest to it, else that of a view it is in the image of, else mid-grey. It replaces the TSDF's own colour channel (averaged over
     every view whose truncation band reached the voxel, occluded or not), which cost more
     than the geometry to integrate."""
     n = len(projections[0].u) if projections else 0
-    total = np.zeros((n, 3), np.float32)
-    count = np.zeros(n, np.float32)
+    total = np.zeros((n, 3), np.uint16)                   # ≤ 257 views of 255
+    count = np.zeros(n, np.uint16)
     nearest_err = np.full(n, np.inf, np.float32)
     nearest = np.full((n, 3), _UNTEXTURED_GREY, np.uint8)
     for pr, view in zip(projections, views):
         colour = view.color.reshape(-1, 3)[pr.pixel]
-        seen = np.isfinite(pr.z_error) & (pr.excess <= 0)
-        total[seen] += colour[seen]
+        seen = pr.excess <= 0                               # NaN (no depth) and inf (outside) are not
+        np.add(total, colour, out=total, where=seen[:, None])
         count += seen
-        closer = pr.z_error < nearest_err                   # NaN and inf (no depth, outside) never are
-        nearest[closer] = colour[closer]
-        nearest_err[closer] = pr.z_error[closer]
-    mean = np.round(total / np.maximum(count, 1)[:, None]).astype(np.uint8)
+        # no depth at its pixel (NaN) ranks after any depth, before outside the image (inf)
+        key = np.where(np.isnan(pr.z_error), np.float32(1e30), pr.z_error)
+        closer = key < nearest_err
+        np.copyto(nearest, colour, where=closer[:, None])
+        np.copyto(nearest_err, key, where=closer)
+    mean = np.round(total / np.maximum(count, 1)[:, None].astype(np.float32)).astype(np.uint8)
     return np.where(count[:, None] > 0, mean, nearest)
 
 
@@ -381,6 +387,7 @@ _ZEROS4, _SPACED4, _COUNT4 = _ascii_tables()
 _HIGH4 = _SPACED4.copy()
 _HIGH4[0] = 0x20202020                 # the upper four digits of a number below 10 000: blank
 _LOW4 = np.concatenate([_SPACED4, _ZEROS4])     # the lower four: spaced alone, zero-padded after the upper
+_COUNT_HIGH4 = np.where(np.arange(10_000) > 0, _COUNT4 + 4, 0).astype(np.uint8)
 _FAST_BELOW = 10 ** 8
 
 
@@ -388,13 +395,15 @@ def _right8(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Integers 0 ≤ n < 10⁸ as eight ASCII characters right-aligned behind spaces, as uint64
     (little-endian), and their digit counts: two table lookups of four digits each instead of
     a division per digit."""
-    hi, lo = np.divmod(n.astype(np.int64), 10_000)
+    n = n.astype(np.int32)
+    hi = n // 10_000
+    lo = n - hi * 10_000
     words = np.empty((len(n), 2), np.uint32)
     words[:, 0] = _HIGH4[hi]
-    upper = hi > 0
-    words[:, 1] = _LOW4[lo + 10_000 * upper]
-    count = np.where(upper, _COUNT4[hi].astype(np.int64) + 4, _COUNT4[lo])
-    return words.view(np.uint64).ravel(), count
+    words[:, 1] = _LOW4[lo + 10_000 * np.minimum(hi, 1)]
+    # digits: 4 + those of the upper part where there is one (≥ 5), else those of the lower
+    count = np.maximum(_COUNT_HIGH4[hi], _COUNT4[lo])
+    return words.view(np.uint64).ravel(), count.astype(np.int64)
 
 
 def _int_chars(n: np.ndarray, width: int, left: bool) -> np.ndarray:

@@ -10,16 +10,25 @@ pass, cheap), grouped into cubes of ``chunk_blocks`` blocks, and each cube gets 
 preallocated to exactly what it will hold (no rehash: a rehash cost 15–24 s at room scale),
 integrating only its blocks plus one block of margin on every side, so the marching-cubes cells
 at its faces see the same voxels a whole-room grid would. Each triangle is kept by the one
-chunk that owns the cell its centroid lies in; the margin guarantees that chunk extracted it
-(a cell's triangles have their centroid in the cell's closed box, or by float rounding just
-outside it), so no triangle is lost or doubled, and vertices on chunk faces — the same float32 values from the same voxels — are
+chunk that owns the cell of its lowest corner (per axis); the margin guarantees that chunk
+extracted it (a cell's triangles have their corners on the cell's edges, or by float rounding
+just outside), so no triangle is lost or doubled, and vertices on chunk faces — the same float32 values from the same voxels — are
 welded.
 
 Why a child process. Extraction is native code; by default the whole fusion runs in a fresh
 interpreter (``isolate``), so a segfault or the OOM killer becomes a :class:`MeshError` naming
 the stage and chunk instead of killing the caller (a ``station-process run`` worker, a Dask
 task) without a word. It is a ``subprocess``, not ``multiprocessing``: pool workers are daemons
-and may not have children.
+and may not have children. :func:`make_mesh` runs all of a frameset there — fusion, texture,
+writing — so the mesh never crosses back, and the child keeps freed memory for reuse
+(:func:`recycle_freed_memory`), which the caller, a long-lived process, should not.
+
+Speed (issue 15; docs/benchmarks.md, "Mesh stage: baseline against today"). The grid holds no
+colour: integrating colour cost 3.7× the geometry and made extraction 1.7× slower; the PLY's
+vertex colours come from the views (:func:`process.texture.vertex_colors`) in the texture pass,
+which projects every vertex anyway. The geometry is the same, bit for bit. ``device`` puts the
+grid, the images and the marching cubes on Open3D's CUDA device when asked (``--device``); the
+chunking and everything after extraction are the same code on either.
 
 Conventions: world metres, world→camera poses, OpenCV intrinsics (pixel centres at integer
 coordinates). Open3D's integration truncates the projected coordinate to pick a pixel, i.e.
@@ -267,7 +276,7 @@ def resolve_device(name: str | None) -> str:
         return "CPU:0"
     kind, _, index = text.partition(":")
     if kind != "cuda" or not (index or "0").isdigit():
-        raise MeshError(f"--device {name!r}: expected auto, cpu or cuda:N")
+        raise MeshError(f"--device {name}: expected auto, cpu or cuda:N")
     if not has_cuda:
         raise MeshError(f"--device {name}: this Open3D ({o3d.__version__}) has no CUDA device "
                         "(a CPU-only build, no NVIDIA driver, or no GPU); use --device cpu or auto")
@@ -319,11 +328,16 @@ def _weld_seams(vertices: np.ndarray, triangles: np.ndarray, voxel_m: float, chu
     return v, t, int(merged.sum())
 
 
-def _triangle_areas_m2(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    a = vertices[triangles[:, 0]]
-    ab = vertices[triangles[:, 1]] - a
-    ac = vertices[triangles[:, 2]] - a
-    return 0.5 * np.linalg.norm(np.cross(ab, ac), axis=1)
+def _triangle_areas_m2(vertices: np.ndarray, triangles: np.ndarray, batch: int = 1 << 20) -> np.ndarray:
+    out = np.empty(len(triangles), vertices.dtype)
+    for s in range(0, len(triangles), batch):
+        t = triangles[s:s + batch]
+        a = vertices[t[:, 0]]
+        ab = vertices[t[:, 1]] - a
+        ac = vertices[t[:, 2]] - a
+        cross = [ab[:, j] * ac[:, k] - ab[:, k] * ac[:, j] for j, k in ((1, 2), (2, 0), (0, 1))]
+        out[s:s + len(t)] = 0.5 * np.sqrt(cross[0] * cross[0] + cross[1] * cross[1] + cross[2] * cross[2])
+    return out
 
 
 def _vertex_graph(triangles: np.ndarray, n: int):
@@ -445,10 +459,16 @@ def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray
         extracted += len(tri)
         max_blocks, max_triangles = max(max_blocks, capacity), max(max_triangles, len(tri))
         if len(tri):
-            centroid = v[tri].mean(1, dtype=np.float64)
-            cell = np.floor(centroid / cfg.voxel_m).astype(np.int64)
+            # The owning cell: that of the triangle's lowest corner per axis (floor per vertex,
+            # then the minimum over the corners). Any function of the corners' exact float32
+            # values would do, since neighbouring chunks extract the same triangle bit for bit;
+            # this one is a per-vertex pass, and within one voxel of the marching-cubes cell
+            # that made the triangle, so inside the margin.
+            vcell = np.floor(v / np.float32(cfg.voxel_m)).astype(np.int32)
+            cell = np.minimum(np.minimum(vcell[tri[:, 0]], vcell[tri[:, 1]]), vcell[tri[:, 2]])
             keep = _block_box_mask(cell, core_lo * _BLOCK_RES, core_hi * _BLOCK_RES)
             if cfg.bounds_m is not None:
+                centroid = v[tri].mean(1, dtype=np.float64)
                 keep &= np.all((centroid >= cfg.bounds_m[0]) & (centroid < cfg.bounds_m[1]), axis=1)
             if keep.any():
                 cv, ct = _compact(v, tri[keep])

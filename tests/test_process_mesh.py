@@ -492,3 +492,162 @@ def test_sim_session_mesh_against_ground_truth(sim_capture, tmp_path):
     d_gt = mesh_scene.compute_distance(o3d.core.Tensor(gt_pts[seen].astype(np.float32))).numpy()
     assert seen.mean() > 0.3
     assert (d_gt < 0.05).mean() > 0.97
+
+
+# --------------------------------------------------------------------------- the fast path (issue 15)
+
+def _reference_choice(V, T, projections, cfg):
+    """The docstring's rule, triangle by triangle and view by view (slow, obvious)."""
+    from process.texture import vertex_normals
+    normals = vertex_normals(V, T)
+    out = []
+    for tri in T:
+        centroid = V[tri].mean(0)
+        n = normals[tri].sum(0)
+        n = n / max(np.linalg.norm(n), 1e-30)
+        err, nearest, cos = [], [], []
+        for pr in projections:
+            e = pr.z_error[tri]
+            in_image = not np.isinf(e).any()
+            meas = np.isfinite(e)
+            agg = e[meas].sum() / max(meas.sum(), 1) if meas.any() else np.inf
+            within = not (meas & (pr.excess[tri] > 0)).any()
+            err.append(agg if in_image and meas.any() and within else np.inf)
+            nearest.append(agg if in_image and meas.any() else np.inf)
+            to_cam = pr.centre - centroid
+            cos.append(n @ to_cam / max(np.linalg.norm(to_cam), 1e-30) if in_image else -np.inf)
+        err, nearest, cos = np.array(err), np.array(nearest), np.array(cos)
+        if np.isfinite(err).any():
+            tied = np.isfinite(err) & (err <= err.min() + cfg.tie_m)
+            out.append(int(np.argmax(np.where(tied, cos, -np.inf))))
+        elif np.isfinite(nearest).any():
+            out.append(int(np.argmin(nearest)))
+        elif np.isfinite(cos).any():
+            out.append(int(np.argmax(cos)))
+        else:
+            out.append(-1)
+    return np.array(out)
+
+
+def test_packed_view_selection_follows_the_rule_corner_by_corner():
+    """Random triangles and five views (two words of packed codes), with every case: seen,
+    beyond the tolerance, no depth, outside the image, ties; checked against the rule applied
+    one triangle at a time, and in batches smaller than the mesh."""
+    from process.texture import Projection
+    rng = np.random.default_rng(7)
+    n_v, n_t, k = 400, 1500, 5
+    V = rng.uniform(-1, 1, (n_v, 3))
+    T = rng.integers(0, n_v, (n_t, 3))
+    projections = []
+    for j in range(k):
+        z_error = rng.choice([0.001, 0.004, 0.012, 0.03], n_v).astype(np.float32) + rng.uniform(0, 1e-3, n_v).astype(np.float32)
+        kind = rng.uniform(size=n_v)
+        z_error[kind < 0.08] = np.nan                    # no depth there
+        z_error[(kind >= 0.08) & (kind < 0.14)] = np.inf  # outside the image
+        excess = (z_error - np.float32(0.015)).astype(np.float32)
+        projections.append(Projection(np.zeros(n_v, np.float32), np.zeros(n_v, np.float32), z_error, excess,
+                                      rng.uniform(-3, 3, 3)))
+    cfg = TextureConfig(batch_triangles=256)
+    choice, counts = select_views(V, T, projections, cfg)
+    expected = _reference_choice(V, T, projections, cfg)
+    assert np.array_equal(choice, expected)
+    assert counts["visible"] > 500 and counts["nearest"] > 10 and sum(counts.values()) == n_t
+
+
+def test_indexed_uvs_are_the_per_corner_uvs():
+    from process.texture import indexed_uvs
+    a, b = _two_views()
+    V, T = _floor_grid()
+    projections = [project_vertices(V, v) for v in (a, b)]
+    choice, _ = select_views(V, T, projections)
+    choice[::7] = -1                                      # some triangles untextured
+    atlas, offsets, grey = atlas_of([a.color, b.color])
+    per_corner = triangle_uvs(T, choice, projections, offsets, atlas.shape, grey)
+    table, index = indexed_uvs(T, choice, projections, offsets, atlas.shape, grey)
+    assert np.array_equal(table[index], per_corner)
+    # one entry per (vertex, view) used, one for the grey strip
+    pairs = {(int(t), int(c)) for row, c in zip(T, choice) if c >= 0 for t in row}
+    assert len(table) == len(pairs) + 1
+
+
+def test_vertex_colours_come_from_the_views_that_see_them():
+    """A floor seen by two views of different solid colours: where both see it, the mean;
+    where one does, its colour; under the occluder's shadow, the view that sees it."""
+    from process.texture import vertex_colors
+    a, b = _two_views()
+    a = View(a.camera, 1, np.full_like(a.color, (10, 100, 200)), a.depth_mm, a.K, a.world_to_camera)
+    b = View(b.camera, 1, np.full_like(b.color, (50, 20, 0)), b.depth_mm, b.K, b.world_to_camera)
+    V, _ = _floor_grid()
+    projections = [project_vertices(V, v) for v in (a, b)]
+    C = vertex_colors(projections, [a, b])
+    seen = [np.isfinite(p.z_error) & (p.excess <= 0) for p in projections]
+    both, only_a, only_b = seen[0] & seen[1], seen[0] & ~seen[1], ~seen[0] & seen[1]
+    assert both.sum() > 100 and only_a.sum() > 10 and only_b.sum() > 10
+    assert np.all(C[both] == (30, 60, 100))
+    assert np.all(C[only_a] == (10, 100, 200)) and np.all(C[only_b] == (50, 20, 0))
+
+
+def test_obj_number_text_is_printf_text():
+    """The table-driven formatter against Python's own %d / %.6f, over the widths and edge
+    values a mesh writes (and the digit-by-digit fallback past 10⁸)."""
+    from process.texture import _fixed_chars, _int_chars
+    rng = np.random.default_rng(0)
+    ints = np.concatenate([rng.integers(0, 10 ** 8, 3000), [0, 1, 9, 10, 9999, 10000, 10001, 99999999],
+                           np.arange(0, 120)])
+    for width in (8, 9):
+        for left in (False, True):
+            got = _int_chars(ints, width, left).tobytes()
+            want = b"".join((b"%-*d" if left else b"%*d") % (width, n) for n in ints)
+            assert got == want, (width, left)
+    big = np.array([10 ** 8, 123456789, 5])
+    assert _int_chars(big, 9, True).tobytes() == b"".join(b"%-9d" % n for n in big)
+    x = np.concatenate([rng.uniform(-12, 12, 3000), [0.0, -0.0, -4e-7, -6e-7, 4.9999995e-7, 0.5, -9.9999996, 1.0]])
+    for values in (x.astype(np.float32), np.abs(x) / 12.5):
+        chars = _fixed_chars(values, 6)
+        width = chars.shape[1]
+        want = b"".join(("%.6f" % abs(float(v)) if not (v < 0 and round(abs(float(v)) * 1e6) > 0)
+                         else "-%.6f" % abs(float(v))).rjust(width).encode() for v in values.astype(np.float64))
+        assert chars.tobytes() == want
+
+
+def test_make_mesh_records_its_device_stages_and_memory(tmp_path):
+    """In the child: the whole frameset (fusion, texture, writes), each stage's time and peak
+    RSS recorded; the PLY's vertex colours are the view's colour (solid here)."""
+    view = _view("cam0", (0.3, -1.2, 1.5), (0, 0, 0), [FLOOR], color=(40, 90, 160))
+    stats = make_mesh([view], MeshConfig(voxel_m=0.02), tmp_path / "1.obj", device="auto")
+    assert stats["device"] in ("CPU:0", "CUDA:0") and stats["isolated"]
+    assert set(stats["peak_rss_gb"]) == {"integrate", "extract", "merge", "components", "texture", "write_ply",
+                                         "write_obj"}
+    assert all(0.01 < g < 8 for g in stats["peak_rss_gb"].values())
+    import open3d as o3d
+    ply = o3d.io.read_triangle_mesh(str(tmp_path / "1.ply"))
+    assert len(ply.triangles) == stats["triangles"] > 1000
+    assert np.all(np.round(np.asarray(ply.vertex_colors) * 255) == (160, 90, 40))       # RGB in the PLY
+
+
+def test_devices_are_checked_with_a_one_line_error():
+    import open3d as o3d
+    from process.tsdf import resolve_device
+    assert resolve_device("cpu") == "CPU:0" and resolve_device(None) == "CPU:0"
+    assert resolve_device("auto") == ("CUDA:0" if o3d.core.cuda.is_available() else "CPU:0")
+    for bad in ("gpu", "cuda:x", "cuda:99"):
+        with pytest.raises(MeshError, match="--device") as e:
+            resolve_device(bad)
+        assert "\n" not in str(e.value)
+    if not o3d.core.cuda.is_available():
+        with pytest.raises(MeshError, match="no CUDA device"):
+            resolve_device("cuda:0")
+
+
+def test_the_fused_geometry_is_the_same_on_the_cpu_device_in_and_out_of_the_child():
+    view = _view("cam0", (0.3, -1.2, 1.5), (0, 0, 0), [FLOOR] + _box((0.1, 0.1, 0.15), (0.1, 0.12, 0.15)))
+    cfg = MeshConfig(voxel_m=0.02, chunk_blocks=2)
+    V0, T0, _, s0 = tsdf_mesh([view], cfg)
+    V1, T1, _, s1 = tsdf_mesh([view], replace_cfg(cfg, isolate=False), device="cpu")
+    assert s0["chunks"] > 1 and s0["device"] == s1["device"] == "CPU:0"
+    assert np.array_equal(_canonical(V0, T0), _canonical(V1, T1))
+
+
+def replace_cfg(cfg, **kw):
+    from dataclasses import replace
+    return replace(cfg, **kw)

@@ -247,3 +247,36 @@ def test_a_published_scene_is_read_like_our_sessions(calibrated, tmp_path):
     # A published scene has no calibration.json, so no depth bias to remove; ours removes its own.
     assert not inside.depth_bias and set(ours.depth_bias) == set(names)
     assert not np.array_equal(ours.views(1)[0][0].depth_mm, inside.views(1)[0][0].depth_mm)
+
+
+def test_run_refuses_a_device_open3d_cannot_use_in_one_line(calibrated, tmp_path, capsys):
+    from process.cli import main
+    for device, why in (("gpu", "expected auto, cpu or cuda:N"), ("cuda:99", "cuda")):
+        assert main(["run", str(calibrated), "--outputs", "mesh", "--device", device, "--out", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert f"--device {device}" in err and why.lower() in err.lower() and "\n" not in err
+    assert not (tmp_path / "geometry").exists() or not list((tmp_path / "geometry").rglob("*.obj"))
+
+
+def test_take_progress_counts_the_whole_take_and_gives_an_eta(monkeypatch):
+    """Off a terminal: one line per update at most every ``every_s``, the framesets already
+    complete counted as done, and the ETA from the rate of the ones made in this run."""
+    import io
+    from process import run as run_module
+    clock = {"t": 1000.0}
+    monkeypatch.setattr(run_module.time, "monotonic", lambda: clock["t"])
+    out = io.StringIO()
+    p = run_module.TakeProgress(10, 4, stream=out, every_s=0.0)
+    assert p.eta_s() is None
+    clock["t"] += 30.0
+    p.update({"frame": 5})
+    assert p.eta_s() == 30.0 * 5                           # 30 s a frameset, 5 left
+    clock["t"] += 30.0
+    p.update({"frame": 6, "error": "boom"})
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("take: 5/10 framesets (4 already complete, 0 failed)") and "ETA 02:30" in lines[0]
+    assert lines[1].startswith("take: 6/10 framesets (4 already complete, 1 failed)") and "ETA 02:00" in lines[1]
+    quiet = io.StringIO()
+    q = run_module.TakeProgress(3, 0, stream=quiet, enabled=False)
+    q.update({})
+    assert quiet.getvalue() == ""
