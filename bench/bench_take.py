@@ -12,13 +12,16 @@ the outputs go to a temporary folder.
 
 - **core-s / frameset**: CPU seconds (this process and its children: the mesh's child
   interpreter) of ``process.run.run`` making one output of one frameset with ``workers=1`` in
-  this process, per frameset of ``--frames``, median. ``views`` is made once per take, so its
+  this process, on the first ``--serial-frames`` of ``--frames`` (median). ``views`` is made once per take, so its
   row is per take. **finalize**: ``capture.finalize.finalize(workers=1)`` of a copy of the
   session holding ``--frames`` (spool hard-linked), per frameset, with the session's own
   calibration — what the capture code does today.
 - **take wall here**: ``run(…, scheduler=LocalCluster(2 workers, 1 thread each))`` of all
   ``--frames`` for that output and preset, the frames' wall time scaled to ``--take-framesets``
-  (start-up of the cluster not counted). Finalize: ``finalize(workers=2)``, scaled the same way.
+  (start-up of the cluster and the workers' imports not counted). Finalize: ``finalize(workers=2)``, scaled the same way.
+  Pairs in ``--cluster-skip`` (default the 5 mm mesh, minutes a frameset here) are not run on
+  the cluster: their take wall is their core-seconds over 2 workers at the mean efficiency of
+  the rows measured (marked ``derived``).
 - **projection, N workers**: ``take-framesets × core-s / N`` — N dedicated cores, one worker
   each, no scaling loss; a projection, not a measurement (the measured 2-worker efficiency is
   printed beside it: serial core-seconds over 2 × cluster wall).
@@ -52,7 +55,6 @@ def fmt_h(seconds: float) -> str:
 
 
 def finalize_rows(session: Path, frames: list[int], tmp: Path, cluster: bool) -> dict:
-    from capture.finalize import finalize
     doc = json.loads((session / "session.json").read_text())
     cal_path = Path(doc["calibration"]["path"]) if doc.get("calibration", {}).get("path") else None
     if cal_path is None or not cal_path.is_file():
@@ -62,23 +64,34 @@ def finalize_rows(session: Path, frames: list[int], tmp: Path, cluster: bool) ->
     for workers in ([1, 2] if cluster else [1]):
         sub = subset_session(session, frames, tmp / f"fin_sub_{workers}")
         c, t = cpu_s(), time.perf_counter()
-        dest, cal_file = registered_copy(sub, tmp / f"fin_reg_{workers}", cal, workers=workers)
+        # hard-links the spool (milliseconds) and finalizes: what the capture code does today
+        registered_copy(sub, tmp / f"fin_reg_{workers}", cal, workers=workers)
         out[workers] = {"wall_s": time.perf_counter() - t, "cpu_s": cpu_s() - c}
-        # registered_copy finalizes once; time it again alone for the serial figure (no copying)
-        if workers == 1:
-            c, t = cpu_s(), time.perf_counter()
-            finalize(dest, calibration=cal_file, workers=1, progress=False)
-            out[1] = {"wall_s": time.perf_counter() - t, "cpu_s": cpu_s() - c}
     return out
+
+
+def _warm() -> None:
+    import cv2  # noqa: F401
+    import open3d  # noqa: F401
+    import scipy.spatial  # noqa: F401
+    import process.ptcl  # noqa: F401
+    import process.splat  # noqa: F401
+    import process.tsdf  # noqa: F401
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("session", type=Path)
     ap.add_argument("--frames", default="1,2", help="consecutive frames measured (default 1,2)")
+    ap.add_argument("--serial-frames", type=int, default=1, help="of --frames, how many are timed serially (default 1)")
     ap.add_argument("--presets", default="fast,default,best")
     ap.add_argument("--outputs", default="ptcl,mesh,splat")
     ap.add_argument("--no-cluster", action="store_true", help="serial core-seconds only (no LocalCluster)")
+    ap.add_argument("--skip", default="", help="output:preset pairs not measured at all (e.g. mesh:best, which "
+                                                "bench/bench_mesh.py measures)")
+    ap.add_argument("--cluster-skip", default="mesh:best",
+                    help="output:preset pairs not run on the cluster (their take wall is derived from their "
+                         "core-seconds and the mean 2-worker efficiency of the measured rows); '' for none")
     ap.add_argument("--only", choices=("finalize", "process"), default=None)
     ap.add_argument("--take-framesets", type=int, default=1800, help="60 s at 30 fps")
     ap.add_argument("--json", default=None)
@@ -89,6 +102,8 @@ def main() -> None:
     presets = [p.strip() for p in a.presets.split(",") if p.strip()]
     outputs = [o.strip() for o in a.outputs.split(",") if o.strip()]
     n_take = a.take_framesets
+    skip = {x.strip() for x in a.cluster_skip.split(",") if x.strip()}
+    skipped = {x.strip() for x in a.skip.split(",") if x.strip()}
     rows = []
     t_all = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bench-take-") as tmp:
@@ -110,6 +125,7 @@ def main() -> None:
                 from distributed import Client, LocalCluster
                 cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
                 client = Client(cluster)
+                client.run(_warm)        # imports in each worker, once: a take's cost, not a frameset's
             try:
                 c, t = cpu_s(), time.perf_counter()
                 run(scene, frames[:1], ["views"], tmp / "views", preset("default"), workers=1, progress=False)
@@ -117,8 +133,10 @@ def main() -> None:
                              "wall_s_per_take": time.perf_counter() - t})
                 for p in presets:
                     for o in outputs:
+                        if f"{o}:{p}" in skipped:
+                            continue
                         per = []
-                        for n in frames:
+                        for n in frames[:a.serial_frames]:
                             c, t = cpu_s(), time.perf_counter()
                             rep = run(scene, [n], [o], tmp / f"serial_{p}_{o}_{n}", preset(p), workers=1, progress=False)
                             if rep.errors:
@@ -127,7 +145,7 @@ def main() -> None:
                         core = sorted(x[0] for x in per)[len(per) // 2]
                         row = {"stage": o, "preset": p, "core_s_per_frameset": core,
                                "wall_s_per_frameset_1w": sorted(x[1] for x in per)[len(per) // 2]}
-                        if client is not None:
+                        if client is not None and f"{o}:{p}" not in skip:
                             t = time.perf_counter()
                             rep = run(scene, frames, [o], tmp / f"cluster_{p}_{o}", preset(p), scheduler=client,
                                       progress=False)
@@ -135,13 +153,19 @@ def main() -> None:
                             if rep.errors:
                                 raise SystemExit(f"{o} {p} on the cluster: {rep.errors}")
                             row |= {"take_wall_here_s": wall / len(frames) * n_take,
-                                    "efficiency_2w": sum(x[0] for x in per) / (2 * wall)}
+                                    "efficiency_2w": core * len(frames) / (2 * wall)}
                         rows.append(row)
                         print(row, flush=True)
             finally:
                 if client is not None:
                     client.close()
                     cluster.close()
+    measured = [r["efficiency_2w"] for r in rows if "efficiency_2w" in r and r["stage"] != "finalize"]
+    for row in rows:
+        if "core_s_per_frameset" in row and "take_wall_here_s" not in row and measured and row["stage"] != "finalize":
+            eff = sum(measured) / len(measured)
+            row |= {"take_wall_here_s": row["core_s_per_frameset"] * n_take / (2 * eff), "efficiency_2w": eff,
+                    "derived": True}
     for row in rows:
         core = row.get("core_s_per_frameset")
         if core is not None:
@@ -155,7 +179,7 @@ def main() -> None:
               "take_framesets": n_take, "rows": rows, "elapsed_s": time.perf_counter() - t_all}
     emit(result, [(f"a {n_take}-frameset take", rows,
                    ["stage", "preset", "core_s_per_frameset", "take_core_h", "take_wall_here", "efficiency_2w",
-                    "projected_8w", "projected_32w", "core_s_per_take"])], a.json)
+                    "derived", "projected_8w", "projected_32w", "core_s_per_take"])], a.json)
     print(f"\ncommand: {command}")
 
 

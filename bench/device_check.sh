@@ -3,6 +3,7 @@
 # agree (issue 15). One script, from a fresh checkout, meant to finish in under 8 minutes:
 #
 #   bash bench/device_check.sh [WORKDIR]          # default WORKDIR: /tmp/station-device-check
+#   VOXEL=0.02 PYTHON=.venv/bin/python bash bench/device_check.sh   # a quick run of the flow
 #
 # 1. set-up: a venv in WORKDIR with the project's dependencies but PyQt6 (pip; the wheels of
 #    open3d ≥ 0.19 for Linux x86-64 carry CUDA), unless $PYTHON names a Python that already
@@ -67,8 +68,9 @@ else
   paths="cpu"
   say "no CUDA device for Open3D here (no NVIDIA driver or GPU, or a CPU-only build): the GPU half is skipped"
 fi
-say "timing the 5 mm mesh on: $paths"
-"$PY" "$ROOT/bench/bench_mesh.py" "$WORK/session" --frames 1 --voxel 0.005 --paths "$paths" \
+VOXEL="${VOXEL:-0.005}"
+say "timing the ${VOXEL} m mesh on: $paths"
+"$PY" "$ROOT/bench/bench_mesh.py" "$WORK/session" --frames 1 --voxel "$VOXEL" --paths "$paths" \
   --json "$WORK/device_check.json"
 
 "$PY" - "$WORK/device_check.json" <<'EOF'
@@ -76,7 +78,8 @@ import json, sys
 doc = json.load(open(sys.argv[1]))
 rows = {r["path"]: r for r in doc["rows"]}
 if "cuda:0" not in rows:
-    print(f"device_check: CPU half done ({rows['cpu']['wall_s']:.1f} s a frameset); GPU half not run: no CUDA")
+    print(f"device_check: CPU half done ({rows['cpu']['wall_s']:.1f} s a frameset at {doc['voxel_m'] * 1000:g} mm); "
+          "GPU half not run: no CUDA")
     sys.exit(0)
 cpu, gpu, agree = rows["cpu"], rows["cuda:0"], doc["agreement_with_first"]["cuda:0"]
 tri_ratio = agree["triangles"] / max(cpu["triangles_M"] * 1e6, 1)
@@ -89,7 +92,7 @@ checks = {
 }
 for what, ok in checks.items():
     print(f"device_check: {'ok  ' if ok else 'FAIL'} {what}")
-print(f"device_check: 5 mm frameset CPU {cpu['wall_s']:.1f} s, GPU {gpu['wall_s']:.1f} s "
+print(f"device_check: {doc['voxel_m'] * 1000:g} mm frameset CPU {cpu['wall_s']:.1f} s, GPU {gpu['wall_s']:.1f} s "
       f"(fusion {cpu['tsdf_s']:.1f} s against {gpu['tsdf_s']:.1f} s)")
 sys.exit(0 if all(checks.values()) else 1)
 EOF
