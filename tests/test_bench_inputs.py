@@ -79,7 +79,8 @@ def test_a_bias_removed_row_without_a_bias_is_refused(biased, tmp_path):
 
 def test_finalize_bench_times_what_finalize_writes(make_session, tmp_path):
     """The stage split makes finalize's own PNGs byte for byte, and the tiled session the
-    throughput is measured on finalizes to the source frame's PNGs in every copy."""
+    throughput is measured on finalizes to the source frames' PNGs in every copy; today's code and
+    the baseline agree."""
     from capture.finalize import finalize
     from capture.session import depth_relpath, rgb_relpath
     made = make_session(tmp_path, n_cameras=2, frame_numbers=(1, 2), dataset=False)
@@ -94,17 +95,19 @@ def test_finalize_bench_times_what_finalize_writes(make_session, tmp_path):
     out = tmp_path / "stages"
     out.mkdir()
     for cam in made.camera_names:
-        bench.stage_times(made.path, cam, 1, 1, out, None)
-        assert (out / f"{cam}_rgb.png").read_bytes() == (made.path / rgb_relpath(cam, 1)).read_bytes()
-        assert (out / f"{cam}_depth.png").read_bytes() == (made.path / depth_relpath(cam, 1)).read_bytes()
+        r = bench.stage_times(made.path, cam, 1, 1, out, None)
+        assert all(r["equal"].values()), r["equal"]          # today's code against the baseline
+        assert (out / f"{cam}_current_rgb.png").read_bytes() == (made.path / rgb_relpath(cam, 1)).read_bytes()
+        assert (out / f"{cam}_current_depth.png").read_bytes() == (made.path / depth_relpath(cam, 1)).read_bytes()
     tiled = tmp_path / "tiled"
-    assert bench.tiled_session(made.path, tiled, 3) == 3 * len(made.camera_names)
+    assert bench.tiled_session(made.path, tiled, 3) == (3 * 2, 3 * 2 * len(made.camera_names))
     r = finalize(tiled, workers=1, progress=False)
-    assert r.finalized and r.written == 3 * len(made.camera_names)
+    assert r.finalized and r.written == 3 * 2 * len(made.camera_names)
     for cam in made.camera_names:
-        for n in (1, 2, 3):
-            assert (tiled / rgb_relpath(cam, n)).read_bytes() == (made.path / rgb_relpath(cam, 1)).read_bytes()
-            assert (tiled / depth_relpath(cam, n)).read_bytes() == (made.path / depth_relpath(cam, 1)).read_bytes()
+        for n in range(1, 7):                       # the journal three times over: 1 2 1 2 1 2
+            src = (n - 1) % 2 + 1
+            assert (tiled / rgb_relpath(cam, n)).read_bytes() == (made.path / rgb_relpath(cam, src)).read_bytes()
+            assert (tiled / depth_relpath(cam, n)).read_bytes() == (made.path / depth_relpath(cam, src)).read_bytes()
 
 
 def _tree(root: Path) -> dict[str, bytes]:
