@@ -64,7 +64,8 @@ class TagObservation:
 @dataclass
 class WorldTag:
     """A tag in the rig's world: ``corners`` (4, 3) metres; per camera its own estimate, and
-    the spread (mm, worst corner) of the cameras that were kept about their mean."""
+    the spread (mm, worst corner) of the cameras that were kept about their mean — for a
+    triangulated tag, the farthest any kept camera's ray passes from its corner."""
     id: int
     corners: np.ndarray
     per_camera: dict[str, np.ndarray] = field(default_factory=dict)
