@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PreviewError", "port_problem", "PreviewServer", "LivePreview", "preview_cloud", "preview_frames",
-           "PreviewFrame", "SmallCamera", "small_camera"]
+__all__ = ["PreviewError", "port_problem", "open_viser", "pose_of", "rig_viewpoint", "PreviewServer", "LivePreview",
+           "preview_cloud", "preview_frames", "PreviewFrame", "SmallCamera", "small_camera"]
 
 
 class PreviewError(ValueError):
@@ -41,6 +41,39 @@ def port_problem(host: str, port: int) -> str | None:
     finally:
         s.close()
     return None
+
+
+def open_viser(host: str, port: int, label: str):
+    """A viser server on exactly ``host:port`` (after :func:`port_problem` said it was free), or
+    None when the port was taken between that probe and the bind: viser would quietly serve on
+    the next free port instead."""
+    import viser
+    server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+    if server.get_port() != port:
+        server.stop()
+        return None
+    return server
+
+
+def pose_of(world_to_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(wxyz, position) of a camera in the world, for viser (which shares OpenCV's camera axes)."""
+    import viser.transforms as vtf
+    T = np.asarray(world_to_camera, np.float64)
+    R_wc = T[:3, :3].T
+    return vtf.SO3.from_matrix(R_wc).wxyz, -R_wc @ T[:3, 3]
+
+
+def rig_viewpoint(world_to_cameras: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where a viewer of the rig starts, and its up direction (the cameras' mean −y; zero when
+    they cancel): inside the rig, halfway from its middle to the first camera and a little
+    above the cameras, since a room seen from outside is its ceiling and walls."""
+    T = np.asarray(world_to_cameras, np.float64)
+    up = -T[:, 1, :3].mean(0)
+    up = up / max(np.linalg.norm(up), 1e-9)
+    centres = np.array([pose_of(t)[1] for t in T])
+    if len(centres) == 1:
+        return centres[0] + 0.3 * up, up
+    return centres.mean(0) + 0.5 * (centres[0] - centres.mean(0)) + 0.3 * up, up
 
 
 @dataclass(frozen=True)
@@ -144,10 +177,8 @@ class PreviewServer:
         why = port_problem(host, port)
         if why:
             raise PreviewError(f"--preview-port: {why}; pick another")
-        import viser
-        self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
-        if self.server.get_port() != port:        # taken between the probe and the bind
-            self.server.stop()
+        self.server = open_viser(host, port, label)
+        if self.server is None:
             raise PreviewError(f"--preview-port: port {port} on {host} is in use; pick another")
         self.host, self.port = host, port
         self.status = self.server.gui.add_markdown("waiting for the first frameset…")
@@ -312,26 +343,22 @@ class _PreviewScene:
         self._frustums()
 
     def _frustums(self) -> None:
-        import viser.transforms as vtf
         T = np.array([self.poses.get(c.name, np.eye(4)) for c in self.info.cameras])
-        centres = np.array([-t[:3, :3].T @ t[:3, 3] for t in T])
-        up = -T[:, 1, :3].mean(0)
-        if np.linalg.norm(up) > 1e-6 and len(centres) > 1:
+        eye, up = rig_viewpoint(T)
+        if np.linalg.norm(T[:, 1, :3].mean(0)) > 1e-6 and len(T) > 1:
             # As station-view starts: inside the rig, looking where the cameras look.
-            up /= np.linalg.norm(up)
+            centres = np.array([pose_of(t)[1] for t in T])
             cam = self.server.server.initial_camera
-            cam.position = tuple(centres.mean(0) + 0.5 * (centres[0] - centres.mean(0)) + 0.3 * up)
+            cam.position = tuple(eye)
             cam.look_at = tuple((centres + 2.0 * T[:, 2, :3]).mean(0))
             cam.up = tuple(up)
             self.server.server.scene.set_up_direction(tuple(up))
-        for c in self.info.cameras:
+        for c, t in zip(self.info.cameras, T):
             col = c.factory.color
-            T = self.poses.get(c.name, np.eye(4))
-            R_wc = T[:3, :3].T
+            wxyz, position = pose_of(t)
             self.server.server.scene.add_camera_frustum(
                 f"/live/cameras/{c.name}", float(2 * np.arctan(col.height_px / (2 * col.K[1, 1]))),
-                col.width_px / col.height_px, scale=0.2, thickness=0.004, wxyz=vtf.SO3.from_matrix(R_wc).wxyz,
-                position=-R_wc @ T[:3, 3])
+                col.width_px / col.height_px, scale=0.2, thickness=0.004, wxyz=wxyz, position=position)
             self.server.server.scene.add_label(f"/live/cameras/{c.name}/label", c.name)
 
     def draw(self, index: int, frames: dict) -> None:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from capture.preview import open_viser, port_problem, pose_of, rig_viewpoint
+
 from .frames import DEFAULT_POINT_BUDGET, FrameContent, Prefetcher, load_frame, point_spacing_m
 from .sources import Target, ViewerError
 from .timeline import Timeline, missing_marks
@@ -29,18 +31,9 @@ _MISSING_RGB = (220, 40, 40)
 def check_port(host: str, port: int) -> None:
     """A :class:`ViewerError` when ``port`` cannot be listened on: viser would quietly take the
     next free one and the operator's URL would show nothing (or someone else's server)."""
-    from capture.preview import port_problem
     why = port_problem(host, port)
     if why:
         raise ViewerError(f"--port: {why}; pick another")
-
-
-def pose_of(world_to_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(wxyz, position) of a camera in the world, for viser (which shares OpenCV's camera axes)."""
-    import viser.transforms as vtf
-    T = np.asarray(world_to_camera, np.float64)
-    R_wc = T[:3, :3].T
-    return vtf.SO3.from_matrix(R_wc).wxyz, -R_wc @ T[:3, 3]
 
 
 def scan_missing(target: Target, kind: str) -> dict[int, dict[str, str]]:
@@ -105,18 +98,13 @@ class Viewer:
 
     # --- set-up -----------------------------------------------------------------------------------
     def start(self) -> "Viewer":
-        import viser
         check_port(self.host, self.port)
-        self.server = viser.ViserServer(host=self.host, port=self.port, label=f"station-view: {self.target.label}",
-                                        verbose=False)
-        if self.server.get_port() != self.port:       # taken between the probe and the bind
-            self.server.stop()
+        self.server = open_viser(self.host, self.port, f"station-view: {self.target.label}")
+        if self.server is None:
             raise ViewerError(f"port {self.port} on {self.host} is in use; pick another with --port")
         T = np.array([self.target.scene.world_to_camera[c] for c in self.target.cameras])
-        up = -T[:, 1, :3].mean(0)
-        up = up / max(np.linalg.norm(up), 1e-9)
-        self.up = up
-        self.server.scene.set_up_direction(tuple(up))
+        self.eye, self.up = rig_viewpoint(T)
+        self.server.scene.set_up_direction(tuple(self.up))
         first = self.prefetch.get(self._key(self.timeline.frame))
         spacing = point_spacing_m(first.points if first.points is not None else
                                   (first.splats or {}).get("centers"))
@@ -156,12 +144,7 @@ class Viewer:
         centres = np.array(list(self._centres.values()))
         middle = (np.median(first.points, 0) if first.points is not None and len(first.points)
                   else centres.mean(0))
-        # Inside the rig, halfway from its middle to the first camera and a little above the
-        # cameras: a room seen from outside is its ceiling and walls.
-        eye = centres.mean(0) + 0.5 * (centres[0] - centres.mean(0)) + 0.3 * self.up
-        if len(centres) == 1:
-            eye = centres[0] + 0.3 * self.up
-        cam.position = tuple(eye)
+        cam.position = tuple(self.eye)
         cam.look_at = tuple(middle)
         cam.up = tuple(self.up)
 
