@@ -1,5 +1,5 @@
-"""Binary little-endian PLY of vertex properties (point clouds, Gaussian splats), written
-atomically, and read back."""
+"""Binary little-endian PLY of vertex properties (point clouds, Gaussian splats) and of
+triangle meshes, written atomically, and read back."""
 from __future__ import annotations
 
 import os
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_ply", "read_ply", "ply_problem", "point_fields"]
+__all__ = ["write_ply", "read_ply", "read_mesh_ply", "ply_problem", "point_fields"]
 
 _TYPES = {np.dtype(np.float32): "float", np.dtype(np.float64): "double", np.dtype(np.uint8): "uchar",
           np.dtype(np.int32): "int", np.dtype(np.uint32): "uint", np.dtype(np.int16): "short",
@@ -132,23 +132,59 @@ def ply_problem(path: str | os.PathLike) -> str | None:
     return None
 
 
+def _records(f, path: Path, dtype: np.dtype, n: int, name: str) -> np.ndarray:
+    """``n`` records of ``dtype`` read from ``f``; a :class:`ProcessError` when they are not all there."""
+    from .scene import ProcessError
+    raw = f.read(dtype.itemsize * n)
+    if len(raw) < dtype.itemsize * n:
+        raise ProcessError(f"{path}: truncated: the header promises {n} {name} records "
+                           f"({dtype.itemsize * n} bytes), the file has {len(raw)}")
+    return np.frombuffer(raw, dtype, count=n)
+
+
+def _vertex_dtype(path: Path, fmt: str, elements) -> np.dtype:
+    from .scene import ProcessError
+    if fmt != "binary_little_endian":
+        raise ProcessError(f"{path}: format {fmt}, only binary_little_endian is read")
+    if not elements or any(lc for _, _, lc in elements[0][2]):
+        raise ProcessError(f"{path}: the first element must hold fixed-size vertex properties")
+    return np.dtype([(k, _NUMPY[t].newbyteorder("<")) for k, t, _ in elements[0][2]])
+
+
 def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """The vertex properties of a binary little-endian PLY written by :func:`write_ply` (or any
     such PLY with one vertex element first); a :class:`ProcessError` naming the file when it
     is not a whole one."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        fmt, elements = _header(f, path)
+        dtype = _vertex_dtype(path, fmt, elements)
+        name, n, props = elements[0]
+        data = _records(f, path, dtype, n, name)
+    return {k: data[k].astype(data[k].dtype.newbyteorder("=")) for k, _, _ in props}
+
+
+def read_mesh_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Vertices (V, 3) float32, triangles (T, 3) int32 and vertex colours (V, 3) uint8 RGB (None
+    without) of a binary little-endian mesh PLY as :func:`write_ply` writes one with faces
+    (vertex element, then triangles). A tenth of Open3D's reading time, which a viewer playing
+    a take needs; a :class:`ProcessError` naming the file when it is not such a whole one."""
     from .scene import ProcessError
     path = Path(path)
     with open(path, "rb") as f:
         fmt, elements = _header(f, path)
-        if fmt != "binary_little_endian":
-            raise ProcessError(f"{path}: format {fmt}, only binary_little_endian is read")
-        if not elements or any(lc for _, _, lc in elements[0][2]):
-            raise ProcessError(f"{path}: the first element must hold fixed-size vertex properties")
-        name, n, props = elements[0]
-        dtype = np.dtype([(k, _NUMPY[t].newbyteorder("<")) for k, t, _ in props])
-        raw = f.read(dtype.itemsize * n)
-    if len(raw) < dtype.itemsize * n:
-        raise ProcessError(f"{path}: truncated: the header promises {n} {name} records "
-                           f"({dtype.itemsize * n} bytes), the file has {len(raw)}")
-    data = np.frombuffer(raw, dtype, count=n)
-    return {k: data[k].astype(data[k].dtype.newbyteorder("=")) for k, _, _ in props}
+        vdt = _vertex_dtype(path, fmt, elements)
+        if len(elements) < 2 or elements[1][0] != "face":
+            raise ProcessError(f"{path}: a binary little-endian PLY with vertices then faces expected")
+        v = _records(f, path, vdt, elements[0][1], elements[0][0])
+        _, nf, fprops = elements[1]
+        if len(fprops) != 1 or fprops[0][2] is None:
+            raise ProcessError(f"{path}: faces must be one vertex_indices list")
+        _, it, lc = fprops[0]
+        fdt = np.dtype([("n", _NUMPY[lc].newbyteorder("<")), ("i", _NUMPY[it].newbyteorder("<"), (3,))])
+        faces = _records(f, path, fdt, nf, "face")
+    if nf and np.any(faces["n"] != 3):
+        raise ProcessError(f"{path}: only triangles are read")
+    V = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float32)
+    C = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8) if "red" in v.dtype.names else None
+    return V, faces["i"].astype(np.int32), C

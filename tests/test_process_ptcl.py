@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from process.ply import point_fields, read_ply, write_ply
+from process.ply import point_fields, read_mesh_ply, read_ply, write_ply
 from process.ptcl import PtclConfig, PointCloud, backproject, fuse, voxel_downsample
 from process.run import ProcessConfig, run
 from process.scene import ProcessError, View, open_scene, parse_frames
@@ -91,6 +91,28 @@ def test_ply_round_trip(tmp_path):
     import open3d as o3d                                # and a reader we did not write agrees
     pc = o3d.io.read_point_cloud(str(tmp_path / "x.ply"))
     np.testing.assert_allclose(np.asarray(pc.points), pts, atol=1e-7)
+
+
+def test_mesh_ply_round_trip_and_a_truncated_one(tmp_path):
+    rng = np.random.default_rng(1)
+    pts = rng.normal(size=(50, 3)).astype(np.float32)
+    bgr = rng.integers(0, 255, (50, 3)).astype(np.uint8)
+    faces = rng.integers(0, 50, (80, 3)).astype(np.int32)
+    path = write_ply(tmp_path / "m.ply", point_fields(pts, bgr), faces=faces)
+    V, F, C = read_mesh_ply(path)
+    np.testing.assert_array_equal(V, pts)
+    np.testing.assert_array_equal(F, faces)
+    np.testing.assert_array_equal(C, bgr[:, ::-1])
+    import open3d as o3d                                # and a reader we did not write agrees
+    m = o3d.io.read_triangle_mesh(str(path))
+    np.testing.assert_array_equal(np.asarray(m.triangles), faces)
+    np.testing.assert_array_equal(np.round(np.asarray(m.vertex_colors) * 255).astype(np.uint8), C)
+    cut = tmp_path / "cut.ply"
+    cut.write_bytes(path.read_bytes()[:-20])
+    with pytest.raises(ProcessError, match="cut.ply: truncated: the header promises 80 face records"):
+        read_mesh_ply(cut)
+    with pytest.raises(ProcessError, match="vertices then faces"):
+        read_mesh_ply(write_ply(tmp_path / "points.ply", point_fields(pts, bgr)))
 
 
 def test_fused_cloud_lies_on_the_true_geometry(sim_capture, tmp_path):

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FrameContent", "reduce_points", "load_frame", "reduce_mesh", "point_spacing_m", "read_mesh_ply", "read_splats", "Prefetcher",
+__all__ = ["FrameContent", "reduce_points", "load_frame", "reduce_mesh", "point_spacing_m", "read_splats", "Prefetcher",
            "THUMB_WIDTH_PX", "DEFAULT_POINT_BUDGET"]
 
 #: Width of the colour images drawn in the frustums (enough to recognise a view, cheap to send).
@@ -23,7 +23,6 @@ THUMB_WIDTH_PX = 320
 #: Points sent per frame at most: ~1.4 M points of a 4-camera 1080p frame are ~20 MB a frame,
 #: which neither the websocket nor a laptop's GPU keeps up with at 30 fps.
 DEFAULT_POINT_BUDGET = 200_000
-SH_C0 = 0.28209479177387814
 
 
 @dataclass
@@ -113,39 +112,11 @@ def reduce_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
     return newV.astype(np.float32), F.astype(np.int32), newC
 
 
-def read_mesh_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Vertices, triangles and vertex colours (RGB) of a binary little-endian mesh PLY as
-    :func:`process.texture.write_mesh_ply` writes it (vertex element, then triangles)."""
-    from process.ply import _NUMPY, _header
-    from process.scene import ProcessError
-    path = Path(path)
-    with open(path, "rb") as f:
-        fmt, elements = _header(f, path)
-        if fmt != "binary_little_endian" or len(elements) < 2 or elements[1][0] != "face":
-            raise ProcessError(f"{path}: a binary little-endian PLY with vertices then faces expected")
-        _, nv, vprops = elements[0]
-        vdt = np.dtype([(k, _NUMPY[t].newbyteorder("<")) for k, t, _ in vprops])
-        v = np.frombuffer(f.read(vdt.itemsize * nv), vdt, count=nv)
-        _, nf, fprops = elements[1]
-        if len(fprops) != 1 or fprops[0][2] is None:
-            raise ProcessError(f"{path}: faces must be one vertex_indices list")
-        _, it, lc = fprops[0]
-        fdt = np.dtype([("n", _NUMPY[lc].newbyteorder("<")), ("i", _NUMPY[it].newbyteorder("<"), (3,))])
-        raw = f.read(fdt.itemsize * nf)
-        if len(raw) < fdt.itemsize * nf:
-            raise ProcessError(f"{path}: truncated: {nf} faces promised")
-        faces = np.frombuffer(raw, fdt, count=nf)
-    if nf and np.any(faces["n"] != 3):
-        raise ProcessError(f"{path}: only triangles are read")
-    V = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float32)
-    C = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8) if "red" in v.dtype.names else None
-    return V, faces["i"].astype(np.int32), C
-
-
 def read_splats(path: str | Path) -> dict[str, np.ndarray]:
     """A 3D Gaussian Splatting PLY (the reference layout, docs: opacity a logit, scales logs,
     rotation w first, DC colour through SH C0) as viser draws it."""
     from process.ply import read_ply
+    from process.splat import SH_C0
     f = read_ply(path)
     centers = np.stack([f["x"], f["y"], f["z"]], 1).astype(np.float32)
     q = np.stack([f[f"rot_{i}"] for i in range(4)], 1).astype(np.float64)
@@ -175,6 +146,8 @@ def load_frame(target, n: int, kind: str, point_budget: int = DEFAULT_POINT_BUDG
     missing is recorded in ``missing``, never raised. ``images``: also the cameras' colour
     images for the frustums (decoding four 1080p PNGs is most of a processed frame's load)."""
     import cv2
+    from capture.session import rgb_relpath
+    from process.ply import read_mesh_ply
     from process.scene import ProcessError
     scene = target.scene
     out = FrameContent(n, kind)
@@ -194,7 +167,7 @@ def load_frame(target, n: int, kind: str, point_budget: int = DEFAULT_POINT_BUDG
         elif n not in scene.camera_frames[cam]:
             out.missing[cam] = "no rgb image for this frame"
         # Only the colour for the frustum's image: the processed output is what is drawn.
-        path = scene.root / "rgbd" / cam / "rgb" / f"{n}.png"
+        path = scene.root / rgb_relpath(cam, n)
         if not images:
             if not path.is_file() and cam not in out.missing:
                 out.missing[cam] = "no rgb image for this frame"
