@@ -220,9 +220,7 @@ def _run(args):
     frames = parse_frames(args.frames, scene.frames)
     outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
     cfg = with_overrides(preset(args.preset), voxel_m=args.voxel, tsdf_voxel_m=args.tsdf_voxel,
-                         depth_max_m=args.depth_max, sh_degree=args.sh_degree)
-    from dataclasses import replace
-    cfg = replace(cfg, device=args.device)
+                         depth_max_m=args.depth_max, sh_degree=args.sh_degree, device=args.device)
     if args.workers is not None and args.workers < 1:
         raise ProcessError(f"--workers {args.workers}: must be ≥ 1")
     report = run_frames(scene, frames, outputs, args.out or scene.root, cfg, workers=args.workers,

@@ -509,4 +509,6 @@ def with_overrides(cfg: ProcessConfig, **kw) -> ProcessConfig:
         out = replace(out, n_random_views=kw["n_random"])
     if kw.get("seed") is not None:
         out = replace(out, views_seed=kw["seed"])
+    if kw.get("device") is not None:
+        out = replace(out, device=kw["device"])
     return out

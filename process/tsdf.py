@@ -431,7 +431,6 @@ def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray
     weight_threshold = cfg.min_views - 0.5
     parts_v, parts_t = [], []
     n_vertices = extracted = max_blocks = max_triangles = 0
-    t_int = t_ext = 0.0
     for i, key in enumerate(chunk_keys):
         core_lo, core_hi = key * cb + origin, (key + 1) * cb + origin
         lo, hi = core_lo - 1, core_hi + 1                    # one block of margin on every side
@@ -440,22 +439,18 @@ def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray
         # the sum over views is the capacity that never rehashes.
         capacity = sum(len(s) for s in sel)
         where = f"chunk {i + 1}/{len(chunk_keys)} ({capacity} blocks)"
-        t = time.perf_counter()
         _stage(f"integrating {where}")
         with stages("integrate"):
             vbg = _grid(o3d, cfg.voxel_m, capacity, dev)
             for s, img_d, Kt, Tt in zip(sel, images, intrinsics, extrinsics):
                 if len(s):
                     vbg.integrate(o3c.Tensor(s.astype(np.int32)).to(dev), img_d, Kt, Tt, 1000.0, cfg.depth_max_m, trunc)
-        t_int += time.perf_counter() - t
-        t = time.perf_counter()
         _stage(f"extracting {where}")
         with stages("extract"):
             mesh = vbg.extract_triangle_mesh(weight_threshold).cpu()
             del vbg
             v = mesh.vertex.positions.numpy()
             tri = mesh.triangle.indices.numpy() if "indices" in mesh.triangle else np.zeros((0, 3), np.int32)
-        t_ext += time.perf_counter() - t
         extracted += len(tri)
         max_blocks, max_triangles = max(max_blocks, capacity), max(max_triangles, len(tri))
         if len(tri):
@@ -475,9 +470,7 @@ def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray
                 parts_v.append(cv)
                 parts_t.append(ct + n_vertices)
                 n_vertices += len(cv)
-    times["integrate_s"], times["extract_s"] = t_int, t_ext
 
-    t = time.perf_counter()
     _stage("merging the chunks")
     with stages("merge"):
         if parts_t:
@@ -488,12 +481,10 @@ def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray
         del parts_v, parts_t
         V, T, welded = (_weld_seams(V, T, cfg.voxel_m, cb * _BLOCK_RES, origin * _BLOCK_RES)
                         if len(chunk_keys) > 1 else (V, T, 0))
-    times["merge_s"] = time.perf_counter() - t
-    t = time.perf_counter()
     _stage(f"removing small components of {len(T)} triangles")
     with stages("components"):
         V, T, n_small, tri_small = _remove_small_components(V, T, cfg.min_component_area_m2)
-    times["components_s"] = time.perf_counter() - t
+    times |= {f"{k}_s": stages.time_s.get(k, 0.0) for k in ("integrate", "extract", "merge", "components")}
     stats = {"blocks": int(len(all_blocks)), "chunks": int(len(chunk_keys)), "chunk_edge_m": cb * _BLOCK_RES * cfg.voxel_m,
              "chunk_max_blocks": int(max_blocks), "chunk_max_triangles": int(max_triangles),
              "triangles_extracted": int(extracted), "vertices_welded": int(welded),
@@ -501,8 +492,8 @@ def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray
     return V.astype(np.float32, copy=False), T.astype(np.int32, copy=False), stats
 
 
-def _usable(views: Sequence[View], cfg: MeshConfig) -> tuple[list[View], list[np.ndarray], dict, dict]:
-    """The views with usable depth, that depth, the ignored ones with why, and the stats so far."""
+def _usable(views: Sequence[View], cfg: MeshConfig) -> tuple[list[View], list[np.ndarray], dict]:
+    """The views with usable depth, that depth, and the stats so far (the ignored views with why)."""
     used, ignored, depths = [], {}, []
     for v in views:
         d = usable_depth(v, cfg.depth_max_m)
@@ -516,7 +507,7 @@ def _usable(views: Sequence[View], cfg: MeshConfig) -> tuple[list[View], list[np
     if not used:
         stats |= {"empty": "no view has valid depth" if views else "no views", "triangles": 0, "vertices": 0,
                   "time": {}}
-    return used, depths, ignored, stats
+    return used, depths, stats
 
 
 def _finish(stats: dict, s: dict, n_vertices: int, n_triangles: int) -> dict:
@@ -527,12 +518,14 @@ def _finish(stats: dict, s: dict, n_vertices: int, n_triangles: int) -> dict:
     return stats
 
 
-def tsdf_mesh(views: Sequence[View], config: MeshConfig | None = None, device: str = "cpu"
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+def tsdf_mesh(views: Sequence[View], config: MeshConfig | None = None, device: str = "cpu", *,
+              colors: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, dict]:
     """Fuse ``views`` into a mesh: vertices (V, 3) float64 world metres, triangles (T, 3) int64
     (counter-clockwise seen from the side the cameras saw), vertex colours (V, 3) uint8 BGR,
     and stats (JSON-able: counts, per-stage times, chunks, which views were used).
     ``device``: Open3D's device for the fusion (``cpu``, ``cuda:0``, ``auto``: :func:`resolve_device`).
+    ``colors=False``: None for the colours, which then cost nothing (the grid holds none: they
+    are a projection of every vertex into every view).""
 
     Views with no usable depth are ignored (``stats["views_ignored"]``); when none is left the
     mesh is empty and ``stats["empty"]`` says why — never an error, so a run over many frames
@@ -540,10 +533,10 @@ def tsdf_mesh(views: Sequence[View], config: MeshConfig | None = None, device: s
     """
     cfg = config or MeshConfig()
     t0 = time.perf_counter()
-    used, depths, ignored, stats = _usable(views, cfg)
+    used, depths, stats = _usable(views, cfg)
     if not used:
         stats["time"]["total_s"] = time.perf_counter() - t0
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8), stats
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8) if colors else None, stats
     dev = resolve_device(device)
     args = (depths, [v.K for v in used], [v.world_to_camera for v in used], cfg, dev)
     if cfg.isolate:
@@ -553,9 +546,11 @@ def tsdf_mesh(views: Sequence[View], config: MeshConfig | None = None, device: s
     stats = _finish(stats, s, len(V), len(T))
     stats["device"] = dev
     V = V.astype(np.float64)
-    t = time.perf_counter()
-    C = vertex_colors([project_vertices(V, v, cfg.texture) for v in used], used)
-    stats["time"]["colors_s"] = time.perf_counter() - t
+    C = None
+    if colors:
+        t = time.perf_counter()
+        C = vertex_colors([project_vertices(V, v, cfg.texture) for v in used], used)
+        stats["time"]["colors_s"] = time.perf_counter() - t
     stats["time"]["total_s"] = time.perf_counter() - t0
     return V, T.astype(np.int64), C, stats
 
@@ -603,18 +598,17 @@ def make_mesh(views: Sequence[View], config: MeshConfig | None, out_obj: str | o
     cfg = config or MeshConfig()
     out_obj = Path(out_obj)
     t0 = time.perf_counter()
-    used, depths, ignored, stats = _usable(views, cfg)
-    frame = views[0].frame if views else "?"
-    if not used:
-        raise MeshError(f"frame {frame}: no mesh ({stats['empty']}; ignored: {stats['views_ignored'] or 'none'})")
-    dev = resolve_device(device)
-    stats["device"] = dev
-    args = (used, depths, cfg, out_obj, dev, stats)
-    if cfg.isolate:
-        stats = run_isolated(_mesh_files, args, f"mesh of frame {used[0].frame} at {cfg.voxel_m * 1000:g} mm")
-    else:
-        stats = _mesh_files(*args)
+    used, depths, stats = _usable(views, cfg)
+    if used:
+        dev = resolve_device(device)
+        stats["device"] = dev
+        args = (used, depths, cfg, out_obj, dev, stats)
+        if cfg.isolate:
+            stats = run_isolated(_mesh_files, args, f"mesh of frame {used[0].frame} at {cfg.voxel_m * 1000:g} mm")
+        else:
+            stats = _mesh_files(*args)
     if stats["empty"]:
+        frame = views[0].frame if views else "?"
         raise MeshError(f"frame {frame}: no mesh ({stats['empty']}; ignored: {stats['views_ignored'] or 'none'})")
     stats["time"]["make_mesh_s"] = time.perf_counter() - t0
     return stats

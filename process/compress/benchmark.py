@@ -310,7 +310,7 @@ def _evaluate_draco(ref_views, colour_views, cfg, poses, K, size_px, tick) -> di
     from .mesh import draco_ladder
     n = ref_views[0].frame
     t = time.perf_counter()
-    V, T, _, stats = tsdf_mesh(ref_views, MeshConfig(voxel_m=cfg.mesh_voxel_m))
+    V, T, _, stats = tsdf_mesh(ref_views, MeshConfig(voxel_m=cfg.mesh_voxel_m), colors=False)
     if stats["empty"]:
         raise ProcessError(f"frame {n}: no mesh to compress ({stats['empty']})")
     reference = _textured(V, T, ref_views)

@@ -115,7 +115,7 @@ def _reconstruct(views: Sequence[View], geometry: str, cloud_voxel_m: float, mes
         pts = fuse(views, PtclConfig(voxel_m=cloud_voxel_m)).points
         return pts.astype(np.float64) if len(pts) else None
     from ..tsdf import MeshConfig, tsdf_mesh
-    V, T, _, stats = tsdf_mesh(views, MeshConfig(voxel_m=mesh_voxel_m))
+    V, T, _, stats = tsdf_mesh(views, MeshConfig(voxel_m=mesh_voxel_m), colors=False)
     if stats.get("empty") or not len(T):
         return None
     return sample_surface(V, T, samples, seed=seed)
