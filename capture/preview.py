@@ -5,7 +5,7 @@ It must never slow the capture. The recorder (or the GUI's live tab) only *offer
 :meth:`LivePreview.offer` returns at once, takes a frameset only when the preview is due
 (``rate_hz``) and the preview is free, and otherwise drops it — preview frames are dropped,
 never capture frames. The cloud is made in a child process at low priority from the raw frames
-(MJPEG colour decoded at 1/8 size, every 4th raw depth pixel back-projected through the unit's
+(MJPEG colour decoded at 1/8 size, every 8th raw depth pixel by default back-projected through the unit's
 depth lens and depth→colour, as finalize does at full size).
 
 This module uses viser directly: capture never imports the GUI.
@@ -200,7 +200,7 @@ class LivePreview:
     The cloud is made and served by a child process at lower CPU priority (``nice`` +10): on
     the preview's own thread the recorder lost 83 of 600 framesets to it on this 2-core machine
     (GIL and CPU), in a child none (docs/benchmarks.md, "Live preview"). The recorder's side is
-    a rate check, a copy of every 4th depth pixel and a put into a one-slot queue.
+    a rate check, a copy of every ``depth_step``-th depth pixel and a put into a one-slot queue.
     """
 
     def __init__(self, info, port: int, poses: dict[str, np.ndarray] | None = None, *, host: str = "127.0.0.1",
