@@ -261,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  {processed}/camera_pose/cam_views          the pose variants: original, shifted, interpolated, random")
     print(f"  {description}/table4.md, *.png            the dataset description: Table-4 row, SI–TI and depth-SI–V-TI plots")
     print(f"  {compressed}/compress.json, fig9_compression.png   the compression benchmark: rate against distortion")
+    print(f"\nTo look at it in the browser: station-view {processed} {aligned}   (README, \"3D viewer\")")
     return 0 if report["complete"] == report["framesets"] else 1
 
 
