@@ -24,9 +24,11 @@ import numpy as np
 
 from calibrate.camera import invert_pose, transform_points
 from calibrate.compare import load_calibration
+from geometry.mesh import sample_surface
+from geometry.obj import read_obj, scale_obj
+from geometry.raycast import MeshRenderer
 
 from .icp import IcpResult, icp_refine
-from .mesh import MeshRenderer, read_obj, sample_surface, scale_obj
 from .mesh_tags import MeshTag, find_tags_in_mesh, read_tags_file
 from .rig_tags import METHODS, CameraView, WorldTag, fuse_tags, observe_tags
 from .similarity import AlignError, Similarity, collinearity, ransac_tags, tag_residuals_m

@@ -17,8 +17,8 @@ import numpy as np
 
 from calibrate.camera import look_at
 from capture._io import load_json
+from geometry.raycast import MeshRenderer
 
-from .mesh import MeshRenderer
 from .tags import DetectorConfig, detect_tags, family_size, opencv_corners
 
 __all__ = ["MeshTag", "read_tags_file", "find_tags_in_mesh", "sphere_directions"]

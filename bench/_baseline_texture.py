@@ -14,7 +14,7 @@ that, and a noisy 5 mm surface's own normals are unreliable. The texture is an a
 tiled, and a corner's UV is its projected pixel in the chosen view's tile — no resampling.
 
 Conventions: OpenCV intrinsics (pixel centres at integer coordinates); OBJ texture coordinates
-with v up and texel centres at (i + 0.5) / size, as :mod:`align.mesh` reads them.
+with v up and texel centres at (i + 0.5) / size, as :mod:`geometry.obj` reads them.
 
 Cost on the 16.6 M-triangle 5 mm lab (2 shared cores): view selection and UVs ~35 s; the OBJ
 (1.38 GB of text) ~23 s; the PLY < 1 s. The OBJ text is formatted column-wise with numpy
@@ -31,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from process.ply import point_fields, write_ply
+from geometry.ply import point_fields, write_ply
 from process.scene import View
 
 __all__ = ["TextureConfig", "project_vertices", "vertex_normals", "select_views", "atlas_of", "triangle_uvs", "texture_mesh",

@@ -19,7 +19,7 @@ those within 2 cm of what some camera has in view within the sensor's range. SSI
 data range 255 (C1 = (0.01·255)², C2 = (0.03·255)²), population moments, averaged over the
 pixels where the rendered mesh is hit with the hit mask eroded by 3 px (so no window sees the
 black background), between the textured mesh ray-cast at each original view
-(``align.mesh.MeshRenderer``) and that view's captured colour.
+(``geometry.raycast.MeshRenderer``) and that view's captured colour.
 
 ``--isolation`` measures only what the child interpreter costs: ``tsdf_mesh`` at the first of
 ``--voxels`` with ``MeshConfig(isolate=True)`` and ``isolate=False``, ``--repeat`` times each.
@@ -57,7 +57,7 @@ def ssim_grey(a_bgr: np.ndarray, b_bgr: np.ndarray, mask: np.ndarray) -> float:
 
 
 def sample_surface(vertices: np.ndarray, triangles: np.ndarray, n: int, rng) -> np.ndarray:
-    from align.mesh import sample_surface as with_normals
+    from geometry.mesh import sample_surface as with_normals
     return with_normals(vertices, triangles, n, seed=int(rng.integers(2**31)))[0]
 
 
@@ -99,8 +99,9 @@ def errors(rec_to_gt: np.ndarray, gt_to_rec: np.ndarray, visible: np.ndarray) ->
 
 
 def render_ssim(V, T, uvs, atlas, views) -> list[float]:
-    from align.mesh import MeshRenderer, TexturedMesh
-    mesh = TexturedMesh(V, T, uvs, np.zeros(len(T), np.int32), [atlas], Path("-"))
+    from geometry.mesh import Mesh, Texture
+    from geometry.raycast import MeshRenderer
+    mesh = Mesh(V, T, uvs=uvs, material=np.zeros(len(T), np.int32), textures=[Texture(atlas)])
     renderer = MeshRenderer(mesh)
     out = []
     for v in views:

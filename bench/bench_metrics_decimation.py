@@ -13,8 +13,9 @@ import numpy as np
 
 import _common  # noqa: F401 — puts the repository on sys.path
 
-from process.metrics._io import Mesh, load_mesh
-from process.metrics.decimate import DecimationTimeout, decimate
+from geometry.mesh import Mesh
+from process.metrics._io import load_mesh
+from geometry.decimate import DecimationTimeout, decimate
 
 
 def crop(mesh: Mesh, keep_triangles: int) -> Mesh:

@@ -15,7 +15,7 @@ import numpy as np
 
 from _common import median, now, truth_registered
 
-from process.ply import point_fields, write_ply
+from geometry.ply import point_fields, write_ply
 from process.ptcl import PtclConfig, fuse, voxel_downsample
 from process.scene import open_scene
 from sim.truth import truth_calibration

@@ -61,13 +61,13 @@ def bench_render(repeats: int, stage_repeats: int, seed: int = 0) -> dict:
 
 def bench_stages(world, repeats: int, seed: int, cam_index: int = 0) -> dict:
     """Per-stage split of camera ``cam_index``'s render (frames 2…)."""
-    from sim.render import RaycastRenderer
+    from geometry.raycast import MeshRenderer
     cam = world.cameras[cam_index]
     laps: dict[str, list[float]] = {}
     whole, matches = [], []
     for n in range(2, 2 + repeats):
         t = now()
-        renderer = RaycastRenderer(world.mesh_at(n))
+        renderer = MeshRenderer(world.mesh_at(n), mipmaps=True)
         laps.setdefault("frameset: mesh_at + BVH + mip pyramids (shared by 4 cameras)", []).append(now() - t)
         t = now()
         ref = world._render_camera(renderer, cam, np.random.default_rng([seed, n, cam_index]))
@@ -99,9 +99,9 @@ def bench_post_render(repeats: int, seed: int = 0, cam_index: int = 0) -> dict:
     are mimicked by the encodes it performs (PNG compression 1) and its atomic fsync'd write."""
     from capture.register import register_depth, undistort_color
     from capture.session import _atomic_write_bytes, _npy_bytes
-    from sim.export import write_ply
+    from geometry.ply import write_ply
     from sim.make import _gt_depth_png, _write_static_truth
-    from sim.render import RaycastRenderer
+    from geometry.raycast import MeshRenderer
     from sim.world import SimWorld
     world = SimWorld.create(n_frames=1 + repeats, seed=seed)
     cam = world.cameras[cam_index]
@@ -111,7 +111,7 @@ def bench_post_render(repeats: int, seed: int = 0, cam_index: int = 0) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="bench_post_"))
     try:
         for n in range(2, 2 + repeats):
-            r = world._render_camera(RaycastRenderer(world.mesh_at(n)), cam,
+            r = world._render_camera(MeshRenderer(world.mesh_at(n), mipmaps=True), cam,
                                      np.random.default_rng([seed, n, cam_index]))
             last = [now()]
 
@@ -138,7 +138,7 @@ def bench_post_render(repeats: int, seed: int = 0, cam_index: int = 0) -> dict:
                 _atomic_write_bytes(tmp / name, data, fsync=True)
             lap("4 atomic writes with fsync (spool jpg + npy, 2 PNGs)")
             mesh = world.mesh_at(n)
-            write_ply(tmp / "mesh.ply", mesh.vertices, mesh.triangles)
+            write_ply(tmp / "mesh.ply", {k: mesh.vertices[:, i] for i, k in enumerate("xyz")}, mesh.triangles)
             lap("frameset: mesh_at + PLY (once per frameset)")
         t = now()
         _write_static_truth(tmp / "static", world, "lab")

@@ -21,7 +21,7 @@ from typing import Callable
 
 __all__ = ["run", "is_expected", "BUG_LINE"]
 
-_PACKAGES = {"align", "calibrate", "capture", "gui", "process", "sim"}
+_PACKAGES = {"align", "calibrate", "capture", "geometry", "gui", "process", "sim"}
 _ROOT = Path(__file__).resolve().parent.parent
 BUG_LINE = "this is a bug in the station, not in your input: please report it with the traceback above"
 

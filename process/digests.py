@@ -76,7 +76,7 @@ def whole(root: Path, entry: dict | None, digest_now: str) -> bool:
     """Whether a recorded output was made from today's inputs and parameters and its files are
     all there, of the recorded sizes, PLYs as long as their headers say, PNGs whole."""
     from capture.integrity import png_problem
-    from .ply import ply_problem
+    from geometry.ply import ply_problem
     if not isinstance(entry, dict) or entry.get("digest") != digest_now or not entry.get("files"):
         return False
     for rel, size in entry["files"].items():

@@ -210,7 +210,7 @@ def _make(scene: Scene, n: int, todo: list[str], views, config: ProcessConfig, o
         t = time.perf_counter()
         cloud = fuse(views, config.ptcl)
         if "ptcl" in todo:
-            from .ply import point_fields, write_ply
+            from geometry.ply import point_fields, write_ply
             write_ply(paths["ptcl"], point_fields(cloud.points, cloud.colors))
             rec["made"]["ptcl"] = {"points": len(cloud), "time_s": time.perf_counter() - t}
             if not len(cloud):

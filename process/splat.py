@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .ply import point_fields, write_ply
+from geometry.ply import point_fields, write_ply
 from .ptcl import PointCloud, voxel_downsample
 from .scene import ProcessError, View
 

@@ -11,7 +11,7 @@ that, and a noisy 5 mm surface's own normals are unreliable. The texture is an a
 tiled, and a corner's UV is its projected pixel in the chosen view's tile — no resampling.
 
 Conventions: OpenCV intrinsics (pixel centres at integer coordinates); OBJ texture coordinates
-with v up and texel centres at (i + 0.5) / size, as :mod:`align.mesh` reads them.
+with v up and texel centres at (i + 0.5) / size, as :mod:`geometry.obj` reads them.
 
 Speed (issue 15; docs/benchmarks.md, "Mesh stage: baseline against today"). Per vertex and view
 the z-test's outcome is packed into one byte (four views to a uint32), so a triangle's test in
@@ -32,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .ply import point_fields, write_ply
+from geometry.ply import point_fields, write_ply
 from .scene import View
 
 __all__ = ["TextureConfig", "project_vertices", "vertex_normals", "select_views", "atlas_of", "triangle_uvs",

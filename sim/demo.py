@@ -178,7 +178,7 @@ def process_capture(out: Path, capture: Path, aligned: Path, frames: str) -> Pat
     and mesh of the first frame against the scene's true geometry."""
     from process.cli import main as process_main
     from process.metrics import compare, load_mesh, mesh_from_arrays
-    from process.ply import read_ply
+    from geometry.ply import read_ply
     from process.run import output_paths
     from process.scene import open_scene
     from .truth import truth_mesh

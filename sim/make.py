@@ -33,9 +33,10 @@ from calibrate.camera import transform_points
 from capture.device import CameraFrame, DepthGeometry, FrameSet, Intrinsics, RigInfo
 from capture.register import register_depth, undistort_color
 from capture.session import SessionWriter, write_camera_pose
+from geometry.obj import write_obj
+from geometry.ply import write_ply
 
 from .bump import Bump, bump_truth, bumped_pose
-from .export import write_ply, write_textured_obj
 from .world import SimWorld
 
 __all__ = ["make_session", "default_ir", "GT_DEPTH_UNIT_M", "SIM_EPOCH_USEC", "MakeResult"]
@@ -128,7 +129,8 @@ def render_frame(world: SimWorld, out: Path, n: int, *, ir: bool = False, bumps:
             depth_timestamp_usec=colour_ts + cam.info.depth_delay_off_color_usec,
             host_timestamp_nsec=host, exposure_usec=8000, temperature_c=31.5 + 0.1 * k, ir=r.ir)
     mesh = world.mesh_at(n)
-    write_ply(out / "ground_truth" / "mesh" / f"{n}.ply", mesh.vertices, mesh.triangles)
+    write_ply(out / "ground_truth" / "mesh" / f"{n}.ply", {k: mesh.vertices[:, i] for i, k in enumerate("xyz")},
+              mesh.triangles)
     return FrameSet(n, frames), dataset
 
 
@@ -240,7 +242,7 @@ def _write_static_truth(out: Path, world: SimWorld, scene: str) -> None:
     mesh_from_world = np.eye(4)
     mesh_from_world[:3, :3] = scale * Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
     mesh_from_world[:3, 3] = rng.uniform(-10, 10, 3)
-    write_textured_obj(out / "photogrammetry" / scene / f"{scene}.obj", world.scene.static.transformed(mesh_from_world))
+    write_obj(out / "photogrammetry" / scene / f"{scene}.obj", world.scene.static.transformed(mesh_from_world))
     _dump(gt / "photogrammetry.json", {"mesh_from_world": mesh_from_world.tolist(), "scale": scale,
                                        "mesh": f"photogrammetry/{scene}/{scene}.obj"})
     _dump(gt / "tags.json", {"family": "tag36h11", "tags": [{

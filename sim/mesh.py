@@ -1,49 +1,25 @@
-"""Textured triangle meshes for the synthetic world, and their builders.
+"""Builders of the synthetic world's textured meshes (:class:`geometry.mesh.Mesh`): quads,
+boxes, spheres.
 
-A :class:`TexturedMesh` carries per-corner texture coordinates (u right, v down, both in
-[0, 1] of the texture image) and a texture index per triangle, so one mesh can hold many
-materials. Texture images are RGB uint8; ``texel_m`` is the physical size of one texel,
-which the renderer uses to pick a mip level.
+Texture coordinates are laid out in the image's convention (u right, v down, both in [0, 1]
+of the texture image) and stored as the mesh's (OBJ's v up, :func:`geometry.mesh.obj_uvs`).
+The textures are RGB (:mod:`sim.textures`); ``texel_m`` picks the renderer's mip level.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
-__all__ = ["Texture", "TexturedMesh", "quad", "box", "uv_sphere", "concatenate"]
+from geometry.mesh import Mesh, Texture, concatenate, obj_uvs
+
+__all__ = ["quad", "box", "uv_sphere"]
 
 
-@dataclass(frozen=True)
-class Texture:
-    image: np.ndarray        # (H, W, 3) uint8 RGB
-    texel_m: float           # metres per texel on the surface
-    name: str = ""
+def _textured(verts, tris, image_uv, texture: Texture) -> Mesh:
+    return Mesh(verts, tris, uvs=obj_uvs(image_uv[tris].astype(np.float32)),
+                material=np.zeros(len(tris), np.int32), textures=[texture])
 
 
-@dataclass
-class TexturedMesh:
-    vertices: np.ndarray                     # (V, 3) float64, metres
-    triangles: np.ndarray                    # (T, 3) int32
-    triangle_uvs: np.ndarray                 # (T, 3, 2) float32
-    triangle_texture: np.ndarray             # (T,) int32 index into textures
-    textures: list[Texture] = field(default_factory=list)
-
-    @property
-    def n_triangles(self) -> int:
-        return int(self.triangles.shape[0])
-
-    def transformed(self, T: np.ndarray) -> "TexturedMesh":
-        """The mesh moved by a 4×4 transform (rigid or similarity)."""
-        v = self.vertices @ T[:3, :3].T + T[:3, 3]
-        return TexturedMesh(v, self.triangles, self.triangle_uvs, self.triangle_texture, self.textures)
-
-    def triangle_areas_m2(self) -> np.ndarray:
-        a, b, c = (self.vertices[self.triangles[:, i]] for i in range(3))
-        return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-
-
-def quad(origin, edge_u, edge_v, texture: Texture, uv_rect=(0.0, 0.0, 1.0, 1.0), subdiv: int = 1) -> TexturedMesh:
+def quad(origin, edge_u, edge_v, texture: Texture, uv_rect=(0.0, 0.0, 1.0, 1.0), subdiv: int = 1) -> Mesh:
     """A planar rectangle ``origin + s·edge_u + t·edge_v`` (s, t ∈ [0, 1]).
 
     Texture u follows ``edge_u`` and v follows ``edge_v``. The face normal is
@@ -59,10 +35,10 @@ def quad(origin, edge_u, edge_v, texture: Texture, uv_rect=(0.0, 0.0, 1.0, 1.0),
     idx = np.arange(n * n).reshape(n, n)
     a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
     tris = np.concatenate([np.stack([a, c, b], 1), np.stack([a, d, c], 1)]).astype(np.int32)
-    return TexturedMesh(verts, tris, uv[tris].astype(np.float32), np.zeros(len(tris), np.int32), [texture])
+    return _textured(verts, tris, uv, texture)
 
 
-def box(center, size, textures: Texture | list[Texture], R: np.ndarray | None = None) -> TexturedMesh:
+def box(center, size, textures: Texture | list[Texture], R: np.ndarray | None = None) -> Mesh:
     """An axis-aligned (then rotated by R about its centre) box with outward faces.
 
     ``textures`` is one texture for all faces or six: +x, −x, +y, −y, +z (top), −z (bottom).
@@ -87,7 +63,7 @@ def box(center, size, textures: Texture | list[Texture], R: np.ndarray | None = 
     return m
 
 
-def uv_sphere(center, radius_m: float, texture: Texture, n_lat: int = 12, n_lon: int = 24) -> TexturedMesh:
+def uv_sphere(center, radius_m: float, texture: Texture, n_lat: int = 12, n_lon: int = 24) -> Mesh:
     """A sphere with outward faces, texture wrapped in longitude (u) and latitude (v)."""
     lat = np.linspace(0, np.pi, n_lat + 1)
     lon = np.linspace(0, 2 * np.pi, n_lon + 1)
@@ -100,28 +76,4 @@ def uv_sphere(center, radius_m: float, texture: Texture, n_lat: int = 12, n_lon:
     tris = np.concatenate([np.stack([a, c, b], 1), np.stack([a, d, c], 1)]).astype(np.int32)
     area2 = np.linalg.norm(np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]]), axis=1)
     tris = tris[area2 > 1e-12]      # the poles' zero-area triangles
-    return TexturedMesh(verts, tris, uv[tris].astype(np.float32), np.zeros(len(tris), np.int32), [texture])
-
-
-def concatenate(meshes: list[TexturedMesh]) -> TexturedMesh:
-    """One mesh from many; textures are shared by identity, not copied."""
-    verts, tris, uvs, tex_idx, textures = [], [], [], [], []
-    index_of: dict[int, int] = {}
-    offset = 0
-    for m in meshes:
-        remap = []
-        for t in m.textures:
-            if id(t) not in index_of:
-                index_of[id(t)] = len(textures)
-                textures.append(t)
-            remap.append(index_of[id(t)])
-        verts.append(m.vertices)
-        tris.append(m.triangles + offset)
-        uvs.append(m.triangle_uvs)
-        tex_idx.append(np.asarray(remap, np.int32)[m.triangle_texture] if len(remap) else m.triangle_texture)
-        offset += len(m.vertices)
-    if not meshes:
-        return TexturedMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3, 2), np.float32),
-                            np.zeros(0, np.int32), [])
-    return TexturedMesh(np.concatenate(verts), np.concatenate(tris).astype(np.int32),
-                        np.concatenate(uvs), np.concatenate(tex_idx).astype(np.int32), textures)
+    return _textured(verts, tris, uv, texture)

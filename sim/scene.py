@@ -11,8 +11,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from geometry.mesh import Mesh, Texture, concatenate
+
 from . import textures as tx
-from .mesh import Texture, TexturedMesh, box, concatenate, quad, uv_sphere
+from .mesh import box, quad, uv_sphere
 
 __all__ = ["Tag", "Actor", "Board", "LabScene", "build_lab", "ROOM_SIZE_M", "CAPTURE_CENTER_M"]
 
@@ -38,7 +40,7 @@ class Actor:
     skin: Texture
     rigid: bool = False
 
-    def mesh_at(self, t_s: float) -> TexturedMesh:
+    def mesh_at(self, t_s: float) -> Mesh:
         ang = self.phase_rad + self.speed_mps * t_s / self.radius_m
         pos = self.center_m + self.radius_m * np.array([np.cos(ang), np.sin(ang), 0.0])
         heading = ang + np.pi / 2          # tangent of the circle
@@ -67,7 +69,7 @@ class Board:
     margin_m: float
     pattern_size_m: tuple[float, float]
 
-    def mesh_at(self, world_from_board: np.ndarray) -> TexturedMesh:
+    def mesh_at(self, world_from_board: np.ndarray) -> Mesh:
         w, h = self.pattern_size_m
         m = self.margin_m
         front = quad([-m, -m, 0], [w + 2 * m, 0, 0], [0, h + 2 * m, 0], self.texture)
@@ -78,14 +80,14 @@ class Board:
 @dataclass
 class LabScene:
     seed: int
-    static: TexturedMesh
+    static: Mesh
     tags: list[Tag]
     actors: list[Actor]
     lights_world: np.ndarray
     boards: dict[str, Board] = field(default_factory=dict)
 
     def mesh_at(self, t_s: float, *, actors: bool = True, board: str | None = None,
-                world_from_board: np.ndarray | None = None) -> TexturedMesh:
+                world_from_board: np.ndarray | None = None) -> Mesh:
         parts = [self.static]
         if actors:
             parts += [a.mesh_at(t_s) for a in self.actors]
@@ -94,7 +96,7 @@ class LabScene:
         return concatenate(parts)
 
 
-def _wall_tag(tag_id, size_m, center, right, down) -> tuple[TexturedMesh, Tag]:
+def _wall_tag(tag_id, size_m, center, right, down) -> tuple[Mesh, Tag]:
     """A tag on paper centred at ``center``, its image x along ``right``, y along ``down``."""
     texture = tx.apriltag(tag_id, size_m)
     paper = size_m * 10 / 8

@@ -1,6 +1,6 @@
 """Procedural textures of the synthetic lab, deterministic for a seed.
 
-Every function returns a :class:`~sim.mesh.Texture` (RGB uint8 image + metres per texel).
+Every function returns a :class:`~geometry.mesh.Texture` (RGB uint8 image + metres per texel).
 Boards and tags are generated with OpenCV's own generators, so what the station detects is
 exactly what a printer would have printed.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .mesh import Texture
+from geometry.mesh import Texture
 
 __all__ = ["smooth_noise", "plain", "fabric", "wood_floor", "plaster_wall", "apriltag",
            "charuco_board", "checker_board", "APRILTAG_FAMILY"]
@@ -31,12 +31,16 @@ def _size_px(extent_m: float, texel_m: float) -> int:
     return max(2, int(round(extent_m / texel_m)))
 
 
+def _rgb(image: np.ndarray, texel_m: float, name: str) -> Texture:
+    return Texture(image, texel_m, name, channels="rgb")
+
+
 def _to_u8(img: np.ndarray) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
 def plain(rgb, texel_m: float = 0.05, name: str = "plain") -> Texture:
-    return Texture(np.full((2, 2, 3), rgb, np.uint8), texel_m, name)
+    return _rgb(np.full((2, 2, 3), rgb, np.uint8), texel_m, name)
 
 
 def fabric(rng, width_m: float, height_m: float, rgb, *, texel_m: float = 0.005, contrast: float = 25.0,
@@ -44,7 +48,7 @@ def fabric(rng, width_m: float, height_m: float, rgb, *, texel_m: float = 0.005,
     h, w = _size_px(height_m, texel_m), _size_px(width_m, texel_m)
     n = smooth_noise(rng, h, w, (32, 8, 2), (0.5, 0.3, 0.2))
     img = np.asarray(rgb, np.float32)[None, None] + contrast * n[..., None]
-    return Texture(_to_u8(img), texel_m, name)
+    return _rgb(_to_u8(img), texel_m, name)
 
 
 def wood_floor(rng, width_m: float, depth_m: float, *, texel_m: float = 0.005) -> Texture:
@@ -59,7 +63,7 @@ def wood_floor(rng, width_m: float, depth_m: float, *, texel_m: float = 0.005) -
     streak = cv2.resize(rng.standard_normal((h, max(2, w // 40))).astype(np.float32), (w, h))
     img = base + (tone[rows][:, None] + 18 * grain + 10 * streak)[..., None] * np.array([1.0, 0.8, 0.6], np.float32)
     img[(np.arange(h) % plank_px) < 2] *= 0.55        # the gaps between planks
-    return Texture(_to_u8(img), texel_m, "wood_floor")
+    return _rgb(_to_u8(img), texel_m, "wood_floor")
 
 
 def plaster_wall(rng, width_m: float, height_m: float, *, texel_m: float = 0.005, n_posters: int = 3) -> Texture:
@@ -73,7 +77,7 @@ def plaster_wall(rng, width_m: float, height_m: float, *, texel_m: float = 0.005
         colour = rng.uniform(40, 220, 3).astype(np.float32)
         poster = colour + 60 * smooth_noise(rng, ph, pw, (48, 12, 3))[..., None] * rng.uniform(0.3, 1.0, 3)
         img[y0:y0 + ph, x0:x0 + pw] = poster[: h - y0, : w - x0]
-    return Texture(_to_u8(img), texel_m, "plaster_wall")
+    return _rgb(_to_u8(img), texel_m, "plaster_wall")
 
 
 def apriltag(tag_id: int, tag_size_m: float, *, cell_px: int = 16) -> Texture:
@@ -87,7 +91,7 @@ def apriltag(tag_id: int, tag_size_m: float, *, cell_px: int = 16) -> Texture:
     marker = cv2.aruco.generateImageMarker(d, int(tag_id), 8 * cell_px, borderBits=1)
     paper = np.full((10 * cell_px, 10 * cell_px), 255, np.uint8)
     paper[cell_px:9 * cell_px, cell_px:9 * cell_px] = marker
-    return Texture(np.repeat(paper[..., None], 3, axis=2), tag_size_m / (8 * cell_px), f"tag{tag_id}")
+    return _rgb(np.repeat(paper[..., None], 3, axis=2), tag_size_m / (8 * cell_px), f"tag{tag_id}")
 
 
 def _dictionary(name: str):
@@ -99,7 +103,7 @@ def charuco_board(squares_x: int, squares_y: int, square_m: float, marker_m: flo
     """A ChArUco board as OpenCV generates it, with a white margin around the pattern."""
     board = cv2.aruco.CharucoBoard((squares_x, squares_y), square_m, marker_m, _dictionary(dictionary))
     pattern = board.generateImage((squares_x * square_px, squares_y * square_px), marginSize=0, borderBits=1)
-    return Texture(_with_margin(pattern, int(round(margin_squares * square_px))), square_m / square_px, "charuco")
+    return _rgb(_with_margin(pattern, int(round(margin_squares * square_px))), square_m / square_px, "charuco")
 
 
 def checker_board(inner_cols: int, inner_rows: int, square_m: float, *, square_px: int = 64,
@@ -108,7 +112,7 @@ def checker_board(inner_cols: int, inner_rows: int, square_m: float, *, square_p
     sy, sx = inner_rows + 1, inner_cols + 1
     cells = (np.add.outer(np.arange(sy), np.arange(sx)) % 2).astype(np.uint8) * 255
     pattern = np.kron(cells, np.ones((square_px, square_px), np.uint8))
-    return Texture(_with_margin(pattern, int(round(margin_squares * square_px))), square_m / square_px, "checker")
+    return _rgb(_with_margin(pattern, int(round(margin_squares * square_px))), square_m / square_px, "checker")
 
 
 def _with_margin(grey: np.ndarray, margin_px: int) -> np.ndarray:

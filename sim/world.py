@@ -6,8 +6,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from geometry.raycast import MeshRenderer
+
 from .kinect import SimCamera, camera_rays, color_sensor, depth_sensor, ir_sensor, make_rig
-from .render import RaycastRenderer, shade
+from .render import shade
 from .scene import CAPTURE_CENTER_M, LabScene, build_lab
 
 __all__ = ["SEQUENCES", "SimWorld", "RenderedCamera", "board_poses"]
@@ -77,7 +79,7 @@ class SimWorld:
         either way: the IR noise is drawn last)."""
         if not 1 <= n <= self.n_frames:
             raise ValueError(f"frame {n} is outside this sequence's 1…{self.n_frames}")
-        renderer = RaycastRenderer(self.mesh_at(n))
+        renderer = MeshRenderer(self.mesh_at(n), mipmaps=True)
         out = {}
         for k, cam in enumerate(self.cameras):
             if cameras is None or cam.info.name in cameras:
@@ -85,7 +87,7 @@ class SimWorld:
                 out[cam.info.name] = self._render_camera(renderer, cam, rng, ir=ir)
         return out
 
-    def _render_camera(self, renderer: RaycastRenderer, cam: SimCamera, rng, lap=None, *,
+    def _render_camera(self, renderer: MeshRenderer, cam: SimCamera, rng, lap=None, *,
                        ir: bool = True) -> RenderedCamera:
         """One camera's images; ``lap(stage_name)``, if given, is called after each stage
         (the benchmark's per-stage timing)."""
@@ -93,7 +95,7 @@ class SimWorld:
         fc = cam.truth              # the lenses the light really goes through
         # colour
         rays, valid = self.rays(cam, "color")
-        hits = renderer.cast(cam.world_to_color, rays)
+        hits = renderer.cast_camera(cam.world_to_color, rays)
         lap("colour: cast rays")
         hits.triangle[~valid] = -1
         hits.depth_z[~valid] = np.inf
@@ -116,7 +118,7 @@ class SimWorld:
         true_color = hits.depth_z.reshape(h, w).astype(np.float32)
         # depth
         drays, dvalid = self.rays(cam, "depth")
-        dh = renderer.cast(cam.world_to_depth, drays)
+        dh = renderer.cast_camera(cam.world_to_depth, drays)
         lap("depth: cast rays")
         dh.triangle[~dvalid] = -1
         dh.depth_z[~dvalid] = np.inf

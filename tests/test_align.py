@@ -9,7 +9,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from align.cli import main as align_main
-from align.mesh import MeshRenderer, read_obj, scale_obj
+from geometry.obj import read_obj, scale_obj
+from geometry.raycast import MeshRenderer
 from align.mesh_tags import find_tags_in_mesh, read_tags_file
 from align.rig_tags import TagObservation, corners_from_depth, fuse_tags, plane_from_depth, triangulate
 from align.similarity import AlignError, Similarity, collinearity, ransac_tags, umeyama
@@ -154,7 +155,7 @@ def test_rays_drop_a_camera_that_disagrees_and_fall_back_for_a_lone_camera():
 def test_read_the_shared_textured_obj():
     m = read_obj(SHARED / "textured_mesh" / "crate.obj")
     assert m.triangles.shape == (12, 3)                # six quads, fanned
-    assert len(m.textures) == 1 and m.textures[0].shape == (320, 320, 3)
+    assert len(m.textures) == 1 and m.textures[0].image.shape == (320, 320, 3)
     assert np.all(np.isfinite(m.uvs)) and np.all(m.material == 0)
 
 

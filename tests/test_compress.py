@@ -129,7 +129,7 @@ def _nearest_error(a, b):
 
 @pytest.mark.parametrize("bits", [0, 2, 4, 8, 14])
 def test_draco_within_its_quantisation(bits):
-    from process.compress.mesh import draco_round_trip, quantisation_bound
+    from geometry.draco import draco_round_trip, quantisation_bound
     v, t = _grid_mesh()
     c = draco_round_trip(v, t, bits)
     dv, dt, size = c.vertices, c.triangles, c.size_bytes
@@ -144,7 +144,7 @@ def test_draco_within_its_quantisation(bits):
 
 
 def test_draco_size_grows_with_bits():
-    from process.compress.mesh import draco_round_trip
+    from geometry.draco import draco_round_trip
     v, t = _grid_mesh()
     # from 8 bits on (steps finer than the 5 cm grid) more bits cost more; at 2–4 bits vertices
     # merge and the connectivity coder sees degenerate triangles, so size need not be monotone there
@@ -155,7 +155,7 @@ def test_draco_size_grows_with_bits():
 
 def test_draco_ladder_decimates_to_95_and_99_pct():
     from process.compress.mesh import draco_ladder
-    from process.metrics._io import Mesh
+    from geometry.mesh import Mesh
     v, t = _grid_mesh(40)
     pts = list(draco_ladder(Mesh(v, t, None, None, None), bits=(0,), timeout_s=None))
     assert [p.reduction_pct for p in pts] == [95, 99]

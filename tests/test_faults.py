@@ -438,7 +438,7 @@ def test_hole_1_a_frameset_cannot_vanish(tmp_path, capsys):
 
 
 def test_hole_2_resume_remakes_what_its_inputs_or_settings_no_longer_make(tmp_path, capsys):
-    from process.ply import read_ply
+    from geometry.ply import read_ply
     made = _session(tmp_path)
     assert _run(_process(made), capsys)[0] == 0
     doc_path = next((made.path / "out").rglob("process.json"))
@@ -467,7 +467,7 @@ def test_hole_2_resume_remakes_what_its_inputs_or_settings_no_longer_make(tmp_pa
 
 
 def test_hole_3_a_corrupt_input_image_fails_its_frame_and_a_repair_remakes_it(tmp_path, capsys):
-    from process.ply import read_ply
+    from geometry.ply import read_ply
     made = _session(tmp_path)
     depth = made.path / "rgbd" / "cam1" / "trans_depth" / "2_depth.png"
     good = depth.read_bytes()
@@ -495,7 +495,7 @@ def test_a_run_killed_half_way_leaves_a_record_of_only_what_is_there(tmp_path, c
     """process.json describes the files beside it even when a run with new settings dies after
     its first frame: the outputs it was about to re-make have left disk and record first."""
     import process.run as run_module
-    from process.ply import read_ply
+    from geometry.ply import read_ply
     made = _session(tmp_path)
     assert _run(_process(made), capsys)[0] == 0
     real_make, made_frames = run_module._make, []
@@ -809,7 +809,7 @@ def test_a_metric_plot_is_kept_while_its_inputs_and_settings_are_unchanged(tmp_p
     plot.write_bytes(plot.read_bytes()[:300])                                           # the plot cut short
     assert _run(siti, capsys)[0] == 0 and read == [1, 2, 3] and png_problem(plot.read_bytes()) is None
     # the point clouds of V-TI are inputs by their content
-    from process.ply import point_fields, write_ply
+    from geometry.ply import point_fields, write_ply
     rng = np.random.default_rng(0)
     clouds = [write_ply(tmp_path / f"{k}.ply", point_fields(rng.random((200, 3)).astype(np.float32))) for k in (0, 1)]
     vti = ["process", "metrics", "vti", *map(str, clouds), "--voxel", "0", "--plot", str(tmp_path / "vti.png")]

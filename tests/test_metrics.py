@@ -220,7 +220,8 @@ def test_depth_si_ti_ignore_missing_pixels():
 # ---------------------------------------------------------------------------------------------
 # SSIM / PSNR (pinned variant) and the renderers they look through
 
-from process.metrics._io import Mesh, mesh_from_arrays
+from geometry.mesh import Mesh
+from process.metrics._io import mesh_from_arrays
 from process.metrics.render import MeshRendering, PointCloudRenderer, TransferRenderer, scale_intrinsics
 from process.metrics.ssim import multiview_ssim, multiview_summary, psnr_db, ssim, ssim_map
 from process.ptcl import PointCloud
@@ -458,7 +459,9 @@ def test_vti_of_part_of_a_scene_moving():
 # ---------------------------------------------------------------------------------------------
 # decimation and GCS_SSIM≥τ (eq. 3)
 
-from process.metrics.decimate import DecimationTimeout, decimate, gcs_ssim_threshold, obj_bytes
+from geometry.decimate import DecimationTimeout, decimate
+from geometry.obj import obj_bytes
+from process.metrics.decimate import gcs_ssim_threshold
 
 
 def test_decimation_keeps_the_asked_share_and_is_bounded():
@@ -545,8 +548,8 @@ def test_perturbation_analysis_of_one_measured_pixel():
 import cv2
 
 from process.cli import main as process_main
-from process.metrics.decimate import write_obj_geometry
-from process.ply import point_fields, write_ply
+from geometry.obj import write_obj_geometry
+from geometry.ply import point_fields, write_ply
 from sim.truth import truth_calibration
 
 
@@ -692,7 +695,8 @@ def test_distances_to_a_mesh_are_exact_not_sampled():
 
 def test_draco_is_smaller_than_the_obj_and_keeps_the_shape():
     import DracoPy
-    from process.metrics.decimate import draco_bytes, obj_bytes
+    from geometry.draco import draco_bytes
+    from geometry.obj import obj_bytes
     u, v = np.meshgrid(np.linspace(0, np.pi, 40), np.linspace(0, 2 * np.pi, 80))
     V = np.c_[(np.sin(u) * np.cos(v)).ravel(), (np.sin(u) * np.sin(v)).ravel(), np.cos(u).ravel()]
     idx = np.arange(40 * 80).reshape(80, 40)

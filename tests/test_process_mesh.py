@@ -273,7 +273,8 @@ def test_textured_mesh_shows_the_unoccluded_view(tmp_path):
     stats = make_mesh([a, b], MeshConfig(voxel_m=0.01, isolate=False), tmp_path / "m" / "1.obj")
     assert {p.name for p in (tmp_path / "m").iterdir()} == {"1.obj", "1.mtl", "1.png", "1.ply"}
     assert stats["texture"]["choice"]["none"] == 0 and stats["triangles"] == stats["texture"]["triangles_per_view"]["top"] + stats["texture"]["triangles_per_view"]["side"]
-    from align.mesh import MeshRenderer, read_obj
+    from geometry.obj import read_obj
+    from geometry.raycast import MeshRenderer
     r = MeshRenderer(read_obj(tmp_path / "m" / "1.obj")).render(b.K, b.world_to_camera, 400, 300)
     o, d = _rays(b.K, b.world_to_camera, 400, 300)
     z_floor, p, _ = _hit(o, d, [_rect((0, 0, 0), (0.6, 0, 0), (0, 0.6, 0))])
@@ -290,7 +291,8 @@ def test_textured_mesh_shows_the_unoccluded_view(tmp_path):
 
 
 def test_obj_round_trip_and_render_reproduce_the_view(tmp_path):
-    from align.mesh import MeshRenderer, read_obj
+    from geometry.obj import read_obj
+    from geometry.raycast import MeshRenderer
     view = _view("cam0", (0.2, -1.0, 1.3), (0, 0, 0), [FLOOR], pattern=_smooth_pattern)
     V, T, C, _ = tsdf_mesh([view], MeshConfig(voxel_m=0.01, isolate=False))
     uvs, atlas, tex = texture_mesh(V, T, [view])
@@ -301,7 +303,7 @@ def test_obj_round_trip_and_render_reproduce_the_view(tmp_path):
     m = read_obj(tmp_path / "f.obj")
     # 6 decimals written: half a unit of the last, plus float32's rounding of UVs near 1
     assert np.abs(m.vertices - V).max() <= 5e-7 and np.array_equal(m.triangles, T)
-    assert np.abs(m.uvs - uvs).max() <= 5e-7 + 1e-7 and np.array_equal(m.textures[0], atlas)
+    assert np.abs(m.uvs - uvs).max() <= 5e-7 + 1e-7 and np.array_equal(m.textures[0].image, atlas)
     r = MeshRenderer(m).render(view.K, view.world_to_camera, W_PX, H_PX)
     hit = cv2.erode((r.triangle >= 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     assert hit.mean() > 0.3
@@ -388,7 +390,7 @@ def test_a_missing_camera_leaves_a_mesh_of_the_others(tmp_path):
     stats = make_mesh(views[:1] + views[2:], MeshConfig(voxel_m=0.02, isolate=False), tmp_path / "1.obj")
     assert stats["views_used"] == ["cam0", "cam2", "cam3"]
     assert set(stats["texture"]["triangles_per_view"]) == {"cam0", "cam2", "cam3"}
-    from align.mesh import read_obj
+    from geometry.obj import read_obj
     m = read_obj(tmp_path / "1.obj")
     # The +y face only cam1 saw is gone; the faces the others see are there.
     centroids = m.vertices[m.triangles].mean(1)

@@ -6,7 +6,8 @@ import shutil
 import numpy as np
 import pytest
 
-from process.ply import point_fields, read_mesh_ply, read_ply, write_ply
+from geometry import GeometryError
+from geometry.ply import point_fields, read_mesh_ply, read_ply, write_ply
 from process.ptcl import PtclConfig, PointCloud, backproject, fuse, voxel_downsample
 from process.run import ProcessConfig, run
 from process.scene import ProcessError, View, open_scene, parse_frames
@@ -109,9 +110,9 @@ def test_mesh_ply_round_trip_and_a_truncated_one(tmp_path):
     np.testing.assert_array_equal(np.round(np.asarray(m.vertex_colors) * 255).astype(np.uint8), C)
     cut = tmp_path / "cut.ply"
     cut.write_bytes(path.read_bytes()[:-20])
-    with pytest.raises(ProcessError, match="cut.ply: truncated: the header promises 80 face records"):
+    with pytest.raises(GeometryError, match="cut.ply: truncated: the header promises 80 face records"):
         read_mesh_ply(cut)
-    with pytest.raises(ProcessError, match="vertices then faces"):
+    with pytest.raises(GeometryError, match="vertices then faces"):
         read_mesh_ply(write_ply(tmp_path / "points.ply", point_fields(pts, bgr)))
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from calibrate.camera import look_at
-from process.ply import read_ply
+from geometry.ply import read_ply
 from process.ptcl import PointCloud, PtclConfig, fuse
 from process.scene import View, open_scene
 from process.splat import SplatConfig, make_splat, view_dependence, write_colmap, write_splat_ply, write_transforms_json

@@ -18,7 +18,7 @@ from gui.viewer.frames import load_frame, point_spacing_m, read_splats, reduce_m
 from gui.viewer.server import check_port, pose_of, scan_missing
 from gui.viewer.sources import ViewerError, open_target
 from gui.viewer.timeline import Timeline, missing_marks
-from process.ply import read_ply, write_ply
+from geometry.ply import read_ply, write_ply
 from process.run import ProcessConfig, run
 from process.scene import open_scene
 

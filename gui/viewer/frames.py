@@ -115,7 +115,7 @@ def reduce_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | No
 def read_splats(path: str | Path) -> dict[str, np.ndarray]:
     """A 3D Gaussian Splatting PLY (the reference layout, docs: opacity a logit, scales logs,
     rotation w first, DC colour through SH C0) as viser draws it."""
-    from process.ply import read_ply
+    from geometry.ply import read_ply
     from process.splat import SH_C0
     f = read_ply(path)
     centers = np.stack([f["x"], f["y"], f["z"]], 1).astype(np.float32)
@@ -147,7 +147,7 @@ def load_frame(target, n: int, kind: str, point_budget: int = DEFAULT_POINT_BUDG
     images for the frustums (decoding four 1080p PNGs is most of a processed frame's load)."""
     import cv2
     from capture.session import rgb_relpath
-    from process.ply import read_mesh_ply
+    from geometry.ply import read_mesh_ply
     from process.scene import ProcessError
     scene = target.scene
     out = FrameContent(n, kind)
@@ -215,7 +215,7 @@ def load_frame(target, n: int, kind: str, point_budget: int = DEFAULT_POINT_BUDG
 
 
 def _read_ptcl(out: FrameContent, path: Path, budget: int) -> None:
-    from process.ply import read_ply
+    from geometry.ply import read_ply
     from process.scene import ProcessError
     if not path.is_file():
         raise ProcessError(f"{path} is not there")

@@ -258,19 +258,16 @@ def _distortion(reference, test, ref_renderer, test_renderer, poses, K, size_px,
 
 def _textured(vertices: np.ndarray, triangles: np.ndarray, views: Sequence[View]):
     """The mesh textured from ``views`` (process/texture.py), as a renderable Mesh."""
-    from pathlib import Path
-    from align.mesh import TexturedMesh
-    from ..metrics._io import Mesh
+    from geometry.mesh import Mesh, Texture
     from ..texture import texture_mesh
     uvs, atlas, _ = texture_mesh(vertices, triangles, views)
-    tm = TexturedMesh(vertices, triangles, uvs, np.zeros(len(triangles), np.int32), [atlas], Path("-"))
-    return Mesh(vertices, triangles, None, tm, None)
+    return Mesh(vertices, triangles, uvs=uvs, material=np.zeros(len(triangles), np.int32), textures=[Texture(atlas)])
 
 
 def _receiver_views(vertices: np.ndarray, triangles: np.ndarray, views: Sequence[View]) -> list[View]:
     """``views`` (decoded colour) with the depth of the decoded mesh itself in place of the
     captured depth, which the Draco receiver does not get."""
-    from ..metrics._io import Mesh
+    from geometry.mesh import Mesh
     from ..metrics.render import MeshRendering
     r = MeshRendering(Mesh(vertices, triangles))
     out = []
@@ -304,7 +301,7 @@ def _evaluate_clouds(ref_views, decoded_views, cfg, poses, K, size_px, tick) -> 
 
 
 def _evaluate_draco(ref_views, colour_views, cfg, poses, K, size_px, tick) -> dict:
-    from ..metrics._io import Mesh
+    from geometry.mesh import Mesh
     from ..metrics.render import renderer
     from ..tsdf import MeshConfig, tsdf_mesh
     from .mesh import draco_ladder

@@ -6,7 +6,9 @@ Modules: :mod:`.gcs`, :mod:`.siti`, :mod:`.ssim`, :mod:`.geometry`, :mod:`.vti`,
 :mod:`.render`, :mod:`.decimate`, :mod:`.perturb`, :mod:`.dataset`, :mod:`.plots`; the
 command line's functions are in :mod:`.cli`.
 """
-from ._io import Mesh, load_mesh, mesh_from_arrays
+from geometry.mesh import Mesh
+
+from ._io import load_mesh, mesh_from_arrays
 from .gcs import GcsResult, gcs
 from .geometry import GeometryComparison, compare
 from .siti import SiTi, depth_si_ti, si_ti

@@ -3,29 +3,15 @@ point clouds (PLY), into plain arrays."""
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from geometry.mesh import Mesh
+
 from ..ptcl import PointCloud
 
-__all__ = ["Mesh", "load_mesh", "load_cloud", "load_geometry", "mesh_from_arrays"]
-
-
-@dataclass
-class Mesh:
-    """``vertices`` (V, 3) float64 and ``triangles`` (T, 3) int64 in the file's units (metres for
-    the station's outputs); ``vertex_colors`` (V, 3) uint8 BGR or None; ``textured`` the
-    :class:`align.mesh.TexturedMesh` of a textured OBJ (same vertices and triangles) or None."""
-    vertices: np.ndarray
-    triangles: np.ndarray
-    vertex_colors: np.ndarray | None = None
-    textured: object | None = None
-    path: Path | None = None
-
-    def __len__(self) -> int:
-        return len(self.triangles)
+__all__ = ["load_mesh", "load_cloud", "load_geometry", "mesh_from_arrays"]
 
 
 def mesh_from_arrays(vertices, triangles, vertex_colors=None) -> Mesh:
@@ -34,19 +20,18 @@ def mesh_from_arrays(vertices, triangles, vertex_colors=None) -> Mesh:
 
 
 def load_mesh(path: str | os.PathLike) -> Mesh:
-    """A mesh file: ``.obj`` (textured, by :func:`align.mesh.read_obj`) or ``.ply`` with faces
+    """A mesh file: ``.obj`` (textured, by :func:`geometry.obj.read_obj`) or ``.ply`` with faces
     (Open3D's reader; vertex colours kept). One-line ``ValueError`` on anything else."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such mesh file")
     ext = path.suffix.lower()
     if ext == ".obj":
-        from align.mesh import read_obj
-        tm = read_obj(path)
-        return Mesh(tm.vertices, tm.triangles, None, tm if tm.textures else None, path)
+        from geometry.obj import read_obj
+        return read_obj(path)
     if ext == ".ply":
         import open3d as o3d
-        from ..ply import ply_problem
+        from geometry.ply import ply_problem
         if why := ply_problem(path):            # Open3D reads a damaged PLY as an empty one
             raise ValueError(f"{path}: {why}")
         m = o3d.io.read_triangle_mesh(str(path))
@@ -56,13 +41,13 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         cols = None
         if m.has_vertex_colors():
             cols = np.round(np.asarray(m.vertex_colors)[:, ::-1] * 255).astype(np.uint8)
-        return Mesh(np.asarray(m.vertices, np.float64), tris, cols, None, path)
+        return Mesh(np.asarray(m.vertices, np.float64), tris, cols, path=path)
     raise ValueError(f"{path}: a mesh is .obj or .ply")
 
 
 def load_cloud(path: str | os.PathLike) -> PointCloud:
     """A point cloud PLY (x y z, optional red green blue): float32 metres, BGR colours (grey when none)."""
-    from ..ply import read_ply
+    from geometry.ply import read_ply
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such point cloud file")

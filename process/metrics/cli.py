@@ -141,7 +141,9 @@ def siti_command(args) -> int:
 
 
 def _renderers(args):
-    from ._io import Mesh, load_geometry
+    from geometry.mesh import Mesh
+
+    from ._io import load_geometry
     from .render import TransferRenderer, renderer
     ref = load_geometry(args.reference)
     test = load_geometry(args.test)

@@ -1,7 +1,7 @@
 """Quadric decimation ladders and GCS_SSIM≥τ (eq. 3): the lowest GCS of a mesh decimated so far
 that its multi-view SSIM against the original stays ≥ τ (0.98).
 
-The ladder removes 50, 60, 70, 80, 90, 95 and 99 % of the triangles (Open3D's quadric error
+The ladder removes 50, 60, 70, 80, 90, 95 and 99 % of the triangles (:func:`geometry.decimate.decimate`: Open3D's quadric error
 decimation, ``simplify_quadric_decimation``, to round(T·(1 − r)) triangles), each level from the
 original mesh. Decimated meshes lose their UVs, so they are rendered with the original's
 colours carried over (:class:`~process.metrics.render.TransferRenderer`: colour of the closest
@@ -25,107 +25,26 @@ can stop at a less decimated level than the exhaustive search, i.e. report a hig
 """
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from ._io import Mesh
+from geometry.decimate import DecimationTimeout, decimate
+from geometry.draco import draco_bytes
+from geometry.mesh import Mesh
+from geometry.obj import obj_bytes
+
 from .gcs import gcs
 from .render import MeshRendering, TransferRenderer
 from .ssim import SSIM_VARIANT, multiview_ssim
 
-__all__ = ["DECIMATION_LEVELS_PCT", "DecimationTimeout", "decimate", "LevelResult", "ThresholdResult",
-           "gcs_ssim_threshold", "obj_bytes", "draco_bytes", "write_obj_geometry"]
+__all__ = ["DECIMATION_LEVELS_PCT", "LevelResult", "ThresholdResult", "gcs_ssim_threshold"]
 
 DECIMATION_LEVELS_PCT = (50, 60, 70, 80, 90, 95, 99)
 """Share of the triangles removed at each level of the ladder (%)."""
 SSIM_TAU = 0.98
-
-
-class DecimationTimeout(TimeoutError):
-    """Decimating took longer than its bound."""
-
-
-def _decimate_arrays(vertices: np.ndarray, triangles: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
-    import open3d as o3d
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles.astype(np.int32)))
-    d = m.simplify_quadric_decimation(target_number_of_triangles=int(target))
-    d.remove_unreferenced_vertices()
-    return np.asarray(d.vertices, np.float64), np.asarray(d.triangles, np.int64)
-
-
-def _child(conn, vertices, triangles, target):
-    try:
-        conn.send(("ok", _decimate_arrays(vertices, triangles, target)))
-    except Exception as e:  # noqa: BLE001 — reported to the parent, which raises it
-        conn.send(("error", f"{type(e).__name__}: {e}"))
-    finally:
-        conn.close()
-
-
-def decimate(mesh: Mesh, reduction_pct: float, *, timeout_s: float | None = None) -> Mesh:
-    """``mesh`` with ``reduction_pct`` % of its triangles removed by quadric decimation.
-
-    With ``timeout_s`` it runs in a child process (spawned) that is stopped after that many
-    seconds, raising :class:`DecimationTimeout`; without, in this process."""
-    if not 0 <= reduction_pct < 100:
-        raise ValueError(f"decimation {reduction_pct} %: must be in [0, 100)")
-    target = max(1, int(round(len(mesh.triangles) * (1 - reduction_pct / 100.0))))
-    if reduction_pct == 0 or target >= len(mesh.triangles):
-        return mesh
-    if timeout_s is None:
-        V, T = _decimate_arrays(mesh.vertices, mesh.triangles, target)
-        return Mesh(V, T, None, None, None)
-    ctx = mp.get_context("spawn")
-    parent, child = ctx.Pipe(duplex=False)
-    proc = ctx.Process(target=_child, args=(child, mesh.vertices, mesh.triangles, target), daemon=True)
-    proc.start()
-    child.close()
-    try:
-        if not parent.poll(timeout_s):
-            raise DecimationTimeout(f"decimating {len(mesh.triangles)} triangles by {reduction_pct:g} % took over "
-                                    f"{timeout_s:g} s")
-        status, payload = parent.recv()
-    except EOFError:
-        raise RuntimeError(f"decimation child died (exit {proc.exitcode})") from None
-    finally:
-        if proc.is_alive():
-            proc.terminate()
-        proc.join(5)
-        parent.close()
-    if status != "ok":
-        raise RuntimeError(f"decimation failed: {payload}")
-    V, T = payload
-    return Mesh(V, T, None, None, None)
-
-
-def write_obj_geometry(path: str | os.PathLike, vertices: np.ndarray, triangles: np.ndarray) -> Path:
-    """An OBJ of ``v`` (6 decimals) and ``f`` lines only — the raw file whose size Fig. 8 plots."""
-    path = Path(path)
-    with open(path, "w", encoding="ascii") as f:
-        np.savetxt(f, np.asarray(vertices, np.float64), fmt="v %.6f %.6f %.6f")
-        np.savetxt(f, np.asarray(triangles, np.int64) + 1, fmt="f %d %d %d")
-    return path
-
-
-def obj_bytes(vertices: np.ndarray, triangles: np.ndarray) -> int:
-    """Size in bytes of :func:`write_obj_geometry`'s file."""
-    with tempfile.TemporaryDirectory() as d:
-        return os.path.getsize(write_obj_geometry(Path(d) / "m.obj", vertices, triangles))
-
-
-def draco_bytes(vertices: np.ndarray, triangles: np.ndarray, *, quantization_bits: int = 14,
-                compression_level: int = 10) -> int:
-    """Size in bytes of the geometry as Draco encodes it (DracoPy; 14-bit positions and level 10,
-    the paper's finest lossy point)."""
-    from ..compress.mesh import draco_encode
-    return len(draco_encode(vertices, triangles, quantization_bits, compression_level))
 
 
 @dataclass

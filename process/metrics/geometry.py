@@ -25,7 +25,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ._io import Mesh
+from geometry.mesh import Mesh
+
 from ..ptcl import PointCloud
 
 __all__ = ["GeometryComparison", "compare_points", "compare", "distances_to_surface", "sample_surface", "as_points",
@@ -63,7 +64,7 @@ class GeometryComparison:
 
 def sample_surface(vertices: np.ndarray, triangles: np.ndarray, n: int = SAMPLES, *, seed: int = 0) -> np.ndarray:
     """``n`` points (n, 3) uniform over the surface's area (seeded)."""
-    from align.mesh import sample_surface as with_normals
+    from geometry.mesh import sample_surface as with_normals
     return with_normals(vertices, triangles, n, seed=seed)[0]
 
 

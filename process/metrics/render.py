@@ -5,7 +5,7 @@ Conventions: world→camera 4×4 poses in metres, OpenCV axes and intrinsics (pi
 integer coordinates, so a ray through pixel (u, v) has direction ((u − cx)/fx, (v − cy)/fy, 1)),
 BGR images, depth as z along the optical axis.
 
-- Meshes are ray-cast with Open3D's ``RaycastingScene`` through :class:`align.mesh.MeshRenderer`
+- Meshes are ray-cast with Open3D's ``RaycastingScene`` through :class:`geometry.raycast.MeshRenderer`
   (one ray per pixel centre, no anti-aliasing); textured OBJs are shaded by their texture
   (bilinear), vertex-coloured meshes by barycentric interpolation of the colours, meshes with
   neither in grey.
@@ -23,7 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._io import Mesh
+from geometry.mesh import Mesh
+from geometry.raycast import MeshRenderer
+
 from ..ptcl import PointCloud
 
 __all__ = ["Rendering", "scale_intrinsics", "MeshRendering", "PointCloudRenderer", "TransferRenderer",
@@ -64,18 +66,8 @@ def _check_camera(K, world_to_camera, width_px, height_px):
     return K, T, int(width_px), int(height_px)
 
 
-def _textured_mesh(mesh: Mesh):
-    from align.mesh import TexturedMesh
-    if mesh.textured is not None:
-        return mesh.textured
-    T = len(mesh.triangles)
-    return TexturedMesh(mesh.vertices, mesh.triangles, np.full((T, 3, 2), np.nan, np.float32),
-                        np.full(T, -1, np.int32), [], mesh.path)
-
-
 def _shaded_renderer(textured_mesh, shade):
-    """An :class:`align.mesh.MeshRenderer` whose shading is ``shade(tri, bary)``."""
-    from align.mesh import MeshRenderer
+    """A :class:`geometry.raycast.MeshRenderer` whose shading is ``shade(tri, bary)``."""
 
     class _Shaded(MeshRenderer):
         def shade(self, tri, bary):
@@ -84,23 +76,21 @@ def _shaded_renderer(textured_mesh, shade):
 
 
 class MeshRendering:
-    """Renders a :class:`~process.metrics._io.Mesh` (textured, vertex-coloured or plain)."""
+    """Renders a :class:`~geometry.mesh.Mesh` (textured, vertex-coloured or plain)."""
 
     def __init__(self, mesh: Mesh):
-        from align.mesh import MeshRenderer
         if not len(mesh.triangles):
             raise ValueError("an empty mesh cannot be rendered")
         self.mesh = mesh
-        tm = _textured_mesh(mesh)
-        if mesh.textured is None and mesh.vertex_colors is not None:
-            self._renderer = _shaded_renderer(tm, self.shade)
+        if not mesh.textured and mesh.vertex_colors is not None:
+            self._renderer = _shaded_renderer(mesh, self.shade)
         else:
-            self._renderer = MeshRenderer(tm)
+            self._renderer = MeshRenderer(mesh)
 
     def shade(self, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """Colours (…, 3) uint8 BGR at hits ``tri`` (−1: none, black) with barycentric (u, v)."""
-        if self.mesh.textured is not None or self.mesh.vertex_colors is None:
-            return self._renderer.shade(tri, bary)          # align.mesh's texture (or grey) shading
+        if self.mesh.textured or self.mesh.vertex_colors is None:
+            return self._renderer.shade(tri, bary)          # the texture (or grey) shading
         out = np.zeros(tri.shape + (3,), np.uint8)
         hit = tri >= 0
         if hit.any():
@@ -124,13 +114,13 @@ class TransferRenderer(MeshRendering):
         import open3d as o3d
         if not len(mesh.triangles):
             raise ValueError("an empty mesh cannot be rendered")
-        self.mesh = Mesh(mesh.vertices, mesh.triangles, None, None, mesh.path)
+        self.mesh = Mesh(mesh.vertices, mesh.triangles, path=mesh.path)
         self.source = source
         self._o3d = o3d
         self._closest = o3d.t.geometry.RaycastingScene()
         self._closest.add_triangles(o3d.core.Tensor(source.mesh.vertices.astype(np.float32)),
                                     o3d.core.Tensor(source.mesh.triangles.astype(np.uint32)))
-        self._renderer = _shaded_renderer(_textured_mesh(self.mesh), self.shade)
+        self._renderer = _shaded_renderer(self.mesh, self.shade)
 
     def shade(self, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
         out = np.zeros(tri.shape + (3,), np.uint8)

@@ -1,5 +1,6 @@
 """Binary little-endian PLY of vertex properties (point clouds, Gaussian splats) and of
-triangle meshes, written atomically, and read back."""
+triangle meshes, written atomically, and read back; every problem with a file is a one-line
+:class:`~geometry.GeometryError` naming it."""
 from __future__ import annotations
 
 import os
@@ -7,6 +8,8 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+
+from . import GeometryError
 
 __all__ = ["write_ply", "read_ply", "read_mesh_ply", "ply_problem", "point_fields"]
 
@@ -70,15 +73,14 @@ _FORMATS = ("binary_little_endian", "binary_big_endian", "ascii")
 
 def _header(f, path: Path) -> tuple[str, list[tuple[str, int, list[tuple[str, str, str | None]]]]]:
     """(format, [(element, count, [(property, type, list count type or None)])]) of a PLY
-    header; a :class:`ProcessError` naming the file when it is not one."""
-    from .scene import ProcessError
+    header; a :class:`GeometryError` naming the file when it is not one."""
     if f.readline().strip() != b"ply":
-        raise ProcessError(f"{path}: not a PLY file (it does not start with 'ply')")
+        raise GeometryError(f"{path}: not a PLY file (it does not start with 'ply')")
     fmt, elements = None, []
     for _ in range(10_000):
         line = f.readline()
         if not line:
-            raise ProcessError(f"{path}: not a whole PLY file (the header has no end_header)")
+            raise GeometryError(f"{path}: not a whole PLY file (the header has no end_header)")
         words = line.decode("ascii", "replace").split()
         try:
             if not words or words[0] in ("comment", "obj_info"):
@@ -100,24 +102,23 @@ def _header(f, path: Path) -> tuple[str, list[tuple[str, int, list[tuple[str, st
             else:
                 raise ValueError(words[0])
         except (IndexError, KeyError, ValueError):
-            raise ProcessError(f"{path}: damaged PLY header line {line[:60]!r}") from None
+            raise GeometryError(f"{path}: damaged PLY header line {line[:60]!r}") from None
     else:
-        raise ProcessError(f"{path}: not a PLY file (no end_header in its first 10000 lines)")
+        raise GeometryError(f"{path}: not a PLY file (no end_header in its first 10000 lines)")
     if fmt not in _FORMATS:
-        raise ProcessError(f"{path}: PLY format {fmt!r} is not one of {', '.join(_FORMATS)}")
+        raise GeometryError(f"{path}: PLY format {fmt!r} is not one of {', '.join(_FORMATS)}")
     return fmt, elements
 
 
 def ply_problem(path: str | os.PathLike) -> str | None:
     """Why ``path`` is not a whole PLY (header, and for binary files a body as long as the header
     says: exact for fixed-size elements, triangles for lists), or None."""
-    from .scene import ProcessError
     path = Path(path)
     try:
         with open(path, "rb") as f:
             fmt, elements = _header(f, path)
             body = path.stat().st_size - f.tell()
-    except ProcessError as e:
+    except GeometryError as e:
         return str(e).removeprefix(f"{path}: ")
     if fmt == "ascii":
         return None
@@ -133,27 +134,25 @@ def ply_problem(path: str | os.PathLike) -> str | None:
 
 
 def _records(f, path: Path, dtype: np.dtype, n: int, name: str) -> np.ndarray:
-    """``n`` records of ``dtype`` read from ``f``; a :class:`ProcessError` when they are not all there."""
-    from .scene import ProcessError
+    """``n`` records of ``dtype`` read from ``f``; a :class:`GeometryError` when they are not all there."""
     raw = f.read(dtype.itemsize * n)
     if len(raw) < dtype.itemsize * n:
-        raise ProcessError(f"{path}: truncated: the header promises {n} {name} records "
+        raise GeometryError(f"{path}: truncated: the header promises {n} {name} records "
                            f"({dtype.itemsize * n} bytes), the file has {len(raw)}")
     return np.frombuffer(raw, dtype, count=n)
 
 
 def _vertex_dtype(path: Path, fmt: str, elements) -> np.dtype:
-    from .scene import ProcessError
     if fmt != "binary_little_endian":
-        raise ProcessError(f"{path}: format {fmt}, only binary_little_endian is read")
+        raise GeometryError(f"{path}: format {fmt}, only binary_little_endian is read")
     if not elements or any(lc for _, _, lc in elements[0][2]):
-        raise ProcessError(f"{path}: the first element must hold fixed-size vertex properties")
+        raise GeometryError(f"{path}: the first element must hold fixed-size vertex properties")
     return np.dtype([(k, _NUMPY[t].newbyteorder("<")) for k, t, _ in elements[0][2]])
 
 
 def read_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """The vertex properties of a binary little-endian PLY written by :func:`write_ply` (or any
-    such PLY with one vertex element first); a :class:`ProcessError` naming the file when it
+    such PLY with one vertex element first); a :class:`GeometryError` naming the file when it
     is not a whole one."""
     path = Path(path)
     with open(path, "rb") as f:
@@ -168,23 +167,22 @@ def read_mesh_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.n
     """Vertices (V, 3) float32, triangles (T, 3) int32 and vertex colours (V, 3) uint8 RGB (None
     without) of a binary little-endian mesh PLY as :func:`write_ply` writes one with faces
     (vertex element, then triangles). A tenth of Open3D's reading time, which a viewer playing
-    a take needs; a :class:`ProcessError` naming the file when it is not such a whole one."""
-    from .scene import ProcessError
+    a take needs; a :class:`GeometryError` naming the file when it is not such a whole one."""
     path = Path(path)
     with open(path, "rb") as f:
         fmt, elements = _header(f, path)
         vdt = _vertex_dtype(path, fmt, elements)
         if len(elements) < 2 or elements[1][0] != "face":
-            raise ProcessError(f"{path}: a binary little-endian PLY with vertices then faces expected")
+            raise GeometryError(f"{path}: a binary little-endian PLY with vertices then faces expected")
         v = _records(f, path, vdt, elements[0][1], elements[0][0])
         _, nf, fprops = elements[1]
         if len(fprops) != 1 or fprops[0][2] is None:
-            raise ProcessError(f"{path}: faces must be one vertex_indices list")
+            raise GeometryError(f"{path}: faces must be one vertex_indices list")
         _, it, lc = fprops[0]
         fdt = np.dtype([("n", _NUMPY[lc].newbyteorder("<")), ("i", _NUMPY[it].newbyteorder("<"), (3,))])
         faces = _records(f, path, fdt, nf, "face")
     if nf and np.any(faces["n"] != 3):
-        raise ProcessError(f"{path}: only triangles are read")
+        raise GeometryError(f"{path}: only triangles are read")
     V = np.stack([v["x"], v["y"], v["z"]], 1).astype(np.float32)
     C = np.stack([v["red"], v["green"], v["blue"]], 1).astype(np.uint8) if "red" in v.dtype.names else None
     return V, faces["i"].astype(np.int32), C
