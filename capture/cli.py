@@ -88,6 +88,19 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--no-finalize", action="store_true", help="stop after the spool and journal")
     m.add_argument("--quiet", action="store_true")
 
+    u = sub.add_parser("publish", help="the session's own camera_pose/ in the published layout, one scene name",
+                       description="Write SESSION/camera_pose/ as a published scene has it (intrinsics/<scene>_config."
+                                   "json, extrinsics/extrinsics_<scene>.npy, cam_views/<scene>/) under the session's "
+                                   "scene name: the rgbd/ images' intrinsics, the poses of --calibration (e.g. "
+                                   "station-align's calibration.json) and the pose variants of --views.")
+    u.add_argument("session")
+    u.add_argument("--calibration", default=None, metavar="FILE",
+                   help="calibration.json (or its folder) whose poses to publish (default: the poses the session "
+                        "reads now); its colour lenses must be those the session was finalized with")
+    u.add_argument("--views", default=None, metavar="DIR",
+                   help="a station-process views output made with the same poses: its cam_views are copied "
+                        "under the session's scene name")
+
     from .lights import add_lights_parser
     add_lights_parser(sub)
     return p
@@ -266,6 +279,19 @@ def _lights(args) -> int:
     return run_lights(args)
 
 
+def _publish(args) -> int:
+    from .publish import publish
+    res = publish(args.session, calibration=args.calibration, views=args.views)
+    for other in res.other_scenes:
+        print(f"station-capture publish: {res.session / 'camera_pose'} also holds scene {other!r} (kept)",
+              file=sys.stderr)
+    print(json.dumps({"session": str(res.session), "scene": res.scene,
+                      "calibration": None if res.calibration is None else str(res.calibration),
+                      "views_from": None if res.views_from is None else str(res.views_from),
+                      "files": [p.relative_to(res.session).as_posix() for p in res.files]}, indent=1))
+    return 0
+
+
 def _info(args) -> int:
     from .session import open_session
     s = open_session(args.session, camera_pose_dir=args.camera_pose, scene=args.scene)
@@ -293,7 +319,7 @@ def _info(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     return run(_parser(), argv, {"info": _info, "record": _record, "recover": _recover, "finalize": _finalize,
-                                  "import-mkv": _import_mkv, "lights": _lights})
+                                  "import-mkv": _import_mkv, "lights": _lights, "publish": _publish})
 
 
 if __name__ == "__main__":
