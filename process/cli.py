@@ -59,6 +59,9 @@ def _parser() -> argparse.ArgumentParser:
     _scene_args(v)
     v.add_argument("--n-random", type=int, default=50)
     v.add_argument("--seed", type=int, default=42)
+    v.add_argument("--interpolation", choices=["station", "toolkit"], default="station",
+                   help="interpolated cameras halfway between the centres (station) or the published toolkit's "
+                        "mean world→camera translation (toolkit: to compare metrics with its figures)")
     v.add_argument("--out", default=None, help="output root (default: the session)")
     c = sub.add_parser("compress", help="compression benchmark (Section 5): Draco meshes against H.265 depth",
                        description="Bitrate against multi-view SSIM, Chamfer and RMSE of every pipeline point "
@@ -244,7 +247,7 @@ def _run(args):
 def _views(args):
     from .views import make_views
     scene = open_from_args(args)
-    rec = make_views(scene, args.n_random, args.seed, args.out or scene.root)
+    rec = make_views(scene, args.n_random, args.seed, args.out or scene.root, interpolation=args.interpolation)
     print(json.dumps(rec, indent=1, default=str))
     return 0
 

@@ -20,6 +20,13 @@ world→camera translations, which moves them off the line between the two camer
 arc around the point they face; in the synthetic lab through the walls): ours sit halfway
 between the camera centres. It shifts by 0.2 m in the shipped script; the dataset's description
 says ±10 cm, which is our default.
+
+Which interpolated cameras (``interpolation``): ``"station"`` (default) for views that look at
+the scene from between two cameras, the point of a novel-view test; ``"toolkit"`` (the published
+toolkit's rule: Slerp of the rotations, the world→camera translations averaged) only to compare
+a metric on interpolated views with a figure made by the toolkit, e.g. the paper's. The
+toolkit's midpoints depend on the world frame (the mean of −R·c moves with the origin unless
+the two rotations agree), so such a comparison also needs the toolkit's world.
 """
 from __future__ import annotations
 
@@ -35,12 +42,18 @@ from calibrate.camera import look_at
 from .ptcl import PtclConfig, fuse
 from .scene import ProcessError, Scene
 
-__all__ = ["SHIFT_ORDER", "pose_variants", "world_up", "scene_bounds", "write_views", "make_views",
+__all__ = ["SHIFT_ORDER", "INTERPOLATIONS", "pose_variants", "world_up", "scene_bounds", "write_views", "make_views",
            "views_dir", "random_name"]
 
 SHIFT_ORDER = ("up", "down", "left", "right")
 """Order of the shifted poses of each camera: along its own −y, +y, −x, +x axes."""
 _SHIFT_AXIS = {"up": (0.0, -1.0, 0.0), "down": (0.0, 1.0, 0.0), "left": (-1.0, 0.0, 0.0), "right": (1.0, 0.0, 0.0)}
+
+INTERPOLATIONS = {
+    "station": "Slerp of rotation at 0.5; camera centre the midpoint of the two centres",
+    "toolkit": "Slerp of rotation at 0.5; world→camera translation the mean of the two (the published toolkit's)",
+}
+"""The rules for the interpolated cameras (module docstring says when to use which)."""
 
 BOUNDS_PERCENTILES = (1.0, 99.0)
 """The scene's box: these percentiles per world axis of the fused cloud thinned to one point per
@@ -85,19 +98,23 @@ def _pairs(n: int) -> list[tuple[int, int]]:
     return [(k, (k + 1) % n) for k in range(n)]
 
 
-def _interpolated(T: np.ndarray) -> np.ndarray:
+def _interpolated(T: np.ndarray, interpolation: str = "station") -> np.ndarray:
     from scipy.spatial.transform import Rotation, Slerp
+    if interpolation not in INTERPOLATIONS:
+        raise ProcessError(f"--interpolation {interpolation!r}: one of {', '.join(INTERPOLATIONS)}")
     out = []
     for a, b in _pairs(len(T)):
         slerp = Slerp([0.0, 1.0], Rotation.from_matrix(T[[a, b], :3, :3]))
         R = slerp([0.5]).as_matrix()[0]
-        # Halfway between the camera centres. The dataset's script averages the world→camera
-        # translations instead, which for cameras facing a common point swings the midpoint out
-        # along the arc around it: in the synthetic lab 0.8–1.5 m off, two of four behind a wall.
-        centre = 0.5 * (_centre(T[a]) + _centre(T[b]))
         p = np.eye(4)
         p[:3, :3] = R
-        p[:3, 3] = -R @ centre
+        if interpolation == "toolkit":
+            p[:3, 3] = 0.5 * (T[a, :3, 3] + T[b, :3, 3])
+        else:
+            # Halfway between the camera centres. The toolkit's mean translation, for cameras
+            # facing a common point, swings the midpoint out along the arc around it: in the
+            # synthetic lab 0.8–1.5 m off, two of four behind a wall.
+            p[:3, 3] = -R @ (0.5 * (_centre(T[a]) + _centre(T[b])))
         out.append(p)
     return np.array(out).reshape(-1, 4, 4)
 
@@ -124,14 +141,16 @@ def _random(bounds_min: np.ndarray, bounds_max: np.ndarray, centre: np.ndarray, 
 
 
 def pose_variants(world_to_camera: np.ndarray, bounds_min, bounds_max, centre, *, n_random: int = 50,
-                  seed: int = 42, shift_m: float = 0.10) -> dict[str, np.ndarray]:
+                  seed: int = 42, shift_m: float = 0.10, interpolation: str = "station") -> dict[str, np.ndarray]:
     """The four pose sets of an N-camera rig (world→camera 4×4, metres):
 
     - ``original`` (N): the cameras.
     - ``shifted`` (4N): camera-major; each camera moved ``shift_m`` along its own −y (up), +y
       (down), −x (left), +x (right), orientation kept (:data:`SHIFT_ORDER`).
     - ``interpolated`` (N for N ≥ 3; 1 for 2; none for 1): entry k between camera k and k+1
-      (mod N): rotation by Slerp at 0.5, camera centre halfway between theirs.
+      (mod N): rotation by Slerp at 0.5, camera centre halfway between theirs, or with
+      ``interpolation="toolkit"`` the mean of their world→camera translations
+      (:data:`INTERPOLATIONS`).
     - ``random`` (``n_random``): centres uniform in [bounds_min, bounds_max] (numpy
       ``default_rng(seed)``, one x y z draw per camera), each looking at ``centre`` with its x
       axis level (perpendicular to :func:`world_up` of the cameras), so none is rolled.
@@ -144,7 +163,7 @@ def pose_variants(world_to_camera: np.ndarray, bounds_min, bounds_max, centre, *
         raise ProcessError(f"bounds: max {hi.tolist()} below min {lo.tolist()}")
     if n_random < 0:
         raise ProcessError(f"--n-random {n_random}: must be ≥ 0")
-    return {"original": T.copy(), "shifted": _shifted(T, shift_m), "interpolated": _interpolated(T),
+    return {"original": T.copy(), "shifted": _shifted(T, shift_m), "interpolated": _interpolated(T, interpolation),
             "random": _random(lo, hi, c, world_up(T), n_random, seed)}
 
 
@@ -173,7 +192,7 @@ def _save_npy(path: Path, array: np.ndarray) -> None:
 
 def write_views(camera_pose_dir: str | os.PathLike, scene: str, variants: dict[str, np.ndarray], seed: int, *,
                 cameras: Sequence[str], bounds_min, bounds_max, centre, shift_m: float = 0.10,
-                bounds_from: str = "") -> dict:
+                bounds_from: str = "", interpolation: str = "station") -> dict:
     """The four sets as ``cam_views/<scene>/`` files (module docstring) and
     ``<scene>_views.json`` describing them; each file is written under a temporary name and
     renamed. Random sets of other seeds or sizes already listed in the json are kept, so every
@@ -205,7 +224,7 @@ def write_views(camera_pose_dir: str | os.PathLike, scene: str, variants: dict[s
                     "order": "camera-major; per camera up, down, left, right = its own −y, +y, −x, +x",
                     "entries": [f"{c}:{d}" for c in cams for d in SHIFT_ORDER]},
         "interpolated": {"file": names["interpolated"], "count": len(variants["interpolated"]),
-                         "rule": "Slerp of rotation at 0.5; camera centre the midpoint of the two centres",
+                         "interpolation": interpolation, "rule": INTERPOLATIONS[interpolation],
                          "pairs": [[cams[a], cams[b]] for a, b in pairs]},
         "random": earlier + [{
             "file": rand, "count": len(variants["random"]), "seed": seed,
@@ -223,7 +242,7 @@ def write_views(camera_pose_dir: str | os.PathLike, scene: str, variants: dict[s
 
 
 def make_views(scene: Scene, n_random: int, seed: int, out_dir: str | os.PathLike, *, frame: int | None = None,
-               shift_m: float = 0.10) -> dict:
+               shift_m: float = 0.10, interpolation: str = "station") -> dict:
     """The pose variants of ``scene``'s cameras under ``out_dir/camera_pose/cam_views/<scene>/``:
     the box comes from the fused cloud of ``frame`` (default: the first), every camera's valid
     depth, :data:`BOUNDS_PERCENTILES`. Returns the paths, counts and box, for the run's record."""
@@ -234,15 +253,16 @@ def make_views(scene: Scene, n_random: int, seed: int, out_dir: str | os.PathLik
     cloud = fuse(views, PtclConfig(voxel_m=_BOUNDS_VOXEL_M))
     lo, hi, centre = scene_bounds(cloud.points)
     T = np.array([scene.world_to_camera[c] for c in scene.cameras])
-    variants = pose_variants(T, lo, hi, centre, n_random=n_random, seed=seed, shift_m=shift_m)
+    variants = pose_variants(T, lo, hi, centre, n_random=n_random, seed=seed, shift_m=shift_m,
+                             interpolation=interpolation)
     how = (f"frame {n}, {len(views)} cameras, percentiles {BOUNDS_PERCENTILES[0]:g}/{BOUNDS_PERCENTILES[1]:g} "
            f"per axis of the fused cloud at {_BOUNDS_VOXEL_M * 100:g} cm voxels ({len(cloud)} points)")
     camera_pose = Path(out_dir) / "camera_pose"
     doc = write_views(camera_pose, scene.scene, variants, seed, cameras=scene.cameras, bounds_min=lo,
-                      bounds_max=hi, centre=centre, shift_m=shift_m, bounds_from=how)
+                      bounds_max=hi, centre=centre, shift_m=shift_m, bounds_from=how, interpolation=interpolation)
     d = views_dir(camera_pose, scene.scene)
     return {"dir": str(d), "files": [str(d / doc[k]["file"]) for k in ("original", "shifted", "interpolated")]
             + [str(d / random_name(scene.scene, seed, n_random))],
-            "counts": {k: len(v) for k, v in variants.items()}, "seed": seed,
+            "counts": {k: len(v) for k, v in variants.items()}, "seed": seed, "interpolation": interpolation,
             "bounds_min_m": lo.tolist(), "bounds_max_m": hi.tolist(), "centre_m": centre.tolist(),
             "missing_cameras": missing}

@@ -15,7 +15,7 @@ import pytest
 from calibrate.camera import look_at
 from geometry.ply import read_ply
 from process.ptcl import PointCloud, PtclConfig, fuse
-from process.scene import View, open_scene
+from process.scene import ProcessError, View, open_scene
 from process.splat import SplatConfig, make_splat, view_dependence, write_colmap, write_splat_ply, write_transforms_json
 from process.views import make_views, pose_variants, write_views
 
@@ -342,6 +342,28 @@ def test_interpolated_poses_are_halfway():
         assert _angle_deg(m, a) == pytest.approx(_angle_deg(a, b) / 2, abs=1e-9)
         np.testing.assert_allclose(_centre(inter[k]), (_centre(T[k]) + _centre(T[(k + 1) % 4])) / 2, atol=1e-12)
     assert len(pose_variants(T[:2], LO, HI, CENTRE)["interpolated"]) == 1
+
+
+def test_interpolated_midpoint_of_two_known_cameras_both_rules():
+    # Camera a at the origin looking along +z; camera b 2 m along +x, turned 90° about y (world→
+    # camera R_b maps the world's −x onto its z, so it looks back at x = 0 along −x).
+    Ta = np.eye(4)
+    Tb = np.eye(4)
+    Tb[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]
+    Tb[:3, 3] = -Tb[:3, :3] @ [2.0, 0, 0]                 # t_b = (0, 0, 2)
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    R_mid = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # halfway: 45° about y
+    T = np.stack([Ta, Tb])
+    ours = pose_variants(T, LO, HI, CENTRE)["interpolated"]
+    toolkit = pose_variants(T, LO, HI, CENTRE, interpolation="toolkit")["interpolated"]
+    assert ours.shape == toolkit.shape == (1, 4, 4)
+    np.testing.assert_allclose(ours[0, :3, :3], R_mid, atol=1e-12)
+    np.testing.assert_allclose(toolkit[0, :3, :3], R_mid, atol=1e-12)
+    np.testing.assert_allclose(_centre(ours[0]), [1, 0, 0], atol=1e-12)             # between the centres
+    np.testing.assert_allclose(toolkit[0, :3, 3], [0, 0, 1], atol=1e-12)            # (t_a + t_b) / 2
+    np.testing.assert_allclose(_centre(toolkit[0]), [s, 0, -c], atol=1e-12)         # −R_midᵀ (0, 0, 1): off the line
+    with pytest.raises(ProcessError, match="--interpolation 'slerp'"):
+        pose_variants(T, LO, HI, CENTRE, interpolation="slerp")
 
 
 def test_random_poses_look_at_the_centre_level_and_seeded():
