@@ -106,12 +106,15 @@ def main() -> None:
             res = {}
             for cam in scene.cameras:
                 c, d = SiTiAccumulator("colour"), SiTiAccumulator("depth")
+                paper = SiTiAccumulator("depth", holes="counted")
                 for n in scene.frames:
                     for v in views[n]:
                         if v.camera == cam:
                             c.add(v.color)
                             d.add(v.depth_mm)
-                res[cam] = {"colour": c.result().to_dict(), "depth": d.result().to_dict()}
+                            paper.add(v.depth_mm)
+                res[cam] = {"colour": c.result().to_dict(), "depth": d.result().to_dict(),
+                            "depth_holes_counted": paper.result().to_dict()}
             return res
         timed("siti", siti)
 

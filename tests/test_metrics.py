@@ -217,6 +217,34 @@ def test_depth_si_ti_ignore_missing_pixels():
     assert depth_si_ti([holes, moved]).ti == [0.0]      # a uniform 7 mm shift: no variation
 
 
+def test_depth_si_ti_with_holes_counted_as_the_paper_and_ignored_as_ours():
+    # 8 × 10 mm: a step of h between columns 4 and 5, one hole at (4, 1) in a flat A region.
+    A, B, h = 1000.0, 1100.0, 100.0
+    d = np.full((8, 10), A)
+    d[:, 5:] = B
+    d[4, 1] = 0
+    # SI crops one pixel: 6 × 8 = 48 Sobel magnitudes. The step gives 4h in columns 4 and 5 (12
+    # pixels). A lone hole in a flat field of A gives 2A at its 4 edge neighbours, √2·A at its
+    # corners, 0 on itself; column 0 is cropped, which leaves 3 × 2A and 2 × √2·A.
+    counted = [4 * h] * 12 + [2 * A] * 3 + [np.sqrt(2) * A] * 2 + [0.0] * 31
+    # Ours leaves out the 6 cropped pixels whose 3 × 3 support holds the hole: 42 left.
+    ignored = [4 * h] * 12 + [0.0] * 30
+    nxt = d + 10.0
+    nxt[4, 1] = 0
+    nxt[2, 7] = 0                                          # a new hole where B was
+    # TI: every pixel, 78 moved by 10, the old hole 0 − 0, the new hole 0 − B; ours: only the
+    # 78 measured in both, all 10.
+    ti_counted = [10.0] * 78 + [0.0, -B]
+    paper = depth_si_ti([d.astype(np.uint16), nxt.astype(np.uint16)], holes="counted")
+    ours = depth_si_ti([d.astype(np.uint16), nxt.astype(np.uint16)])
+    assert paper.si[0] == pytest.approx(np.std(counted), rel=1e-12)
+    assert ours.si[0] == pytest.approx(np.std(ignored), rel=1e-12)
+    assert paper.ti == pytest.approx([np.std(ti_counted)], rel=1e-12) and ours.ti == [0.0]
+    assert "holes counted" in paper.method and "3×3 support" in ours.method
+    with pytest.raises(ValueError, match="holes 'zero'"):
+        depth_si_ti([d], holes="zero")
+
+
 # ---------------------------------------------------------------------------------------------
 # SSIM / PSNR (pinned variant) and the renderers they look through
 
@@ -611,6 +639,8 @@ def test_cli_siti_of_a_checkerboard_session(make_session, tmp_path, capsys):
     p = 2 / (320 - 2)
     assert doc["si"] == pytest.approx(154.77804876773698, abs=1e-9) and doc["ti"] == 0.0
     assert doc["depth_si"] == pytest.approx(4 * 200 * np.sqrt(p * (1 - p)), rel=1e-12) and doc["depth_ti"] == 0.0
+    # no holes: the paper's way gives the same
+    assert doc["depth_si_holes_counted"] == pytest.approx(4 * 200 * np.sqrt(p * (1 - p)), rel=1e-12)
     assert doc["units"]["depth_si"] == "mm" and (tmp_path / "siti.png").stat().st_size > 0
 
 

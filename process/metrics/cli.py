@@ -105,12 +105,15 @@ def siti_command(args) -> int:
         return _emit(args, kept["doc"], kept["lines"])
     colour = {c: SiTiAccumulator("colour", domain=args.domain) for c in scene.cameras}
     depth = {c: SiTiAccumulator("depth") for c in scene.cameras}
+    depth_holes = {c: SiTiAccumulator("depth", holes="counted") for c in scene.cameras}
     for n in frames:
         views, _ = scene.views(n)
         for v in views:
             colour[v.camera].add(v.color)
             depth[v.camera].add(v.depth_mm)
-    per = {c: {"colour": colour[c].result().to_dict(), "depth": depth[c].result().to_dict()}
+            depth_holes[v.camera].add(v.depth_mm)
+    per = {c: {"colour": colour[c].result().to_dict(), "depth": depth[c].result().to_dict(),
+               "depth_holes_counted": depth_holes[c].result().to_dict()}
            for c in scene.cameras if colour[c].si}
     if not per:
         raise ValueError(f"{scene.root}: no camera has a usable frame among {len(frames)}")
@@ -122,9 +125,13 @@ def siti_command(args) -> int:
            "si": mean("colour", "si_max"), "ti": mean("colour", "ti_max"),
            "si_mean": mean("colour", "si_mean"), "ti_mean": mean("colour", "ti_mean"),
            "depth_si": mean("depth", "si_max"), "depth_ti": mean("depth", "ti_max"),
-           "aggregation": "per camera: max over time (P.910), mean too; session: mean over cameras",
+           "depth_si_holes_counted": mean("depth_holes_counted", "si_max"),
+           "depth_ti_holes_counted": mean("depth_holes_counted", "ti_max"),
+           "aggregation": "per camera: max over time (P.910), mean too; session: mean over cameras; depth_si/ti "
+                          "ignore the depth's holes, depth_*_holes_counted count them (the paper's Table 4)",
            "units": {"si": per[next(iter(per))]["colour"]["unit"], "ti": per[next(iter(per))]["colour"]["unit"],
-                     "depth_si": "mm", "depth_ti": "mm"},
+                     "depth_si": "mm", "depth_ti": "mm", "depth_si_holes_counted": "mm",
+                     "depth_ti_holes_counted": "mm"},
            "cameras": per}
 
     def draw():
@@ -136,7 +143,9 @@ def siti_command(args) -> int:
                                   title=f"TI per frame, {label}", xlabel="frame", ylabel="TI"))
         return panel(imgs, 2)
     return _finish(args, d, doc, [f"{scene.name}: {len(frames)} frames; colour SI {_f(doc['si'])} TI {_f(doc['ti'])} "
-                                  f"({args.domain}); depth SI {_f(doc['depth_si'])} mm, TI {_f(doc['depth_ti'])} mm "
+                                  f"({args.domain}); depth SI {_f(doc['depth_si'])} mm, TI {_f(doc['depth_ti'])} mm, holes "
+                                  f"ignored; {_f(doc['depth_si_holes_counted'])} mm, "
+                                  f"{_f(doc['depth_ti_holes_counted'])} mm counted, as the paper's Table 4 "
                                   "(max over time, mean over cameras)"], draw)
 
 

@@ -10,7 +10,9 @@ A session's row (one number per column, how each is aggregated stated here and i
   it decimates and renders, so it is not run on every frame;
 - ``depth_si`` / ``si`` / ``ti``: per camera the P.910 figure of its clip (max over time), then
   the mean over cameras (each camera is its own video; their max would follow the one camera
-  that happens to see the most edges);
+  that happens to see the most edges). ``depth_si`` ignores the depth's holes (ours);
+  ``depth_si_holes_counted`` beside it counts them, as the paper's Table 4 does
+  (:mod:`process.metrics.siti`): compare that one with published rows;
 - ``vti_mm``: V-TI over the fused clouds of consecutive frames (the session's ``ptcl/<f>.ply``
   where present, else fused from the views), max over pairs.
 
@@ -40,6 +42,7 @@ __all__ = ["session_poses", "load_cam_views", "render_camera", "session_geometry
 
 UNITS = {"frames": "count", "triangle_density_per_cm2": "triangles / cm²", "gcs": "GCS (eq. 1, log10)",
          "gcs_ssim": "GCS of the most decimated mesh with multi-view SSIM ≥ τ", "depth_si": "mm",
+         "depth_si_holes_counted": "mm",
          "si": "PQ code values × 255 (siti-tools)", "ti": "PQ code values × 255 (siti-tools)", "vti_mm": "mm"}
 
 
@@ -112,12 +115,14 @@ def session_row(scene: Scene, *, frames: Sequence[int] | None = None, geometry_r
     gdir = session_geometry_dir(scene, geometry_root)
     colour = {c: SiTiAccumulator("colour") for c in scene.cameras}
     depth = {c: SiTiAccumulator("depth") for c in scene.cameras}
+    depth_holes = {c: SiTiAccumulator("depth", holes="counted") for c in scene.cameras}
     gcs_rows, pairs, prev = [], [], None
     for n in frames:
         views, _ = scene.views(n)
         for v in views:
             colour[v.camera].add(v.color)
             depth[v.camera].add(v.depth_mm)
+            depth_holes[v.camera].add(v.depth_mm)
         mesh_path = gdir / "mesh" / f"{n}.obj"
         if mesh_path.exists():
             m = load_mesh(mesh_path)
@@ -131,8 +136,9 @@ def session_row(scene: Scene, *, frames: Sequence[int] | None = None, geometry_r
     per_cam = {}
     for c in scene.cameras:
         if colour[c].si:
-            col, dep = colour[c].result(), depth[c].result()
-            per_cam[c] = {"si": col.si_max, "ti": col.ti_max, "depth_si": dep.si_max, "depth_ti_mm": dep.ti_max}
+            col, dep, holes = colour[c].result(), depth[c].result(), depth_holes[c].result()
+            per_cam[c] = {"si": col.si_max, "ti": col.ti_max, "depth_si": dep.si_max, "depth_ti_mm": dep.ti_max,
+                          "depth_si_holes_counted": holes.si_max, "depth_ti_holes_counted_mm": holes.ti_max}
 
     def mean_of(key):
         vals = [v[key] for v in per_cam.values() if v[key] is not None and np.isfinite(v[key])]
@@ -144,7 +150,8 @@ def session_row(scene: Scene, *, frames: Sequence[int] | None = None, geometry_r
            "triangle_density_per_cm2": float(np.mean([g.triangle_density_per_cm2 for _, g in gcs_rows])) if gcs_rows else None,
            "gcs": float(np.mean([g.gcs for _, g in gcs_rows])) if gcs_rows else None,
            "gcs_ssim": None, "tau": tau,
-           "depth_si": mean_of("depth_si"), "si": mean_of("si"), "ti": mean_of("ti"),
+           "depth_si": mean_of("depth_si"), "depth_si_holes_counted": mean_of("depth_si_holes_counted"),
+           "si": mean_of("si"), "ti": mean_of("ti"),
            "vti_mm": float(max(vti_vals)) if vti_vals else None,
            "vti_mean_mm": float(np.mean(vti_vals)) if vti_vals else None,
            "per_camera": per_cam, "units": UNITS,

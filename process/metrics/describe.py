@@ -37,13 +37,16 @@ def row_digest(scene: Scene, frames: Sequence[int], geometry_root, params: dict)
 
 
 def table_markdown(rows: Sequence[dict], tau: float) -> str:
-    head = f"| session | frames | triangle density (1/cm²) | GCS | GCS_SSIM≥{tau:g} | depth SI (mm) | V-TI (mm) |"
+    """The rows as the paper's Table 4, with depth SI both ways: holes counted (the paper's, to
+    compare with its rows) and ignored (ours)."""
+    head = (f"| session | frames | triangle density (1/cm²) | GCS | GCS_SSIM≥{tau:g} | depth SI, holes counted (mm) "
+            "| depth SI, holes ignored (mm) | V-TI (mm) |")
 
     def f(x):
         return "—" if x is None else format(x, ".4g")
-    return "\n".join([head, "|---|---|---|---|---|---|---|"] + [
+    return "\n".join([head, "|---|---|---|---|---|---|---|---|"] + [
         f"| {r['session']} | {r['frames']} | {f(r['triangle_density_per_cm2'])} | {f(r['gcs'])} | {f(r['gcs_ssim'])} "
-        f"| {f(r['depth_si'])} | {f(r['vti_mm'])} |" for r in rows])
+        f"| {f(r.get('depth_si_holes_counted'))} | {f(r['depth_si'])} | {f(r['vti_mm'])} |" for r in rows])
 
 
 def describe_into(scenes: Sequence[tuple[Scene, list[int]]], params: dict, make_row: Callable[[Scene, list[int]], dict],

@@ -18,10 +18,17 @@ are comparable with anyone's who used it:
   cropped for SI only; std is the population std (ddof 0).
 
 Depth (``depth_si_ti``) is the same computation on depth in millimetres, without a display
-model (depth is not light), and ignores missing pixels (0): SI over the pixels whose whole
-3 × 3 Sobel support is measured, TI over pixels measured in both frames — otherwise every hole
-edge would count as a jump of several metres and SI would measure the holes. Its unit is mm
-(per Sobel step: the Sobel kernel's gain is 8 × the per-pixel derivative, as in P.910).
+model (depth is not light). Missing pixels (0) are handled one of two ways (``holes``):
+
+- ``"ignored"`` (ours, the default): SI over the pixels whose whole 3 × 3 Sobel support is
+  measured, TI over pixels measured in both frames — otherwise every hole edge counts as a jump
+  of several metres and SI measures the holes, not the scene;
+- ``"counted"`` (the paper's Table 4): the formula on the frame as stored, holes as 0 mm, so
+  hole edges count. Use it to compare with published figures (the paper's scenes 1 600–3 100);
+  on the demo's frames it reads about ten times ours (docs/accuracy.md, "Metrics").
+
+Its unit is mm (per Sobel step: the Sobel kernel's gain is 8 × the per-pixel derivative, as in
+P.910).
 """
 from __future__ import annotations
 
@@ -31,7 +38,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 __all__ = ["SiTi", "SiTiAccumulator", "luma", "to_pq", "si_frame", "ti_frame", "si_ti", "depth_si_ti",
-           "L_MIN_CD_M2", "L_MAX_CD_M2", "GAMMA"]
+           "DEPTH_HOLES", "L_MIN_CD_M2", "L_MAX_CD_M2", "GAMMA"]
 
 L_MIN_CD_M2 = 0.1
 L_MAX_CD_M2 = 300.0
@@ -42,6 +49,11 @@ _PQ_C1 = 0.8359375
 _PQ_C2 = 18.8515625
 _PQ_C3 = 18.6875
 _LUMA = {"bt601": (0.299, 0.587, 0.114), "bt709": (0.2126, 0.7152, 0.0722)}
+DEPTH_HOLES = {
+    "ignored": "SI over pixels whose 3×3 support is measured, TI over pixels measured in both frames",
+    "counted": "holes counted as 0 mm, as the paper's Table 4 (SI and TI over every pixel)",
+}
+"""How depth SI/TI treat missing pixels (module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -130,14 +142,18 @@ class SiTiAccumulator:
     """SI/TI frame by frame, for clips too long to hold: ``add`` each frame, then ``result``.
 
     ``kind="colour"``: BGR uint8 frames (or 2-D luma, 0–255) in ``domain`` "pq" or "luma";
-    ``kind="depth"``: (H, W) depth in mm, 0 = none (module docstring)."""
+    ``kind="depth"``: (H, W) depth in mm, 0 = none, its holes ``"ignored"`` or ``"counted"``
+    (module docstring)."""
 
-    def __init__(self, kind: str = "colour", *, domain: str = "pq", luma_standard: str = "bt601"):
+    def __init__(self, kind: str = "colour", *, domain: str = "pq", luma_standard: str = "bt601",
+                 holes: str = "ignored"):
         if kind not in ("colour", "depth"):
             raise ValueError(f"kind {kind!r}: 'colour' or 'depth'")
         if domain not in ("pq", "luma"):
             raise ValueError(f"domain {domain!r}: 'pq' or 'luma'")
-        self.kind, self.domain, self.luma_standard = kind, domain, luma_standard
+        if holes not in DEPTH_HOLES:
+            raise ValueError(f"holes {holes!r}: one of {', '.join(DEPTH_HOLES)}")
+        self.kind, self.domain, self.luma_standard, self.holes = kind, domain, luma_standard, holes
         self.si: list[float] = []
         self.ti: list[float] = []
         self._prev = None
@@ -148,11 +164,11 @@ class SiTiAccumulator:
             d = np.asarray(frame)
             if d.ndim != 2:
                 raise ValueError(f"depth of shape {d.shape}: (H, W) expected")
-            ok = d > 0
+            ok = d > 0 if self.holes == "ignored" else None
             plane = d.astype(np.float64)
             self.si.append(si_frame(plane, ok))
             if self._prev is not None:
-                self.ti.append(ti_frame(plane, self._prev, ok & self._prev_ok))
+                self.ti.append(ti_frame(plane, self._prev, None if ok is None else ok & self._prev_ok))
             self._prev, self._prev_ok = plane, ok
             return
         y = luma(frame, self.luma_standard)
@@ -164,9 +180,8 @@ class SiTiAccumulator:
 
     def result(self) -> SiTi:
         if self.kind == "depth":
-            return _summary(self.si, self.ti, "mm", "ITU-T P.910 on depth in mm; SI over pixels whose 3×3 support "
-                                                    "is measured, TI over pixels measured in both frames; signed "
-                                                    "difference; ddof 0")
+            return _summary(self.si, self.ti, "mm", f"ITU-T P.910 on depth in mm; {DEPTH_HOLES[self.holes]}; "
+                                                    "signed difference; ddof 0")
         unit = "PQ code values × 255 (siti-tools)" if self.domain == "pq" else "8-bit luma levels"
         method = (f"ITU-T P.910; {self.luma_standard} luma, full range; "
                   + ("BT.1886 (γ 2.4, 0.1–300 cd/m²) → PQ, as siti-tools' default" if self.domain == "pq"
@@ -185,9 +200,10 @@ def si_ti(frames: Iterable[np.ndarray], *, domain: str = "pq", luma_standard: st
     return acc.result()
 
 
-def depth_si_ti(frames_mm: Iterable[np.ndarray]) -> SiTi:
-    """SI and TI of a depth clip: (H, W) depth in mm (uint16; 0 = no measurement)."""
-    acc = SiTiAccumulator("depth")
+def depth_si_ti(frames_mm: Iterable[np.ndarray], *, holes: str = "ignored") -> SiTi:
+    """SI and TI of a depth clip: (H, W) depth in mm (uint16; 0 = no measurement), its holes
+    ``"ignored"`` (ours) or ``"counted"`` (the paper's)."""
+    acc = SiTiAccumulator("depth", holes=holes)
     for frame in frames_mm:
         acc.add(frame)
     return acc.result()
