@@ -21,6 +21,9 @@ import cv2
 import numpy as np
 import pytest
 
+#: The fake pyk4a is a plugin: its ``fake_k4a`` fixture installs it for a test.
+pytest_plugins = ["fake_pyk4a"]
+
 from capture.device import (CameraFrame, CameraInfo, DepthGeometry, FactoryCalibration, FrameSet,
                             Intrinsics, RigInfo, Role, depth_delays_usec)
 from capture.session import SessionWriter, write_camera_pose

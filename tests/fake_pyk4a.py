@@ -16,21 +16,28 @@ the SDK instead of ``k4a_module``:
   standalone device runs on its own. ``get_capture(timeout)`` (ms; 0 polls, −1 waits) returns
   the oldest queued capture, dropping the oldest beyond ``queue_size``, or raises
   ``K4ATimeoutException``. Colour device timestamps are equal across the chain; depth = colour
-  + the device's ``depth_delay_off_color_usec``; system timestamps are on the
-  ``time.perf_counter_ns()`` clock; colour in MJPG is a 1-D uint8 JPEG buffer; ``ir`` is the
+  + the device's ``depth_delay_off_color_usec``; system timestamps are on the bus's clock
+  (:class:`PerfClock`, the real SDK's ``time.perf_counter_ns()``, unless a test injects
+  another, e.g. :class:`ManualClock`, on which frames come without waiting); colour in MJPG is a 1-D uint8 JPEG buffer; ``ir`` is the
   depth camera's (H, W) uint16 active-IR image (:func:`fake_ir_image`), made when first read.
 - Faults per serial (:class:`Fault`): after some captures, time out forever or fail.
 
 Every call that matters is appended to :attr:`FakeK4A.log` as a tuple, e.g.
 ``("start", serial)``, ``("color_control", serial, "EXPOSURE_TIME_ABSOLUTE", "MANUAL", 8000)``,
-so tests can assert order. Install with :func:`install` (it replaces ``sys.modules["pyk4a"]``
-through pytest's ``monkeypatch``).
+so tests can assert order.
+
+It is a pytest plugin (registered in ``tests/conftest.py``): the :func:`fake_k4a` fixture
+installs a fresh bus as ``pyk4a`` for one test — ``bus = fake_k4a(devices, clock=…, **options)``
+— through pytest's ``monkeypatch``. Each bus is its own ``pyk4a`` module object: nothing is
+kept in this module between tests.
 """
 from __future__ import annotations
 
+import functools
 import sys
 import threading
 import time
+import types
 from dataclasses import dataclass, field
 from enum import IntEnum
 from functools import lru_cache
@@ -38,14 +45,46 @@ from typing import Optional, Tuple
 
 import cv2
 import numpy as np
+import pytest
 
 __all__ = [
     "FPS", "ImageFormat", "DepthMode", "ColorResolution", "WiredSyncMode", "ColorControlCommand",
     "ColorControlMode", "Config", "CalibrationType", "Calibration", "PyK4A", "PyK4ACapture",
-    "K4AException", "K4ATimeoutException", "connected_device_count",
+    "K4AException", "K4ATimeoutException",
     # fake-only
-    "FakeK4A", "FakeDevice", "Fault", "install", "STATE", "fake_ir_image", "FAKE_IR_DN_AT_1M",
+    "FakeK4A", "FakeDevice", "Fault", "install", "fake_k4a", "PerfClock", "ManualClock", "fake_ir_image",
+    "FAKE_IR_DN_AT_1M",
 ]
+_PYK4A_API = ("FPS", "ImageFormat", "DepthMode", "ColorResolution", "WiredSyncMode", "ColorControlCommand",
+              "ColorControlMode", "Config", "CalibrationType", "Calibration", "PyK4ACapture", "K4AException",
+              "K4ATimeoutException")
+
+
+class PerfClock:
+    """The SDK's clock: ``time.perf_counter`` seconds, and a real sleep."""
+
+    def now_s(self) -> float:
+        return time.perf_counter()
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+
+class ManualClock:
+    """A clock that moves only when slept on or :meth:`advance`d, so frame timing is exact and
+    nothing waits. For one thread: two sleeping threads would each move it."""
+
+    def __init__(self, start_s: float = 1000.0):
+        self.t_s = float(start_s)
+
+    def now_s(self) -> float:
+        return self.t_s
+
+    def sleep(self, seconds: float) -> None:
+        self.t_s += max(0.0, seconds)
+
+    def advance(self, seconds: float) -> None:
+        self.t_s += seconds
 
 
 # ---- pyk4a/config.py ------------------------------------------------------------------------------
@@ -212,15 +251,16 @@ class FakeK4A:
     """The bus: devices in SDK index order, the chain's clock and the call log."""
 
     def __init__(self, devices, *, queue_size: int = 60, extrinsics_api: bool = True,
-                 latency_usec: int = 2000, timestamp_origin_usec: int = 500_000):
+                 latency_usec: int = 2000, timestamp_origin_usec: int = 500_000, clock=None):
         self.devices: list[FakeDevice] = list(devices)
+        self.clock = clock if clock is not None else PerfClock()
         self.queue_size = int(queue_size)
         self.extrinsics_api = bool(extrinsics_api)
         self.latency_usec = int(latency_usec)
         self.timestamp_origin_usec = int(timestamp_origin_usec)
         self.log: list[tuple] = []
         self.lock = threading.RLock()
-        self.chain_t0: float | None = None      # perf_counter() of the master's start
+        self.chain_t0: float | None = None      # clock.now_s() of the master's start
         for k, d in enumerate(self.devices):
             d.controls = {c: (ColorControlMode.AUTO, 0) for c in ColorControlCommand}
             d.controls[ColorControlCommand.EXPOSURE_TIME_ABSOLUTE] = (ColorControlMode.AUTO, 15625)
@@ -245,26 +285,24 @@ class FakeK4A:
         return [e for e in self.log if e[0] == kind]
 
 
-#: The installed bus (None until :func:`install`).
-STATE: FakeK4A | None = None
-
-
 def install(monkeypatch, devices, **options) -> FakeK4A:
-    """Make ``import pyk4a`` return this module, on a fresh bus of ``devices``."""
-    global STATE
-    STATE = FakeK4A(devices, **options)
-    monkeypatch.setitem(sys.modules, "pyk4a", sys.modules[__name__])
-    return STATE
+    """Make ``import pyk4a`` give a fake on a fresh bus of ``devices`` (options: :class:`FakeK4A`'s)
+    until the test ends; returns the bus."""
+    bus = FakeK4A(devices, **options)
+    module = types.ModuleType("pyk4a", "fake pyk4a 1.5 (tests/fake_pyk4a.py)")
+    for name in _PYK4A_API:
+        setattr(module, name, globals()[name])
+    module.PyK4A = type("PyK4A", (PyK4A,), {"_bus": bus})
+    module.connected_device_count = lambda: len(bus.devices)
+    monkeypatch.setitem(sys.modules, "pyk4a", module)
+    return bus
 
 
-def _state() -> FakeK4A:
-    if STATE is None:
-        raise RuntimeError("fake pyk4a not installed: call fake_pyk4a.install(monkeypatch, devices)")
-    return STATE
-
-
-def connected_device_count() -> int:
-    return len(_state().devices)
+@pytest.fixture
+def fake_k4a(monkeypatch):
+    """``fake_k4a(devices, clock=…, **options)``: the fake pyk4a installed for this test on a
+    fresh bus of ``devices``, which it returns."""
+    return functools.partial(install, monkeypatch)
 
 
 # ---- pyk4a/calibration.py -------------------------------------------------------------------------
@@ -472,6 +510,13 @@ class PyK4ACapture:
 
 class PyK4A:
     TIMEOUT_WAIT_INFINITE = -1
+    _bus: FakeK4A | None = None        # set on the subclass each install makes
+
+    @property
+    def _st(self) -> FakeK4A:
+        if self._bus is None:
+            raise RuntimeError("fake pyk4a not installed: use the fake_k4a fixture")
+        return self._bus
 
     def __init__(self, config: Optional[Config] = None, device_id: int = 0, thread_safe: bool = True):
         self._device_id = device_id
@@ -480,7 +525,7 @@ class PyK4A:
         self._device_handle: Optional[FakeDevice] = None
         self._calibration: Optional[Calibration] = None
         self.is_running = False
-        _state().record("init", device_id, thread_safe)
+        self._st.record("init", device_id, thread_safe)
 
     # -- lifecycle
     def start(self):
@@ -492,12 +537,12 @@ class PyK4A:
     def stop(self):
         self._validate_is_opened()
         d = self._device_handle
-        with _state().lock:
+        with self._st.lock:
             d.running = False
             d.start_time = None
             if d.config is not None and d.config.wired_sync_mode == WiredSyncMode.MASTER:
-                _state().chain_t0 = None
-        _state().record("stop", d.serial)
+                self._st.chain_t0 = None
+        self._st.record("stop", d.serial)
         self._device_close()
         self.is_running = False
 
@@ -508,7 +553,7 @@ class PyK4A:
     def open(self):
         if self.opened:
             raise K4AException("Device already opened")
-        st = _state()
+        st = self._st
         with st.lock:
             if not 0 <= self._device_id < len(st.devices):
                 raise K4AException()
@@ -525,13 +570,13 @@ class PyK4A:
 
     def _device_close(self):
         d = self._device_handle
-        with _state().lock:
+        with self._st.lock:
             d.holder = None
-        _state().record("close", d.serial)
+        self._st.record("close", d.serial)
         self._device_handle = None
 
     def _start_cameras(self):
-        st = _state()
+        st = self._st
         d = self._device_handle
         c = self._config
         period_usec = 1e6 / _FPS_HZ[c.camera_fps]
@@ -550,7 +595,7 @@ class PyK4A:
         with st.lock:
             d.config = c
             d.running = True
-            d.start_time = time.perf_counter()
+            d.start_time = st.clock.now_s()
             d.delivered = 0
             d.next_frame = 0
             if c.wired_sync_mode == WiredSyncMode.MASTER:
@@ -559,23 +604,23 @@ class PyK4A:
 
     # -- captures
     def _clock(self, d: FakeDevice) -> Optional[float]:
-        st = _state()
+        st = self._st
         if d.config.wired_sync_mode == WiredSyncMode.STANDALONE:
             return d.start_time
         return st.chain_t0
 
     def get_capture(self, timeout=TIMEOUT_WAIT_INFINITE) -> PyK4ACapture:
         self._validate_is_opened()
-        st = _state()
+        st = self._st
         d = self._device_handle
         if not d.running:
             raise K4AException()
-        deadline = None if timeout < 0 else time.perf_counter() + timeout / 1000
+        deadline = None if timeout < 0 else st.clock.now_s() + timeout / 1000
         if d.fault is not None and d.delivered >= d.fault.after_captures:
             if d.fault.kind == "error":
                 raise K4AException()
             if deadline is not None:
-                time.sleep(max(0.0, deadline - time.perf_counter()))
+                st.clock.sleep(max(0.0, deadline - st.clock.now_s()))
             raise K4ATimeoutException()
         period_s = 1.0 / _FPS_HZ[d.config.camera_fps]
         while True:
@@ -583,7 +628,7 @@ class PyK4A:
                 if not d.running:
                     raise K4AException()
                 t0 = self._clock(d)
-                now = time.perf_counter()
+                now = st.clock.now_s()
                 if t0 is not None and now >= t0:
                     latest = int((now - t0) / period_s)
                     first = 0 if d.start_time <= t0 else int(np.ceil((d.start_time - t0) / period_s))
@@ -596,14 +641,14 @@ class PyK4A:
                 else:
                     wait = 0.005
             if deadline is not None:
-                remaining = deadline - time.perf_counter()
+                remaining = deadline - st.clock.now_s()
                 if remaining <= 0:
                     raise K4ATimeoutException()
                 wait = min(wait, remaining)
-            time.sleep(max(wait, 0.0005))
+            st.clock.sleep(max(wait, 0.0005))
 
     def _make_capture(self, d: FakeDevice, t0: float, k: int) -> PyK4ACapture:
-        st = _state()
+        st = self._st
         c = d.config
         fps = _FPS_HZ[c.camera_fps]
         color_ts = st.timestamp_origin_usec + round(k * 1e6 / fps)
@@ -625,7 +670,7 @@ class PyK4A:
     def get_imu_sample(self, timeout: int = TIMEOUT_WAIT_INFINITE):
         self._validate_is_opened()
         d = self._device_handle
-        _state().record("get_imu_sample", d.serial)
+        self._st.record("get_imu_sample", d.serial)
         if not d.running:
             raise K4AException()
         return {"temperature": d.temperature_c, "acc_sample": (0.0, 0.0, -9.81), "acc_timestamp": 0,
@@ -647,7 +692,7 @@ class PyK4A:
     def calibration(self) -> Calibration:
         self._validate_is_opened()
         if not self._calibration:
-            cls = Calibration if _state().extrinsics_api else _CalibrationWithoutExtrinsics
+            cls = Calibration if self._st.extrinsics_api else _CalibrationWithoutExtrinsics
             self._calibration = cls(handle=self._device_handle, depth_mode=self._config.depth_mode,
                                     color_resolution=self._config.color_resolution,
                                     thread_safe=self.thread_safe)
@@ -663,7 +708,7 @@ class PyK4A:
         self._validate_is_opened()
         d = self._device_handle
         d.controls[cmd] = (ColorControlMode(mode), int(value))
-        _state().record("color_control", d.serial, cmd.name, ColorControlMode(mode).name, int(value))
+        self._st.record("color_control", d.serial, cmd.name, ColorControlMode(mode).name, int(value))
 
     @property
     def gain(self) -> int:

@@ -27,9 +27,9 @@ def chain(n_subordinates: int = 3, master_index: int = 1):
 
 
 @pytest.fixture
-def k4a(monkeypatch):
+def k4a(fake_k4a):
     """The fake pyk4a on a correctly cabled chain of four (master at SDK index 1)."""
-    return fk.install(monkeypatch, chain())
+    return fake_k4a(chain())
 
 
 def settings(**kw) -> KinectConfig:
@@ -112,8 +112,8 @@ def test_factory_calibration_in_opencv_form_and_metres(k4a):
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
 
 
-def test_without_get_extrinsic_parameters_the_point_mapping_gives_the_same_pose(monkeypatch):
-    k4a = fk.install(monkeypatch, chain(), extrinsics_api=False)
+def test_without_get_extrinsic_parameters_the_point_mapping_gives_the_same_pose(fake_k4a):
+    k4a = fake_k4a(chain(), extrinsics_api=False)
     with make_rig(k4a) as rig:
         T = rig.info.cameras[0].factory.depth_to_color
     d = k4a.device(MASTER)
@@ -169,29 +169,29 @@ def assert_nothing_started_and_all_closed(k4a):
     assert all(d.holder is None for d in k4a.devices)
 
 
-def test_master_without_sync_out_is_refused_naming_it(monkeypatch):
+def test_master_without_sync_out_is_refused_naming_it(fake_k4a):
     devices = chain()
     next(d for d in devices if d.serial == MASTER).sync_out = False
-    k4a = fk.install(monkeypatch, devices)
+    k4a = fake_k4a(devices)
     with pytest.raises(DeviceError, match=f"master Kinect {MASTER} has nothing in Sync Out") as e:
         make_rig(k4a).open()
     assert "\n" not in str(e.value)
     assert_nothing_started_and_all_closed(k4a)
 
 
-def test_master_with_sync_in_is_refused(monkeypatch):
+def test_master_with_sync_in_is_refused(fake_k4a):
     devices = chain()
     next(d for d in devices if d.serial == MASTER).sync_in = True
-    k4a = fk.install(monkeypatch, devices)
+    k4a = fake_k4a(devices)
     with pytest.raises(DeviceError, match=f"master Kinect {MASTER} has a cable in Sync In"):
         make_rig(k4a).open()
     assert_nothing_started_and_all_closed(k4a)
 
 
-def test_subordinate_without_sync_in_is_refused_naming_it(monkeypatch):
+def test_subordinate_without_sync_in_is_refused_naming_it(fake_k4a):
     devices = chain()
     next(d for d in devices if d.serial == SUBS[1]).sync_in = False
-    k4a = fk.install(monkeypatch, devices)
+    k4a = fake_k4a(devices)
     with pytest.raises(DeviceError, match=f"subordinate Kinect {SUBS[1]} has nothing in Sync In") as e:
         make_rig(k4a).open()
     assert MASTER not in str(e.value) and SUBS[0] not in str(e.value)
@@ -223,8 +223,8 @@ def test_configured_serials_set_the_camera_order(k4a):
     assert k4a.device(SUBS[1]).config is None                 # the unlisted device is left alone
 
 
-def test_single_device_runs_standalone_without_sync_cables(monkeypatch):
-    k4a = fk.install(monkeypatch, [fk.FakeDevice(MASTER)])
+def test_single_device_runs_standalone_without_sync_cables(fake_k4a):
+    k4a = fake_k4a([fk.FakeDevice(MASTER)])
     with make_rig(k4a, master_serial=None) as rig:
         assert rig.info.cameras[0].role is Role.STANDALONE
         assert rig.info.cameras[0].depth_delay_off_color_usec == 0
@@ -236,6 +236,24 @@ def test_single_device_runs_standalone_without_sync_cables(monkeypatch):
 def test_discover_lists_index_and_serial_and_releases_the_devices(k4a):
     assert discover() == [(0, SUBS[0]), (1, MASTER), (2, SUBS[1]), (3, SUBS[2])]
     assert all(d.holder is None for d in k4a.devices)
+
+
+def test_frames_on_an_injected_clock_come_at_the_frame_rate_without_waiting(fake_k4a):
+    clock = fk.ManualClock(start_s=50.0)
+    bus = fake_k4a([fk.FakeDevice(MASTER)], clock=clock, latency_usec=2000, timestamp_origin_usec=500_000)
+    import pyk4a
+    dev = pyk4a.PyK4A(pyk4a.Config(camera_fps=pyk4a.FPS.FPS_30, wired_sync_mode=pyk4a.WiredSyncMode.STANDALONE))
+    dev.start()
+    caps = [dev.get_capture() for _ in range(3)]
+    # frame k at k/30 s after the start: device time from the origin, system time + the latency
+    assert [c.color_timestamp_usec for c in caps] == [500_000 + round(k * 1e6 / 30) for k in range(3)]
+    assert [c.color_system_timestamp_nsec for c in caps] == [int(50.0 * 1e9) + round(k * 1e9 / 30) + 2_000_000
+                                                             for k in range(3)]
+    assert clock.now_s() == pytest.approx(50.0 + 2 / 30, abs=1e-3)   # slept on the clock until frame 2, no further
+    clock.advance(1.0)                                      # 30 frames later: the queue keeps the newest 60
+    assert dev.get_capture().color_timestamp_usec == 500_000 + round(3 * 1e6 / 30)
+    dev.stop()
+    assert bus.events("start") == [("start", MASTER)] and bus.events("stop") == [("stop", MASTER)]
 
 
 def test_pyk4a_missing_says_what_to_install(monkeypatch):
@@ -282,10 +300,10 @@ def test_iteration_yields_complete_framesets_of_four_cameras(k4a):
     assert all(d.holder is None and not d.running for d in k4a.devices)
 
 
-def test_a_device_that_times_out_is_reported_missing_and_the_others_keep_going(monkeypatch):
+def test_a_device_that_times_out_is_reported_missing_and_the_others_keep_going(fake_k4a):
     devices = chain()
     next(d for d in devices if d.serial == SUBS[1]).fault = fk.Fault("timeout", after_captures=4)
-    k4a = fk.install(monkeypatch, devices)
+    k4a = fake_k4a(devices)
     rig = make_rig(k4a, capture_timeout_s=0.2, fps=15)   # 15 fps: more slack on a busy machine
     got = []
     deadline = time.monotonic() + 8.0
@@ -368,10 +386,10 @@ def test_without_ir_frames_carry_none_and_ir_can_be_asked_before_iterating(k4a):
         assert fs.frames and all(f.ir is not None for f in fs.frames.values())
 
 
-def test_a_capture_without_ir_is_still_a_usable_frame(monkeypatch, caplog):
+def test_a_capture_without_ir_is_still_a_usable_frame(fake_k4a, caplog):
     devices = chain()
     devices[0].ir = False
-    k4a = fk.install(monkeypatch, devices)
+    k4a = fake_k4a(devices)
     with make_rig(k4a, ir=True) as rig:
         name = next(c.name for c in rig.info.cameras if c.serial == devices[0].serial)
         # a busy machine may start the chain with an incomplete frameset
