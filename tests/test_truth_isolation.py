@@ -8,7 +8,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-STATION_PACKAGES = ("capture", "calibrate", "align", "process", "gui")
+STATION_PACKAGES = ("capture", "calibrate", "align", "process", "gui", "geometry")
 
 
 def test_no_station_package_names_ground_truth():
