@@ -73,11 +73,6 @@ class Mesh:
         v = self.vertices @ T[:3, :3].T + T[:3, 3]
         return Mesh(v, self.triangles, self.vertex_colors, self.uvs, self.material, self.textures, self.path)
 
-    def triangle_areas(self) -> np.ndarray:
-        """(T,) areas in squared mesh units."""
-        a, b, c = (self.vertices[self.triangles[:, i]] for i in range(3))
-        return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-
 
 def obj_uvs(image_uv: np.ndarray) -> np.ndarray:
     """Image-convention texture coordinates (v down, float32) as OBJ's (v up), in float64 so
