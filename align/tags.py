@@ -97,7 +97,7 @@ def tag_object_points(size_m: float) -> np.ndarray:
     ``cv2.aruco`` DICT_APRILTAG_36h11 images (4.x, and the 5.1 installed here) are those turned
     by 180° (cf. opencv/opencv#28823), so on them, and on the sim's tags, which are those images,
     the order reads top-right, top-left, bottom-left, bottom-right. Checked on renders and on the
-    pupil_labs photos of an upright tag (tests/test_align_tags.py)."""
+    pupil_labs photos of an upright tag (tests/align/test_align_tags.py)."""
     h = size_m / 2
     return np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)
 

@@ -3,7 +3,7 @@
 ``capture/register.py`` as of commit caa7eec (2026-12-18; only the relative import made
 absolute): ``bench/bench_finalize.py`` runs ``capture.finalize`` with this module's
 ``register_depth`` and ``undistort_color`` in place of the current ones, on the same frames in
-the same run, and ``tests/test_register.py`` checks the current registration equals it byte
+the same run, and ``tests/capture/test_register.py`` checks the current registration equals it byte
 for byte. Do not edit it: it is the reference the speed-up is measured and checked against.
 """
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py length [SEEDS]
         take length (views per camera) against each error, IR + planes and planes alone, on
-        the independent generator of tests/test_calib_depth.py (seeds the tests do not use)
+        the independent generator of tests/calibrate/test_calib_depth.py (seeds the tests do not use)
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py rig|rig-planes SESSION CAL_DIR
         station-calibrate rig on a sim session (rig-planes: its IR frames hidden)
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py direct SESSION [truth|factory]
@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, "tests")
+sys.path.insert(0, "tests/calibrate")
 import _common  # noqa: F401  (puts the repository on sys.path)
 import numpy as np
 

@@ -4,7 +4,7 @@
         [--seeds 3] [--noise-px 0.3] [--json FILE]
 
 For the synthetic Kinect colour lens (8-term rational) and a plain k1k2 lens (1080p, the
-views of tests/test_calib_intrinsics.py: 17×11 corners, tilts 25–50°), every view count runs
+views of tests/calibrate/test_calib_intrinsics.py: 17×11 corners, tilts 25–50°), every view count runs
 ``calibrate_intrinsics`` once per distortion model forced (``IntrinsicsConfig(models=(m,))``)
 and once with automatic selection (all four candidates). Per cell: worst fx/fy error (%) and
 worst cx/cy error (px) against the true lens over the seeds, median wall time, and median RMS.
@@ -35,7 +35,7 @@ import numpy as np
 
 from _common import ROOT, emit, machine
 
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "calibrate"))
 from test_calib_intrinsics import LENSES, _views, independent_views  # noqa: E402
 
 import calibrate.intrinsics as intrinsics  # noqa: E402

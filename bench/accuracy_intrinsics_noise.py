@@ -4,7 +4,7 @@
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/accuracy_intrinsics_noise.py [--noise-px 0.1,0.3,0.5]
         [--seeds 5] [--views 20] [--json FILE]
 
-The views are those of tests/test_calib_intrinsics.py (1080p, 17×11 corners, tilts 25–50°;
+The views are those of tests/calibrate/test_calib_intrinsics.py (1080p, 17×11 corners, tilts 25–50°;
 ``_views(lens, n, noise, seed)``) for the synthetic Kinect colour lens (8-term rational) and a
 plain k1k2 lens; ``calibrate_intrinsics`` runs with every default (model chosen among all
 four). Per cell, over seeds 0…seeds−1: worst fx/fy error (%), worst cx/cy error (px) against
@@ -23,7 +23,7 @@ import cv2
 
 from _common import ROOT, emit, machine
 
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "calibrate"))
 from test_calib_intrinsics import LENSES, _views  # noqa: E402
 
 from calibrate.intrinsics import calibrate_intrinsics  # noqa: E402

@@ -10,7 +10,7 @@ The recording (default ``../shared/data/real/azure_kinect/recording.mkv``) is im
 MKV attachment, converted with the SDK's mode rules) into a temporary session, and its first
 capture's registered depth is compared with its undistorted colour.
 
-Measure (the one ``tests/test_mkv.py::test_import_real_recording`` asserts on): depth edges are
+Measure (the one ``tests/capture/test_mkv.py::test_import_real_recording`` asserts on): depth edges are
 both sides of every discontinuity of the registered depth (holes up to a few pixels first
 filled with the farther depth around them; a 4-neighbour differing by > max(100 mm, 5 %));
 colour edges are Canny (10/30) on the grey undistorted colour blurred with σ 2 px; the figure is

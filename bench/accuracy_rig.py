@@ -7,7 +7,7 @@ pairwise-only pose tree (figures for docs/accuracy.md); and the held-out rig of
         [--scale 1.0] [--supersample 2] [--render-only]
 """
 import sys, time, json, os, itertools, statistics
-sys.path.insert(0, "tests")
+sys.path.insert(0, "tests/calibrate")
 import numpy as np
 from test_calib_rig import _scenario, BOARD_POINTS
 import calibrate.rig as rig

@@ -13,7 +13,7 @@ bytes for the same pixels.
 
 Output: signature, IHDR, one IDAT, IEND; 8-bit RGB (colour type 2) from a BGR ``uint8``
 (H, W, 3) image as OpenCV holds it, or 16-bit greyscale (colour type 0) from ``uint16``
-(H, W). Any PNG decoder reads them back bit-exactly (tests/test_png.py).
+(H, W). Any PNG decoder reads them back bit-exactly (tests/capture/test_png.py).
 """
 from __future__ import annotations
 

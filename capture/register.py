@@ -9,7 +9,7 @@ computing them costs more than applying them.
 Registration rasterises with a numba kernel where numba is installed and with NumPy otherwise
 (8–9× and about 3× faster than the first version on the demo's 1080p capture,
 docs/benchmarks.md "Finalize"); both give the same bytes as the first version, kept as
-``bench/_baseline_register.py``, which ``tests/test_register.py`` checks on every path.
+``bench/_baseline_register.py``, which ``tests/capture/test_register.py`` checks on every path.
 """
 from __future__ import annotations
 
@@ -120,7 +120,7 @@ def register_depth(depth_mm: np.ndarray, factory: FactoryCalibration, K_color_ne
     ndarray of shape (height, width), uint16 millimetres (z in the colour camera), 0 = none.
 
     The result is byte-identical to the first version's (kept as
-    ``bench/_baseline_register.py``, checked by ``tests/test_register.py``): every number is
+    ``bench/_baseline_register.py``, checked by ``tests/capture/test_register.py``): every number is
     computed by the same float64/float32 operations in the same order. Only the order of work
     differs: a compiled loop over the cells (numba), or, without numba, the candidate pixels
     enumerated per triangle box shape instead of by masking every triangle sixteen times and

@@ -1,4 +1,4 @@
-"""Synthetic board observations with ground truth, for calibration tests (no rendering).
+"""Synthetic board observations with ground truth, for calibration tests and benches (no rendering).
 
 :func:`board_poses` places a board in front of a camera (spread over the image, tilted) and
 :func:`synthetic_views` projects its corners through the lens (``calibrate.camera.project``)

@@ -17,7 +17,7 @@ from align.similarity import AlignError, Similarity, collinearity, ransac_tags, 
 from calibrate.camera import look_at, transform_points
 from sim.truth import alignment_errors, truth_calibration
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+SHARED = Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
 
 
 def _random_similarity(seed: int, scale: float | None = None) -> Similarity:

@@ -16,7 +16,7 @@ from align.cli import main
 from align.tags import (APRILTAG_PIXEL_OFFSET_PX, DetectorConfig, TagDetection, detect_tags, opencv_corners,
                         tag_object_points, tag_pose)
 
-APRILTAG = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "apriltag"
+APRILTAG = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "apriltag"
 APRILROBOTICS = APRILTAG / "aprilrobotics"
 PUPIL = APRILTAG / "pupil_labs"
 needs_aprilrobotics = pytest.mark.skipif(not APRILROBOTICS.is_dir(), reason=f"{APRILROBOTICS} is absent")

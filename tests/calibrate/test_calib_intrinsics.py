@@ -11,13 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
-from calib_synth import board_poses, synthetic_views
 from calibrate.intrinsics import (IntrinsicsConfig, IntrinsicsResult, View, add_intrinsics_parser,
                                   calibrate_intrinsics, intrinsics_command, views_from_images)
 from calibrate.targets import add_board_parser, board_command, detect, parse_board, render_board
+from sim.board_observations import board_poses, synthetic_views
 from sim.kinect import NOMINAL_COLOR
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
 needs_chess = pytest.mark.skipif(not (REAL / "opencv_chess").is_dir(),
                                  reason="../shared/data/real/opencv_chess (OpenCV sample images) is absent")
 needs_charuco = pytest.mark.skipif(not (REAL / "charuco").is_dir(),

@@ -13,7 +13,7 @@ from capture.mkv import MkvCapture, import_mkv, kinect_calibration, read_mkv
 from capture.register import register_depth
 from capture.session import open_session
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "azure_kinect"
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "azure_kinect"
 needs_real = pytest.mark.skipif(not (REAL / "recording.mkv").is_file(),
                                 reason="../shared/data/real/azure_kinect is absent")
 

@@ -23,8 +23,8 @@ from capture.device import FactoryCalibration, Intrinsics
 import capture.register as register
 from capture.register import depth_rays, load_depth_rays, register_depth, save_depth_rays
 
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "azure_kinect"
+BENCH = Path(__file__).resolve().parents[2] / "bench"
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "azure_kinect"
 
 
 @pytest.fixture(params=["numpy", "numba"])

@@ -12,7 +12,7 @@ from geometry.mesh import Mesh, Texture, image_uvs, obj_uvs
 from geometry.obj import read_obj, write_obj
 from geometry.raycast import MeshRenderer
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 OURS = {"align", "calibrate", "capture", "gui", "process", "sim", "bench", "tests"}
 
 

@@ -36,7 +36,7 @@ from sim.replay import Drop, ReplayRig, TimestampJump
 from sim.scene import CHARUCO_SPEC
 from sim.truth import calibration_errors, truth_calibration
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -359,7 +359,7 @@ def test_multiview_ssim_of_a_mesh_against_itself_and_a_transfer():
     assert all(s.ssim_mean == pytest.approx(1.0, abs=1e-6) for s in same.values())
 
 
-SHARED = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+SHARED = __import__("pathlib").Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
 
 
 @pytest.mark.skipif(not (SHARED / "textured_mesh").exists(), reason="../shared is absent")
