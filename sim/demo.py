@@ -176,9 +176,9 @@ def align_rig(out: Path, capture: Path, calibration: Path) -> Path:
 def process_capture(out: Path, capture: Path, aligned: Path, frames: str) -> Path:
     """Every representation of the captured frames in the aligned world, and the point cloud
     and mesh of the first frame against the scene's true geometry."""
+    from geometry.ply import read_ply
     from process.cli import main as process_main
     from process.metrics import compare, load_mesh, mesh_from_arrays
-    from geometry.ply import read_ply
     from process.run import output_paths
     from process.scene import open_scene
     from .truth import truth_mesh
