@@ -33,13 +33,11 @@ from collections import Counter
 import cv2
 import numpy as np
 
-from _common import ROOT, emit, machine
-
-sys.path.insert(0, str(ROOT / "tests" / "calibrate"))
-from test_calib_intrinsics import LENSES, _views, independent_views  # noqa: E402
+from _common import emit, machine  # also puts the repository on sys.path
 
 import calibrate.intrinsics as intrinsics  # noqa: E402
 from calibrate.intrinsics import MODELS, IntrinsicsConfig, calibrate_intrinsics  # noqa: E402
+from sim.board_observations import LENSES, independent_views, lens_views  # noqa: E402
 
 AUTO = "auto"
 
@@ -61,7 +59,7 @@ intrinsics._holdout = _timed_holdout
 
 def run(lens: str, n_views: int, seed: int, noise_px: float, model: str) -> dict:
     K, _, size = LENSES[lens]
-    views = _views(LENSES[lens], n=n_views, noise=noise_px, seed=seed)
+    views = lens_views(LENSES[lens], n=n_views, noise=noise_px, seed=seed)
     cfg = IntrinsicsConfig() if model == AUTO else IntrinsicsConfig(models=(model,))
     _holdout_s[0] = 0.0
     t = time.perf_counter()

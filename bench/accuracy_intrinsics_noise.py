@@ -5,7 +5,7 @@
         [--seeds 5] [--views 20] [--json FILE]
 
 The views are those of tests/calibrate/test_calib_intrinsics.py (1080p, 17×11 corners, tilts 25–50°;
-``_views(lens, n, noise, seed)``) for the synthetic Kinect colour lens (8-term rational) and a
+``lens_views(lens, n, noise, seed)``) for the synthetic Kinect colour lens (8-term rational) and a
 plain k1k2 lens; ``calibrate_intrinsics`` runs with every default (model chosen among all
 four). Per cell, over seeds 0…seeds−1: worst fx/fy error (%), worst cx/cy error (px) against
 the true lens, the models chosen, and the worst error in units of the result's own σ
@@ -21,18 +21,16 @@ from collections import Counter
 
 import cv2
 
-from _common import ROOT, emit, machine
-
-sys.path.insert(0, str(ROOT / "tests" / "calibrate"))
-from test_calib_intrinsics import LENSES, _views  # noqa: E402
+from _common import emit, machine  # also puts the repository on sys.path
 
 from calibrate.intrinsics import calibrate_intrinsics  # noqa: E402
+from sim.board_observations import LENSES, lens_views  # noqa: E402
 
 
 def run(lens: str, n_views: int, noise_px: float, seed: int) -> dict:
     K, _, size = LENSES[lens]
     t = time.perf_counter()
-    r = calibrate_intrinsics(_views(LENSES[lens], n=n_views, noise=noise_px, seed=seed), size)
+    r = calibrate_intrinsics(lens_views(LENSES[lens], n=n_views, noise=noise_px, seed=seed), size)
     err = {"fx": r.K[0, 0] / K[0, 0] - 1, "fy": r.K[1, 1] / K[1, 1] - 1,
            "cx": r.K[0, 2] - K[0, 2], "cy": r.K[1, 2] - K[1, 2]}
     sig = {p: r.sigma(p) for p in err}

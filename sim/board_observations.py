@@ -3,20 +3,26 @@
 :func:`board_poses` places a board in front of a camera (spread over the image, tilted) and
 :func:`synthetic_views` projects its corners through the lens (``calibrate.camera.project``)
 and adds Gaussian pixel noise. Poses are camera_from_board 4×4 in metres; the board frame is
-``calibrate.targets``'.
+``calibrate.targets``'. :data:`LENSES` and :func:`lens_views` are the intrinsics tests' and
+benches' standard lenses and views; :func:`independent_views` makes views with OpenCV's own
+projection, to check ours against something that shares none of its code.
 """
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from calibrate.camera import distort, project, transform_points
 from calibrate.intrinsics import View
-from calibrate.targets import Board
+from calibrate.targets import Board, parse_board
 
-__all__ = ["board_poses", "synthetic_views", "max_monotonic_radius"]
+from .kinect import NOMINAL_COLOR
+
+__all__ = ["board_poses", "synthetic_views", "max_monotonic_radius", "LENSES", "KINECT", "PLAIN", "BOARD",
+           "lens_views", "independent_views"]
 
 
 def max_monotonic_radius(dist, r_max: float = 3.0, samples: int = 3000) -> float:
@@ -108,3 +114,51 @@ def synthetic_views(K: np.ndarray, dist, board: Board, poses: Sequence[np.ndarra
         uv = uv + rng.normal(0, noise_px, uv.shape) if noise_px > 0 else uv
         views.append(View(f"{prefix}{i:03d}", obj, uv))
     return views
+
+
+# Ground-truth lenses: the Kinect colour camera (8-term rational) and a plain k1k2 lens, both 1080p.
+KINECT = (NOMINAL_COLOR.K, NOMINAL_COLOR.dist, NOMINAL_COLOR.size)
+PLAIN = (np.array([[915.0, 0, 961.3], [0, 916.0, 538.7], [0, 0, 1]]), np.array([-0.12, 0.05, 0, 0, 0]),
+         (1920, 1080))
+LENSES = {"kinect": KINECT, "plain": PLAIN}
+BOARD = parse_board("checker:17x11:0.02")          # 187 corners, like an 18 × 12-square ChArUco
+
+
+def lens_views(lens, n=20, noise=0.1, seed=0, board=BOARD, **pose_kw) -> list[View]:
+    """``n`` noisy views of ``board`` through ``lens`` = (K, dist, size), seeded: the
+    intrinsics tests' and benches' standard observations (poses by :func:`board_poses`)."""
+    K, d, size = lens
+    rng = np.random.default_rng(seed)
+    kw = {"fill": 0.6, "tilt_deg": (25, 50), **pose_kw}
+    poses = board_poses(K, d, size, board, n, rng=rng, **kw)
+    return synthetic_views(K, d, board, poses, noise_px=noise, rng=rng)
+
+
+def independent_views(seed: int, n_views: int, *, spread_deg: float = 3.0, noise_px: float = 0.3,
+                      size=(1280, 720)):
+    """An independent generator (OpenCV's ``projectPoints``, not ``calibrate.camera``): a random
+    k1k2 lens whose principal point lies about 1 % of the image off centre and whose pixels are
+    about 0.2 % off square, and ``n_views`` views of a 9×6, 30 mm grid whose tilts (15–30°) vary
+    by only about ``spread_deg`` — nearly parallel boards. Returns (K, dist, views, size)."""
+    rng = np.random.default_rng(seed)
+    w, h = size
+    f = rng.uniform(700, 1100)
+    K = np.array([[f * (1 + rng.normal(0, 0.002)), 0, (w - 1) / 2 + rng.normal(0, 0.01 * w)],
+                  [0, f, (h - 1) / 2 + rng.normal(0, 0.01 * h)], [0, 0, 1]])
+    dist = np.array([rng.uniform(-0.2, 0.05), rng.uniform(-0.05, 0.1), 0, 0, 0])
+    gx, gy = np.meshgrid(np.arange(9), np.arange(6))
+    obj = np.c_[gx.ravel(), gy.ravel(), np.zeros(54)] * 0.03
+    axis0, tilt0 = rng.uniform(0, 2 * np.pi), rng.uniform(15, 30)
+    views = []
+    while len(views) < n_views:
+        axis = axis0 + np.radians(3 * rng.uniform(-spread_deg, spread_deg))
+        tilt = np.radians(tilt0 + rng.uniform(-spread_deg, spread_deg) / 2)
+        R = (Rotation.from_rotvec(tilt * np.array([np.cos(axis), np.sin(axis), 0]))
+             * Rotation.from_rotvec([0, 0, rng.uniform(-0.3, 0.3)])).as_matrix()
+        z = f * 0.24 / (0.45 * w) * rng.uniform(0.8, 1.2)          # the 24 cm grid spans ~45 % of the width
+        centre = rng.uniform(0.25, 0.75, 2) * [w, h]
+        t = np.r_[(centre - K[:2, 2]) / f * z, z] - R @ obj.mean(axis=0)
+        uv = cv2.projectPoints(obj, cv2.Rodrigues(R)[0], t, K, dist)[0].reshape(-1, 2)
+        if np.all((uv >= 3) & (uv <= [w - 4, h - 4])):
+            views.append(View(f"v{len(views)}", obj, uv + rng.normal(0, noise_px, uv.shape)))
+    return K, dist, views, size

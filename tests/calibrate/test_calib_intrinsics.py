@@ -14,7 +14,7 @@ import pytest
 from calibrate.intrinsics import (IntrinsicsConfig, IntrinsicsResult, View, add_intrinsics_parser,
                                   calibrate_intrinsics, intrinsics_command, views_from_images)
 from calibrate.targets import add_board_parser, board_command, detect, parse_board, render_board
-from sim.board_observations import board_poses, synthetic_views
+from sim.board_observations import BOARD, KINECT, LENSES, PLAIN, independent_views, lens_views
 from sim.kinect import NOMINAL_COLOR
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
@@ -23,54 +23,6 @@ needs_chess = pytest.mark.skipif(not (REAL / "opencv_chess").is_dir(),
 needs_charuco = pytest.mark.skipif(not (REAL / "charuco").is_dir(),
                                    reason="../shared/data/real/charuco (OpenCV tutorial images) is absent")
 CHARUCO = "charuco:5x7:0.04:0.02:DICT_6X6_250"
-
-# Ground-truth lenses: the Kinect colour camera (8-term rational) and a plain k1k2 lens, both 1080p.
-KINECT = (NOMINAL_COLOR.K, NOMINAL_COLOR.dist, NOMINAL_COLOR.size)
-PLAIN = (np.array([[915.0, 0, 961.3], [0, 916.0, 538.7], [0, 0, 1]]), np.array([-0.12, 0.05, 0, 0, 0]),
-         (1920, 1080))
-LENSES = {"kinect": KINECT, "plain": PLAIN}
-BOARD = parse_board("checker:17x11:0.02")          # 187 corners, like an 18 × 12-square ChArUco
-
-
-def _views(lens, n=20, noise=0.1, seed=0, board=BOARD, **pose_kw):
-    K, d, size = lens
-    rng = np.random.default_rng(seed)
-    kw = {"fill": 0.6, "tilt_deg": (25, 50), **pose_kw}
-    poses = board_poses(K, d, size, board, n, rng=rng, **kw)
-    return synthetic_views(K, d, board, poses, noise_px=noise, rng=rng)
-
-
-def independent_views(seed: int, n_views: int, *, spread_deg: float = 3.0, noise_px: float = 0.3,
-                      size=(1280, 720)):
-    """An independent generator (OpenCV's ``projectPoints``, not ``calibrate.camera``): a random
-    k1k2 lens whose principal point lies about 1 % of the image off centre and whose pixels are
-    about 0.2 % off square, and ``n_views`` views of a 9×6, 30 mm grid whose tilts (15–30°) vary
-    by only about ``spread_deg`` — nearly parallel boards. Returns (K, dist, views, size)."""
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(seed)
-    w, h = size
-    f = rng.uniform(700, 1100)
-    K = np.array([[f * (1 + rng.normal(0, 0.002)), 0, (w - 1) / 2 + rng.normal(0, 0.01 * w)],
-                  [0, f, (h - 1) / 2 + rng.normal(0, 0.01 * h)], [0, 0, 1]])
-    dist = np.array([rng.uniform(-0.2, 0.05), rng.uniform(-0.05, 0.1), 0, 0, 0])
-    gx, gy = np.meshgrid(np.arange(9), np.arange(6))
-    obj = np.c_[gx.ravel(), gy.ravel(), np.zeros(54)] * 0.03
-    axis0, tilt0 = rng.uniform(0, 2 * np.pi), rng.uniform(15, 30)
-    views = []
-    while len(views) < n_views:
-        axis = axis0 + np.radians(3 * rng.uniform(-spread_deg, spread_deg))
-        tilt = np.radians(tilt0 + rng.uniform(-spread_deg, spread_deg) / 2)
-        R = (Rotation.from_rotvec(tilt * np.array([np.cos(axis), np.sin(axis), 0]))
-             * Rotation.from_rotvec([0, 0, rng.uniform(-0.3, 0.3)])).as_matrix()
-        z = f * 0.24 / (0.45 * w) * rng.uniform(0.8, 1.2)          # the 24 cm grid spans ~45 % of the width
-        centre = rng.uniform(0.25, 0.75, 2) * [w, h]
-        t = np.r_[(centre - K[:2, 2]) / f * z, z] - R @ obj.mean(axis=0)
-        uv = cv2.projectPoints(obj, cv2.Rodrigues(R)[0], t, K, dist)[0].reshape(-1, 2)
-        if np.all((uv >= 3) & (uv <= [w - 4, h - 4])):
-            views.append(View(f"v{len(views)}", obj, uv + rng.normal(0, noise_px, uv.shape)))
-    return K, dist, views, size
-
 
 def _errors(result, K):
     """Relative focal errors (fraction) and principal-point errors (px)."""
@@ -286,7 +238,7 @@ def test_one_real_view_or_collinear_corners_are_refused_in_one_line():
 def test_synthetic_accuracy_and_model_choice(lens, noise):
     """20 tilted views spread over a 1080p image: fx, fy within 0.1 %, cx, cy within 1 px."""
     K = LENSES[lens][0]
-    r = calibrate_intrinsics(_views(LENSES[lens], noise=noise, seed=1), LENSES[lens][2])
+    r = calibrate_intrinsics(lens_views(LENSES[lens], noise=noise, seed=1), LENSES[lens][2])
     dfx, dfy, dcx, dcy = _errors(r, K)
     assert max(abs(dfx), abs(dfy)) < 1e-3 and max(abs(dcx), abs(dcy)) < 1.0, (dfx, dfy, dcx, dcy)
     _within_reported_std(r, K)
@@ -297,21 +249,21 @@ def test_synthetic_accuracy_and_model_choice(lens, noise):
 @pytest.mark.parametrize("lens", LENSES)
 def test_noiseless_views_recover_the_lens_exactly(lens):
     K, _, size = LENSES[lens]
-    r = calibrate_intrinsics(_views(LENSES[lens], n=12, noise=0.0), size)
+    r = calibrate_intrinsics(lens_views(LENSES[lens], n=12, noise=0.0), size)
     assert r.model == ("k1k2" if lens == "plain" else "rational") and r.rms_px < 1e-3
     assert np.allclose(r.K, K, rtol=1e-5, atol=1e-3)
 
 
 def test_two_pixel_noise_is_honest():
     K, _, size = KINECT
-    r = calibrate_intrinsics(_views(KINECT, noise=2.0, seed=2), size)
+    r = calibrate_intrinsics(lens_views(KINECT, noise=2.0, seed=2), size)
     _within_reported_std(r, K)
     assert r.rms_px == pytest.approx(2.0 * np.sqrt(2), rel=0.1) and not r.rejected_views
 
 
 def test_fronto_parallel_views_are_refused():
     """Fronto-parallel boards leave the focal length traded against the distance: singular."""
-    views = _views(PLAIN, n=12, noise=0.2, tilt_deg=(0, 0), roll_deg=0, fill=0.4)
+    views = lens_views(PLAIN, n=12, noise=0.2, tilt_deg=(0, 0), roll_deg=0, fill=0.4)
     with pytest.raises(ValueError, match=r"^singular: f[xy] = .*best-determined camera matrix"):
         calibrate_intrinsics(views, PLAIN[2])
 
@@ -365,7 +317,7 @@ def test_a_fixed_principal_point_reports_its_assumed_spread():
 
 def test_three_views_work_with_looser_bounds():
     K, _, size = PLAIN
-    r = calibrate_intrinsics(_views(PLAIN, n=3, noise=0.2, seed=3), size)
+    r = calibrate_intrinsics(lens_views(PLAIN, n=3, noise=0.2, seed=3), size)
     assert r.n_views == 3 and any("only 3 views" in w for w in r.warnings)
     _within_reported_std(r, K)
     dfx, dfy, dcx, dcy = _errors(r, K)
@@ -373,7 +325,7 @@ def test_three_views_work_with_looser_bounds():
 
 
 def test_fewer_than_two_usable_views_are_refused():
-    views = _views(PLAIN, n=3, noise=0.2)
+    views = lens_views(PLAIN, n=3, noise=0.2)
     views[2] = View("few", views[2].object_points[:4], views[2].image_points[:4])
     views[1] = View("fewer", views[1].object_points[:3], views[1].image_points[:3])
     with pytest.raises(ValueError, match="singular: 1 usable view, .*fewer: 3 corners.*few: 4 corners"):
@@ -382,7 +334,7 @@ def test_fewer_than_two_usable_views_are_refused():
 
 def test_two_views_are_answered():
     K, _, size = PLAIN
-    r = calibrate_intrinsics(_views(PLAIN, n=2, noise=0.2, seed=3), size)
+    r = calibrate_intrinsics(lens_views(PLAIN, n=2, noise=0.2, seed=3), size)
     assert r.n_views == 2 and any("only 2 views" in w for w in r.warnings)
     _within_reported_std(r, K)
 
@@ -392,7 +344,7 @@ def test_strong_distortion(k1, k2):
     """|k1| = 0.5: a wide barrel lens (k2 keeps it from folding over) and a strong pincushion."""
     K = np.array([[900.0, 0, 959.5], [0, 900.0, 539.5], [0, 0, 1]])
     lens = (K, np.array([k1, k2, 0, 0, 0]), (1920, 1080))
-    r = calibrate_intrinsics(_views(lens, noise=0.2, seed=4, fill=0.45), lens[2])
+    r = calibrate_intrinsics(lens_views(lens, noise=0.2, seed=4, fill=0.45), lens[2])
     dfx, dfy, dcx, dcy = _errors(r, K)
     assert max(abs(dfx), abs(dfy)) < 1e-3 and max(abs(dcx), abs(dcy)) < 1.0, (dfx, dfy, dcx, dcy)
     assert abs(r.dist[0] - k1) < 0.01 and r.model in ("k1k2", "k1k2p1p2"), (r.dist, r.model)
@@ -401,7 +353,7 @@ def test_strong_distortion(k1, k2):
 
 def test_board_only_at_the_image_edges():
     K, _, size = KINECT
-    r = calibrate_intrinsics(_views(KINECT, noise=0.2, seed=5, where="edges", fill=0.35), size)
+    r = calibrate_intrinsics(lens_views(KINECT, noise=0.2, seed=5, where="edges", fill=0.35), size)
     _within_reported_std(r, K)
     dfx, dfy, dcx, dcy = _errors(r, K)
     assert max(abs(dfx), abs(dfy)) < 2e-3 and max(abs(dcx), abs(dcy)) < 2.0
@@ -410,7 +362,7 @@ def test_board_only_at_the_image_edges():
 def test_tiny_far_board_is_flagged_or_refused():
     K, _, size = PLAIN
     small = parse_board("checker:9x6:0.025")
-    views = _views(PLAIN, n=10, noise=0.3, seed=6, board=small, fill=0.06, tilt_deg=(10, 30))
+    views = lens_views(PLAIN, n=10, noise=0.3, seed=6, board=small, fill=0.06, tilt_deg=(10, 30))
     try:
         r = calibrate_intrinsics(views, size)
     except ValueError as e:
@@ -425,7 +377,7 @@ def test_4k_images():
     K4[:2] *= 2
     K4[:2, 2] += 0.5                      # pixel centres at integers: scaling by 2 shifts by ½ px
     lens = (K4, NOMINAL_COLOR.dist, (3840, 2160))
-    r = calibrate_intrinsics(_views(lens, noise=0.3, seed=7), lens[2])
+    r = calibrate_intrinsics(lens_views(lens, noise=0.3, seed=7), lens[2])
     dfx, dfy, dcx, dcy = _errors(r, K4)
     assert max(abs(dfx), abs(dfy)) < 1e-3 and max(abs(dcx), abs(dcy)) < 1.0 and r.model != "k1k2"
     _within_reported_std(r, K4)
@@ -433,7 +385,7 @@ def test_4k_images():
 
 def test_outlier_view_is_rejected_and_named():
     K, _, size = PLAIN
-    views = _views(PLAIN, noise=0.2, seed=8)
+    views = lens_views(PLAIN, noise=0.2, seed=8)
     rng = np.random.default_rng(9)
     bad = views[7]
     angle = rng.uniform(0, 2 * np.pi, len(bad.image_points))
@@ -446,7 +398,7 @@ def test_outlier_view_is_rejected_and_named():
 
 
 def test_result_json_round_trip(tmp_path):
-    r = calibrate_intrinsics(_views(PLAIN, n=8, noise=0.2), PLAIN[2], board=BOARD.spec)
+    r = calibrate_intrinsics(lens_views(PLAIN, n=8, noise=0.2), PLAIN[2], board=BOARD.spec)
     r.save(tmp_path / "i.json")
     back = IntrinsicsResult.load(tmp_path / "i.json")
     assert np.allclose(back.K, r.K) and np.allclose(back.dist, r.dist) and back.model == r.model
