@@ -2,7 +2,7 @@
 
 Why a second renderer: the rig calibration was tuned on images the sim renders (its lenses, its
 board, its texture filtering); a calibration that only works there proves little. This module
-shares nothing with ``sim.render`` / ``sim.world`` / ``sim.kinect``: it maps every output pixel
+shares nothing with ``geometry.raycast`` / ``sim.render`` / ``sim.world`` / ``sim.kinect``: it maps every output pixel
 backwards through a lens (undistort the pixel's ray, intersect it with the board plane, sample
 the board texture of ``calibrate.targets.render_board``), area-filters (s × s sub-pixel samples
 from a mip level chosen per image, then a box average), and adds optical blur, vignetting,
