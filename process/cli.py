@@ -36,13 +36,35 @@ def _parser() -> argparse.ArgumentParser:
                                    "frame (exit 2) unless --allow-missing-cameras.")
     _scene_args(r)
     r.add_argument("--frames", default=None, help="e.g. 1-100 or 1,5,9 (default: all)")
-    r.add_argument("--outputs", default="ptcl,mesh,splat,views", help="comma-separated: ptcl, mesh, splat, views")
+    r.add_argument("--outputs", default="ptcl,mesh,splat-init,views",
+                   help="comma-separated: ptcl, mesh, splat (trained; includes splat-init), splat-init (the "
+                        "initialisation, COLMAP and transforms.json), views (default: ptcl,mesh,splat-init,views: "
+                        "training takes a GPU's minutes or a CPU's hours per 1080p frameset)")
     r.add_argument("--out", default=None, help="output root (default: the session)")
     r.add_argument("--preset", default="default", help="fast | default | best (docs/accuracy.md, Processing)")
     r.add_argument("--voxel", type=float, default=None, metavar="M", help="point-cloud voxel size (0: none)")
     r.add_argument("--tsdf-voxel", type=float, default=None, metavar="M", help="TSDF voxel size")
     r.add_argument("--depth-max", type=float, default=None, metavar="M", help="ignore depth beyond this")
     r.add_argument("--sh-degree", type=int, default=None, help="splat SH degree (default: from the scene)")
+    r.add_argument("--splat-iterations", type=int, default=None, metavar="N",
+                   help="training iterations (default: the preset's: fast 2000, default 7000, best 30000 = the "
+                        "paper's); densification keeps its share of them")
+    r.add_argument("--splat-scale", type=float, default=None, metavar="F",
+                   help="train on the images resized by F (0 < F ≤ 1; default 1; CPU runs)")
+    r.add_argument("--gaussian-budget", type=int, default=None, metavar="N", help="most Gaussians densification makes")
+    r.add_argument("--splat-device", default=None, metavar="auto|cpu|cuda:N",
+                   help="torch device of splat training (default auto: CUDA with gsplat's kernels when there, "
+                        "else the CPU rasteriser)")
+    r.add_argument("--no-warm-start", action="store_true",
+                   help="train every frame from its initialisation (default: frame n + 1 from frame n's splats)")
+    r.add_argument("--eval-views", default=None, metavar="DIR",
+                   help="evaluate trained splats on the views of DIR/eval_views.json (e.g. python -m sim.novel's "
+                        "truth at the pose variants); written to model_<f>/splat_eval.json")
+    r.add_argument("--splat-leave-out", default=None, metavar="CAMERA",
+                   help="train without CAMERA and evaluate on it (a real session's novel view)")
+    r.add_argument("--lpips-weights", default=None, metavar="PTH",
+                   help="LPIPS in splat_eval.json too: a local state dict of lpips.LPIPS(net='alex') "
+                        "(README, Trained splats; it cannot be downloaded here)")
     r.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     r.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="run frames as tasks of this Dask scheduler (workers must see the same files)")
@@ -220,7 +242,11 @@ def _run(args):
     frames = parse_frames(args.frames, scene.frames)
     outputs = [o.strip() for o in args.outputs.split(",") if o.strip()]
     cfg = with_overrides(preset(args.preset), voxel_m=args.voxel, tsdf_voxel_m=args.tsdf_voxel,
-                         depth_max_m=args.depth_max, sh_degree=args.sh_degree, device=args.device)
+                         depth_max_m=args.depth_max, sh_degree=args.sh_degree, device=args.device,
+                         splat_iterations=args.splat_iterations, splat_scale=args.splat_scale,
+                         gaussian_budget=args.gaussian_budget, splat_device=args.splat_device,
+                         splat_warm_start=False if args.no_warm_start else None, eval_views=args.eval_views,
+                         splat_leave_out=args.splat_leave_out, lpips_weights=args.lpips_weights)
     if args.workers is not None and args.workers < 1:
         raise ProcessError(f"--workers {args.workers}: must be ≥ 1")
     report = run_frames(scene, frames, outputs, args.out or scene.root, cfg, workers=args.workers,

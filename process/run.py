@@ -42,10 +42,10 @@ from .scene import ProcessError, Scene
 __all__ = ["OUTPUTS", "ProcessConfig", "PRESETS", "output_paths", "output_files", "frame_inputs", "process_frame",
            "run", "RunReport", "check_config", "check_scene"]
 
-OUTPUTS = ("ptcl", "mesh", "splat", "views")
+OUTPUTS = ("ptcl", "mesh", "splat", "splat-init", "views")
 #: process.json's format: 2 added each output's digest of inputs and parameters.
 FORMAT_VERSION = 2
-PER_FRAME = ("ptcl", "mesh", "splat")
+PER_FRAME = ("ptcl", "mesh", "splat", "splat-init")
 
 
 def _mesh_config(**kw):
@@ -58,6 +58,11 @@ def _splat_config(**kw):
     return SplatConfig(**kw)
 
 
+def _train_config(preset_name: str = "default", **kw):
+    from .splat_train import SCHEDULES, TrainConfig
+    return TrainConfig(**{**SCHEDULES[preset_name], **kw})
+
+
 @dataclass(frozen=True)
 class ProcessConfig:
     """The knobs of every output: each output's own config dataclass (None: its defaults,
@@ -65,6 +70,13 @@ class ProcessConfig:
     ptcl: PtclConfig = field(default_factory=PtclConfig)
     mesh: object | None = None
     splat: object | None = None
+    splat_train: object | None = None
+    """The splat trainer's :class:`process.splat_train.TrainConfig` (None: the default preset's)."""
+    eval_views: str | None = None
+    """A folder with ``eval_views.json``: the reference views trained splats are evaluated on."""
+    splat_leave_out: str | None = None
+    """A camera left out of splat training and evaluated on (a real session's novel view)."""
+    lpips_weights: str | None = None
     n_random_views: int = 50
     views_seed: int = 42
     device: str = "cpu"
@@ -80,10 +92,17 @@ class ProcessConfig:
     def splat_config(self):
         return self.splat if self.splat is not None else _splat_config()
 
+    @property
+    def train_config(self):
+        return self.splat_train if self.splat_train is not None else _train_config()
+
     def to_dict(self, outputs: Sequence[str] = OUTPUTS) -> dict:
         return {"ptcl": asdict(self.ptcl),
                 "mesh": asdict(self.mesh_config) if "mesh" in outputs else None,
-                "splat": asdict(self.splat_config) if "splat" in outputs else None,
+                "splat": asdict(self.splat_config) if {"splat", "splat-init"} & set(outputs) else None,
+                "splat_train": asdict(self.train_config) if "splat" in outputs else None,
+                "eval_views": self.eval_views, "splat_leave_out": self.splat_leave_out,
+                "lpips_weights": self.lpips_weights,
                 "n_random_views": self.n_random_views, "views_seed": self.views_seed, "device": self.device}
 
 
@@ -95,22 +114,26 @@ def preset(name: str) -> ProcessConfig:
 
 
 def _fast() -> ProcessConfig:
-    return ProcessConfig(ptcl=PtclConfig(voxel_m=0.01), mesh=_mesh_config(voxel_m=0.02))
+    return ProcessConfig(ptcl=PtclConfig(voxel_m=0.01), mesh=_mesh_config(voxel_m=0.02),
+                         splat_train=_train_config("fast"))
 
 
 def _default() -> ProcessConfig:
-    return ProcessConfig(ptcl=PtclConfig(voxel_m=0.005), mesh=_mesh_config(voxel_m=0.01))
+    return ProcessConfig(ptcl=PtclConfig(voxel_m=0.005), mesh=_mesh_config(voxel_m=0.01),
+                         splat_train=_train_config("default"))
 
 
 def _best() -> ProcessConfig:
-    return ProcessConfig(ptcl=PtclConfig(voxel_m=None), mesh=_mesh_config())
+    return ProcessConfig(ptcl=PtclConfig(voxel_m=None), mesh=_mesh_config(), splat_train=_train_config("best"))
 
 
 #: Presets, from docs/accuracy.md "Processing → Mesh" (synthetic lab, 4 × 1080p, one frameset):
 #: fast = 2 cm TSDF (≈ 5 s, 56 MB OBJ), default = 1 cm (≈ 20 s, 278 MB), best = 5 mm, the
 #: TSDF's own defaults (≈ 100 s, 1.4 GB) with every pixel in the point cloud. On the simulator
 #: the three meshes are equally accurate (6.6–7.8 mm mean, depth noise dominates) and render
-#: alike (SSIM 0.903–0.908); finer voxels keep finer real detail.
+#: alike (SSIM 0.903–0.908); finer voxels keep finer real detail. Trained splats: `best` is the
+#: paper's schedule (30 k iterations, densification 0.5 k–15 k), a GPU schedule; `fast` (2 k)
+#: and `default` (7 k) are cheaper points (docs/accuracy.md, "Trained splats").
 PRESETS = {"fast": _fast, "default": _default, "best": _best}
 
 
@@ -122,7 +145,8 @@ def output_paths(out_root: Path, scene: Scene, n: int) -> dict[str, Path]:
     """The file of each per-frame output whose existence means the output is complete."""
     g = geometry_root(out_root, scene)
     return {"ptcl": g / "ptcl" / f"{n}.ply", "mesh": g / "mesh" / f"{n}.obj",
-            "splat": g / "3dgs" / "point_cloud" / "iteration_0" / f"point_cloud_{n}.ply"}
+            "splat-init": g / "3dgs" / "point_cloud" / "iteration_0" / f"point_cloud_{n}.ply",
+            "splat": g / "3dgs" / f"model_{n}" / "splat_eval.json"}
 
 
 def output_files(out_root: Path, scene: Scene, n: int, output: str) -> list[Path]:
@@ -133,8 +157,10 @@ def output_files(out_root: Path, scene: Scene, n: int, output: str) -> list[Path
     elif output == "mesh":
         files = [g / "mesh" / f"{n}{suffix}" for suffix in (".obj", ".mtl", ".png", ".ply")]
     else:
-        files = [output_paths(out_root, scene, n)["splat"], g / "3dgs" / f"transforms_{n}.json"]
+        files = [output_paths(out_root, scene, n)["splat-init"], g / "3dgs" / f"transforms_{n}.json"]
         files += sorted(p for p in (g / "3dgs" / f"colmap_{n}").rglob("*") if p.is_file())
+        if output == "splat":       # the trained model and the initialisation it started from
+            files += sorted(p for p in (g / "3dgs" / f"model_{n}").rglob("*") if p.is_file())
     return [p for p in files if p.is_file()]
 
 
@@ -144,7 +170,13 @@ def output_params(cfg: ProcessConfig, output: str) -> dict:
         return {"ptcl": asdict(cfg.ptcl)}
     if output == "mesh":
         return {"mesh": asdict(cfg.mesh_config)}
-    return {"ptcl": asdict(cfg.ptcl), "splat": asdict(cfg.splat_config)}
+    init = {"ptcl": asdict(cfg.ptcl), "splat": asdict(cfg.splat_config)}
+    if output == "splat-init":
+        return init
+    # The device and thread count change the time, not the model: not part of the digest.
+    train = {k: v for k, v in asdict(cfg.train_config).items() if k not in ("device", "threads")}
+    return {**init, "train": train, "eval_views": cfg.eval_views, "leave_out": cfg.splat_leave_out,
+            "lpips_weights": cfg.lpips_weights}
 
 
 @dataclass
@@ -206,7 +238,7 @@ def _has_files(scene: Scene, cam: str, n: int) -> bool:
 def _make(scene: Scene, n: int, todo: list[str], views, config: ProcessConfig, out_root: Path, paths: dict,
           rec: dict) -> None:
     cloud = None
-    if "ptcl" in todo or "splat" in todo:
+    if {"ptcl", "splat", "splat-init"} & set(todo):
         t = time.perf_counter()
         cloud = fuse(views, config.ptcl)
         if "ptcl" in todo:
@@ -218,13 +250,39 @@ def _make(scene: Scene, n: int, todo: list[str], views, config: ProcessConfig, o
     if "mesh" in todo:
         from .tsdf import make_mesh
         rec["made"]["mesh"] = make_mesh(views, config.mesh_config, paths["mesh"], device=config.device)
-    if "splat" in todo:
+    if "splat" in todo or "splat-init" in todo:
         from .splat import make_splat
         from capture.session import rgb_relpath
         # The session's own PNGs, hard-linked into the COLMAP model rather than re-encoded.
         images = {v.camera: scene.root / rgb_relpath(v.camera, n) for v in views}
-        rec["made"]["splat"] = make_splat(views, cloud, config.splat_config, geometry_root(out_root, scene), n,
-                                          image_paths=images)
+        init = make_splat(views, cloud, config.splat_config, geometry_root(out_root, scene), n, image_paths=images)
+        if "splat-init" in todo:
+            rec["made"]["splat-init"] = init
+        if "splat" in todo:
+            rec["made"]["splat"] = _train_splat(scene, n, views, init, config, out_root, paths, rec)
+
+
+def _train_splat(scene: Scene, n: int, views, init: dict, config: ProcessConfig, out_root: Path, paths: dict,
+                 rec: dict) -> dict:
+    """Frame ``n``'s trained splats from the initialisation just written, warm from frame
+    n − 1's trained splats when the config says so and they are there."""
+    import sys
+    from .ply import read_ply
+    from .splat_model import latest_iteration_ply, make_trained_splat, model_dir
+    cfg = config.train_config
+    root = geometry_root(out_root, scene) / "3dgs"
+    warm_from = latest_iteration_ply(model_dir(root, n - 1)) if cfg.warm_start and n - 1 in scene.frames else None
+    voxel = config.splat_config.voxel_m or 0.02
+    out = make_trained_splat(views, read_ply(paths["splat-init"]), init["sh_degree"],
+                             {k: init[k] for k in ("sh_degree", "sh_degree_source", "view_dependence")}, cfg, root, n,
+                             warm_from=warm_from, voxel_m=voxel, eval_views=config.eval_views,
+                             leave_out=config.splat_leave_out, lpips_weights=config.lpips_weights,
+                             note=lambda line: print(f"station-process run: {line}", file=sys.stderr, flush=True))
+    if out["nan"]:
+        rec["warnings"] = rec.get("warnings", []) + [
+            f"splat: training stopped ({out['stop']}); the model written is the last good state, "
+            f"iteration ≤ {out['iterations']}"]
+    return out
 
 
 @dataclass
@@ -330,6 +388,8 @@ def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, c
         from .views import make_views
         views_rec = make_views(scene, cfg.n_random_views, cfg.views_seed, out_root)
     per_frame = [o for o in outputs if o in PER_FRAME]
+    if "splat" in per_frame and "splat-init" in per_frame:
+        per_frame.remove("splat-init")          # the trained output holds the initialisation too
     record_path = geometry_root(out_root, scene) / "process.json"
     previous = read_record(record_path, FORMAT_VERSION, "records")
     described = _described(out_root, previous, frames)
@@ -383,6 +443,9 @@ def run(scene: Scene, frames: Sequence[int], outputs: Sequence[str], out_root, c
             _run_dask(scene, jobs, cfg, out_root, scheduler, allow_missing, finished)
         elif jobs:
             n_workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+            if "splat" in per_frame and cfg.train_config.warm_start:
+                n_workers = 1       # frame n + 1 starts from frame n's trained splats: in order
+            jobs.sort(key=lambda j: j.frame)
             args = [(scene, job, cfg, str(out_root), allow_missing) for job in jobs]
             if n_workers == 1:
                 for a in args:
@@ -504,7 +567,21 @@ def with_overrides(cfg: ProcessConfig, **kw) -> ProcessConfig:
     splat = cfg.splat
     if kw.get("sh_degree") is not None:
         splat = replace(cfg.splat_config, sh_degree=kw["sh_degree"])
-    out = replace(cfg, ptcl=ptcl, mesh=mesh, splat=splat)
+    train = cfg.splat_train
+    train_kw = {k: kw[name] for name, k in (("splat_iterations", "iterations"), ("splat_scale", "image_scale"),
+                                            ("splat_device", "device"), ("gaussian_budget", "max_gaussians"),
+                                            ("splat_warm_start", "warm_start")) if kw.get(name) is not None}
+    if train_kw:
+        from .splat_train import TrainConfig
+        base = cfg.train_config
+        if "iterations" in train_kw:    # the schedule's phases keep their share of the iterations
+            f = train_kw["iterations"] / base.iterations
+            train_kw |= {"densify_from": round(base.densify_from * f), "densify_until": round(base.densify_until * f)}
+        train = TrainConfig(**{**asdict(base), **train_kw})
+    out = replace(cfg, ptcl=ptcl, mesh=mesh, splat=splat, splat_train=train)
+    for name in ("eval_views", "splat_leave_out", "lpips_weights"):
+        if kw.get(name) is not None:
+            out = replace(out, **{name: kw[name]})
     if kw.get("n_random") is not None:
         out = replace(out, n_random_views=kw["n_random"])
     if kw.get("seed") is not None:

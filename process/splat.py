@@ -5,6 +5,8 @@ Layout written by :func:`make_splat` under a scene's geometry folder::
 
     3dgs/point_cloud/iteration_0/point_cloud_<f>.ply   the initial splats (reference PLY layout)
     3dgs/colmap_<f>/images/<camera>.png                the frame's colour images
+    3dgs/colmap_<f>/images_centred/<camera>.png       the same, shifted so the principal point is the
+                                                      image centre (for trainers that ignore it)
     3dgs/colmap_<f>/sparse/0/cameras.txt, images.txt, points3D.txt   COLMAP text model
     3dgs/colmap_<f>/sparse/0/points3D.ply              the same points as 3DGS's loader reads them
     3dgs/transforms_<f>.json                           nerfstudio (paths relative to 3dgs/)
@@ -18,8 +20,12 @@ initialisation: a trainer writes its later iterations beside it.
 Pixel conventions: our intrinsics put pixel centres at integer coordinates (OpenCV); COLMAP puts
 the centre of the top-left pixel at (0.5, 0.5) and nerfstudio casts pixel (i, j) through
 (i + 0.5, j + 0.5) with the intrinsics it is given, so both files carry cx + 0.5, cy + 0.5.
-(The reference 3DGS rasteriser uses only the fields of view and assumes the principal point at
-the image centre.)
+The reference 3DGS rasteriser uses only the fields of view and assumes the principal point at
+the image centre: ``train.py -s colmap_<f> -i images_centred`` gives it the images shifted by
+(w/2 − cx', h/2 − cy') (bilinear, black where the shift uncovers the border), which its model
+then registers exactly. ``transforms.json`` lists its split explicitly (``train_filenames``:
+every camera but the last; ``val_filenames`` = ``test_filenames``: the last), since
+nerfstudio's default fraction leaves a 4-camera frame no evaluation image.
 """
 from __future__ import annotations
 
@@ -288,6 +294,17 @@ def _place_image(src: Path | None, view: View, dst: Path) -> None:
         shutil.copyfile(src, dst)
 
 
+def _write_centred(view: View, dst: Path) -> None:
+    """The view's image translated so that its principal point lands on the image centre."""
+    import cv2
+    w, h = view.size
+    shift = np.array([[1.0, 0.0, (w - 1) / 2 - view.K[0, 2]], [0.0, 1.0, (h - 1) / 2 - view.K[1, 2]]])
+    img = cv2.warpAffine(view.color, shift, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(dst), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise ProcessError(f"{dst}: cannot write the image")
+
+
 def write_colmap(dir: str | os.PathLike, views: Sequence[View], cloud: PointCloud, *,
                  image_paths: Mapping[str, str | os.PathLike] | None = None) -> dict:
     """A COLMAP text model of the frame in ``dir`` (replaced atomically): ``images/<camera>.png``
@@ -314,6 +331,7 @@ def write_colmap(dir: str | os.PathLike, views: Sequence[View], cloud: PointClou
         src = None if image_paths is None or view.camera not in image_paths else Path(image_paths[view.camera])
         name = f"{view.camera}{src.suffix if src is not None else '.png'}"
         _place_image(src, view, tmp / "images" / name)
+        _write_centred(view, tmp / "images_centred" / f"{view.camera}.png")
         names.append(name)
         w, h = view.size
         K = view.K
@@ -361,7 +379,9 @@ def write_transforms_json(path: str | os.PathLike, views: Sequence[View], file_p
         frames.append({"file_path": str(rel), "camera": view.camera, "transform_matrix": c2w.tolist(),
                        "fl_x": float(view.K[0, 0]), "fl_y": float(view.K[1, 1]),
                        "cx": float(view.K[0, 2]) + 0.5, "cy": float(view.K[1, 2]) + 0.5, "w": int(w), "h": int(h)})
-    doc: dict = {"camera_model": "PINHOLE", "frames": frames}
+    doc: dict = {"camera_model": "PINHOLE", "frames": frames,
+                 "train_filenames": [str(r) for r in file_paths[:-1]] if len(file_paths) > 1 else [str(file_paths[0])],
+                 "val_filenames": [str(file_paths[-1])], "test_filenames": [str(file_paths[-1])]}
     if ply_file_path is not None:
         doc["ply_file_path"] = str(ply_file_path)
     path = Path(path)

@@ -226,9 +226,10 @@ def open_target(paths: list[str | os.PathLike], kind: str | None = None, *,
     if found.geometry is not None:
         from process.run import output_paths
         for k in KINDS:
-            have = [n for n in sorted(frames) if output_paths(found.out_root or found.geometry, scene, n)[k].is_file()]
+            key = "splat-init" if k == "splat" else k     # the viewer draws the initialisation's PLY
+            have = [n for n in sorted(frames) if output_paths(found.out_root or found.geometry, scene, n)[key].is_file()]
             if have:
-                kinds[k] = str(output_paths(found.out_root or found.geometry, scene, have[0])[k].parent)
+                kinds[k] = str(output_paths(found.out_root or found.geometry, scene, have[0])[key].parent)
     if "ptcl" not in kinds:
         kinds["ptcl"] = "fused from rgbd/ on the fly"
     if kind is not None and kind not in kinds:
