@@ -4,7 +4,8 @@ from the previous frame's trained Gaussians, and their evaluation on held-out vi
 The loop is the reference 3DGS one (Kerbl et al. 2023): Adam on positions (learning rate
 1.6e-4 × the scene's extent, decaying exponentially to 1.6e-6 ×), SH (2.5e-3 DC, /20 above),
 opacity logits (0.05), log-scales (5e-3), quaternions (1e-3); loss (1 − λ)·L1 + λ·(1 − SSIM),
-λ = 0.2; one SH degree more every 1000 iterations up to the frame's; densification every 100
+λ = 0.2; one SH degree more every 1000 iterations (a quarter of a shorter schedule) up to the
+frame's; densification every 100
 iterations between ``densify_from`` and ``densify_until`` (clone small Gaussians whose mean
 projected-position gradient exceeds 2e-4 in NDC units, split large ones in two at 1/1.6 the
 scale), pruning the nearly transparent (< 0.005) and the huge (> 0.1 × the extent), opacity
@@ -359,12 +360,15 @@ def train(views: Sequence[TrainView], init_fields: dict, sh_degree: int, config:
     curve, losses = [], []
     stop, nan = "iterations", False
     degree = 0
+    # One degree more every 1000 iterations (the reference); a short schedule climbs in its
+    # first quarter instead, or it would never leave degree 0.
+    sh_every = max(1, min(1000, cfg.iterations // 4))
     t0 = time.perf_counter()
     it = 0
     for it in range(1, cfg.iterations + 1):
         frac = (it - 1) / max(cfg.iterations - 1, 1)
         opt.param_groups[0]["lr"] = extent * cfg.lr_means * (cfg.lr_means_final / cfg.lr_means) ** frac
-        degree = min(sh_degree, (it - 1) // 1000)
+        degree = min(sh_degree, (it - 1) // sh_every)
         k = int(rng.integers(len(views)))
         img = images[k]
         h, w = img.shape[:2]
