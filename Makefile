@@ -13,7 +13,9 @@ setup: $(STAMP) syslibs browser
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e .
+	# [splat]: torch for the splat trainer, pinned to the version whose CPU wheel is on the
+	# find-links path (an open range would pull PyPI's multi-GB CUDA build).
+	$(PY) -m pip install -q -e '.[splat]'
 	touch $(STAMP)
 
 # open3d needs libusb-1.0 at import time; install it when we can, else say how.

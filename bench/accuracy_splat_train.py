@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import emit, machine, md_table  # noqa: E402
+from _common import machine, md_table  # noqa: E402
 
 
 def make_lab(work: Path, scale: float) -> Path:
@@ -101,13 +101,14 @@ def table(args) -> dict:
         for iters in args.iterations:
             cfg = replace(TrainConfig(), iterations=iters, densify_from=min(500, iters // 4),
                           densify_until=iters // 2, max_gaussians=args.budget, threads=args.threads,
-                          device="cpu", patience=10_000)
+                          device=args.device, patience=10_000)
             res = train(tv, fields, sh, cfg)
-            init = params_from_fields(fields, 0, "cpu")
+            init = params_from_fields(fields, 0, res.params["means"].device)
             ev = evaluate(res.params, init, sh, 0, refs)
             n = res.gaussians
             floats = 3 + 3 + 3 * (sh + 1) ** 2 + 1 + 3 + 4
-            row = {"scale": args.scale, "size_px": f"{tv[0].image.shape[1]}×{tv[0].image.shape[0]}", "sh": sh,
+            h, w = tv[0].image.shape[:2]
+            row = {"scale": args.scale, "backend": res.backend, "size_px": f"{w}×{h}", "sh": sh,
                    "iterations": res.iterations, "stop": res.stop, "gaussians": n, "train_s": res.time_s,
                    "ply_MB": n * floats * 4 / 1e6, **summarise(ev)}
             rows.append(row)
@@ -125,7 +126,7 @@ def warm(args) -> dict:
     sh = args.sh[0]
     iters = args.iterations[0]
     cfg = replace(TrainConfig(), iterations=iters, densify_from=min(500, iters // 4), densify_until=iters // 2,
-                  max_gaussians=args.budget, threads=args.threads, device="cpu", patience=10_000,
+                  max_gaussians=args.budget, threads=args.threads, device=args.device, patience=10_000,
                   eval_every=max(10, iters // 20))
     views1, fields1 = frame_inputs(scene, 1, args.voxel, sh)
     first = train(train_views(views1, 1.0), fields1, sh, cfg)
@@ -136,7 +137,7 @@ def warm(args) -> dict:
     warm_fields, counts = warm_start(fields_from_params(first.params, sh), fields2, views2, args.voxel)
     warm_cfg = replace(cfg, densify_from=cfg.densify_from, iterations=iters * 4)
     warmed = train(tv2, warm_fields, sh, warm_cfg, time_budget_s=scratch.time_s)
-    init = params_from_fields(fields2, 0, "cpu")
+    init = params_from_fields(fields2, 0, scratch.params["means"].device)
     ev_s = summarise(evaluate(scratch.params, init, sh, 0, refs))
     ev_w = summarise(evaluate(warmed.params, init, sh, 0, refs))
     target = scratch.heldout_psnr_db[-1][1]
@@ -160,13 +161,14 @@ def main(argv=None) -> int:
     p.add_argument("--budget", type=int, default=20_000)
     p.add_argument("--n-random", type=int, default=8)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="cpu", help="cpu, cuda or auto (gsplat's kernels on CUDA)")
     p.add_argument("--work", default="/tmp/splat_train_bench")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
     Path(args.work).mkdir(parents=True, exist_ok=True)
     doc = table(args) if args.mode == "table" else warm(args)
     if args.json:
-        emit(doc, args.json)
+        Path(args.json).write_text(json.dumps(doc, indent=1, default=str) + "\n", encoding="utf-8")
     return 0
 
 

@@ -281,7 +281,7 @@ def _train_splat(scene: Scene, n: int, views, init: dict, config: ProcessConfig,
     if out["nan"]:
         rec["warnings"] = rec.get("warnings", []) + [
             f"splat: training stopped ({out['stop']}); the model written is the last good state, "
-            f"iteration ≤ {out['iterations']}"]
+            f"iteration {out['kept_iteration']}"]
     return out
 
 

@@ -206,8 +206,8 @@ def make_trained_splat(views: Sequence[View], init_fields: dict, sh_degree: int,
                     "init_gaussians": len(init_fields["x"]), "trained_on": [v.camera for v in train_set]}
     trained_fields = fields_from_params(res.params, sh_degree)
     colmap = Path(root_3dgs) / f"colmap_{frame}"
-    ply = write_model(model_dir(root_3dgs, frame), trained_fields, res.iterations, sh_degree, train_set, colmap,
+    ply = write_model(model_dir(root_3dgs, frame), trained_fields, res.kept_iteration, sh_degree, train_set, colmap,
                       train_record, eval_record)
-    return {"ply": str(ply), "iterations": res.iterations, "stop": res.stop, "gaussians": res.gaussians,
-            "sh_degree": sh_degree, "backend": res.backend, "warm_start": warm, "nan": res.nan,
+    return {"ply": str(ply), "iterations": res.iterations, "kept_iteration": res.kept_iteration, "stop": res.stop,
+            "gaussians": res.gaussians, "sh_degree": sh_degree, "backend": res.backend, "warm_start": warm, "nan": res.nan,
             "eval": summary, "time_s": time.perf_counter() - t0}

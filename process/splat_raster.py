@@ -161,7 +161,7 @@ def rasterize_torch(uv, conic, radius, depth, opacity, colours, visible, width_p
     first[1:] = last[:-1]
     rows = torch.arange(len(tile), device=dev)
     seg_start = torch.cummax(torch.where(first, rows, torch.zeros_like(rows)), 0)[0]
-    seg_end = torch.flip(torch.cummin(torch.flip(torch.where(last, rows, torch.full_like(rows, len(rows))), [0]), 0)[0], [0])
+    seg_end = torch.where(last, rows, torch.full_like(rows, len(rows))).flip(0).cummin(0)[0].flip(0)
     bg = torch.as_tensor(background, dtype=uv.dtype, device=dev)
     rgb, acc = _Composite.apply(uv, conic, opacity, colours, g, px, py, inside, pix, seg_start, seg_end,
                                 width_px * height_px)
@@ -169,70 +169,60 @@ def rasterize_torch(uv, conic, radius, depth, opacity, colours, visible, width_p
     return image.reshape(height_px, width_px, 3), acc.reshape(height_px, width_px)
 
 
-class _Composite:
+def _alpha(uv, conic, opacity, g, px, py, inside):
+    """Per row and pixel: offsets from the Gaussian's centre, its conic, exp(power), α, and
+    where α responds to its inputs (neither cut at 1/255 nor clamped at 0.99)."""
+    dx = px.to(uv.dtype) - uv[g, 0:1]
+    dy = py.to(uv.dtype) - uv[g, 1:2]
+    co = conic[g]
+    power = -0.5 * (co[:, 0:1] * dx * dx + co[:, 2:3] * dy * dy) - co[:, 1:2] * dx * dy
+    gauss = torch.exp(power.clamp(max=0.0))
+    raw = opacity[g, None] * gauss
+    valid = (raw >= _ALPHA_MIN) & inside & (power <= 0)
+    alpha = _where0(valid, raw.clamp(max=_ALPHA_MAX), 0.0)
+    return dx, dy, co, gauss, alpha, valid & (raw < _ALPHA_MAX)
+
+
+class _Composite(torch.autograd.Function):
     """Alpha compositing of the sorted (Gaussian, tile) rows with a hand-written backward
-    (the reference's: dL/dα_i = T_i·dL/dw_i − Σ_{j>i} w_j·dL/dw_j / (1 − α_i), w = αT), about
-    three times faster on a CPU than autograd through the same expressions."""
+    (the reference's: dL/dα_i = T_i·dL/dw_i − Σ_{j>i} w_j·dL/dw_j / (1 − α_i), w = αT), a
+    third faster on a CPU than autograd through the same expressions."""
 
     @staticmethod
-    def _alpha(uv, conic, opacity, g, px, py, inside):
-        dx = px.to(uv.dtype) - uv[g, 0:1]
-        dy = py.to(uv.dtype) - uv[g, 1:2]
-        co = conic[g]
-        power = -0.5 * (co[:, 0:1] * dx * dx + co[:, 2:3] * dy * dy) - co[:, 1:2] * dx * dy
-        gauss = torch.exp(power.clamp(max=0.0))
-        raw = opacity[g, None] * gauss
-        valid = (raw >= _ALPHA_MIN) & inside & (power <= 0)
-        alpha = _where0(valid, raw.clamp(max=_ALPHA_MAX), 0.0)
-        return dx, dy, co, gauss, alpha, valid & (raw < _ALPHA_MAX)
-
-    @staticmethod
-    def _transmittance(alpha, seg_start):
+    def forward(ctx, uv, conic, opacity, colours, g, px, py, inside, pix, seg_start, seg_end, n_pix):
+        dx, dy, co, gauss, alpha, live = _alpha(uv, conic, opacity, g, px, py, inside)
         log_t = torch.log1p(-alpha).double()
         csum = log_t.cumsum(0)
-        before = csum[seg_start] - log_t[seg_start]              # the tile's sum before its first row
-        return torch.exp(csum - log_t - before).to(alpha.dtype)  # exclusive: the light reaching the row
+        before = csum[seg_start] - log_t[seg_start]                   # the tile's sum before its first row
+        trans = torch.exp(csum - log_t - before).to(alpha.dtype)     # exclusive: the light reaching the row
+        w = alpha * trans
+        flat = pix.reshape(-1)
+        rgb = torch.zeros(n_pix, 3, dtype=uv.dtype, device=uv.device).index_add_(
+            0, flat, (w[..., None] * colours[g][:, None, :]).reshape(-1, 3))
+        acc = torch.zeros(n_pix, dtype=uv.dtype, device=uv.device).index_add_(0, flat, w.reshape(-1))
+        ctx.save_for_backward(colours, g, pix, seg_end, dx, dy, co, gauss, alpha, live, trans)
+        ctx.shapes = (uv.shape, conic.shape, opacity.shape)
+        return rgb, acc
 
-    @classmethod
-    def apply(cls, *args):
-    
-        class Fn(torch.autograd.Function):
-            @staticmethod
-            def forward(ctx, uv, conic, opacity, colours, g, px, py, inside, pix, seg_start, seg_end, n_pix):
-                dx, dy, co, gauss, alpha, live = cls._alpha(uv, conic, opacity, g, px, py, inside)
-                trans = cls._transmittance(alpha, seg_start)
-                w = alpha * trans
-                flat = pix.reshape(-1)
-                rgb = torch.zeros(n_pix, 3, dtype=uv.dtype, device=uv.device).index_add_(
-                    0, flat, (w[..., None] * colours[g][:, None, :]).reshape(-1, 3))
-                acc = torch.zeros(n_pix, dtype=uv.dtype, device=uv.device).index_add_(0, flat, w.reshape(-1))
-                ctx.save_for_backward(colours, g, pix, seg_end, dx, dy, co, gauss, alpha, live, trans)
-                ctx.shapes = (uv.shape, conic.shape, opacity.shape)
-                return rgb, acc
-
-            @staticmethod
-            def backward(ctx, g_rgb, g_acc):
-                colours, g, pix, seg_end, dx, dy, co, gauss, alpha, live, trans = ctx.saved_tensors
-                uv_shape, conic_shape, opacity_shape = ctx.shapes
-                w = alpha * trans
-                gp = g_rgb[pix]                                            # (P, S, 3)
-                cg = colours[g]
-                dl_dw = (gp * cg[:, None, :]).sum(-1) + g_acc[pix]
-                d_col = torch.zeros_like(colours).index_add_(0, g, (w[..., None] * gp).sum(1))
-                u = (dl_dw * w).double().cumsum(0)
-                after = (u[seg_end] - u).to(alpha.dtype)                   # Σ over the rows behind, same pixel
-                dl_da = dl_dw * trans - after / (1 - alpha)
-                dl_dpow = _where0(live, dl_da * alpha, 0.0)
-                d_op = colours.new_zeros(opacity_shape).index_add_(0, g, _where0(live, dl_da * gauss, 0.0).sum(1))
-                d_con = torch.stack([(-0.5 * dx * dx * dl_dpow).sum(1), (-dx * dy * dl_dpow).sum(1),
-                                     (-0.5 * dy * dy * dl_dpow).sum(1)], 1)
-                d_uv = torch.stack([(dl_dpow * (co[:, 0:1] * dx + co[:, 1:2] * dy)).sum(1),
-                                    (dl_dpow * (co[:, 1:2] * dx + co[:, 2:3] * dy)).sum(1)], 1)
-                return (colours.new_zeros(uv_shape).index_add_(0, g, d_uv),
-                        colours.new_zeros(conic_shape).index_add_(0, g, d_con),
-                        d_op, d_col) + (None,) * 8
-
-        return Fn.apply(*args)
+    @staticmethod
+    def backward(ctx, g_rgb, g_acc):
+        colours, g, pix, seg_end, dx, dy, co, gauss, alpha, live, trans = ctx.saved_tensors
+        uv_shape, conic_shape, opacity_shape = ctx.shapes
+        w = alpha * trans
+        gp = g_rgb[pix]                                                # (P, S, 3)
+        dl_dw = (gp * colours[g][:, None, :]).sum(-1) + g_acc[pix]
+        d_col = torch.zeros_like(colours).index_add_(0, g, (w[..., None] * gp).sum(1))
+        u = (dl_dw * w).double().cumsum(0)
+        after = (u[seg_end] - u).to(alpha.dtype)                       # Σ over the rows behind, same pixel
+        dl_da = dl_dw * trans - after / (1 - alpha)
+        dl_dpow = _where0(live, dl_da * alpha, 0.0)
+        d_op = colours.new_zeros(opacity_shape).index_add_(0, g, _where0(live, dl_da * gauss, 0.0).sum(1))
+        d_con = torch.stack([(-0.5 * dx * dx * dl_dpow).sum(1), (-dx * dy * dl_dpow).sum(1),
+                             (-0.5 * dy * dy * dl_dpow).sum(1)], 1)
+        d_uv = torch.stack([(dl_dpow * (co[:, 0:1] * dx + co[:, 1:2] * dy)).sum(1),
+                            (dl_dpow * (co[:, 1:2] * dx + co[:, 2:3] * dy)).sum(1)], 1)
+        return (colours.new_zeros(uv_shape).index_add_(0, g, d_uv),
+                colours.new_zeros(conic_shape).index_add_(0, g, d_con), d_op, d_col) + (None,) * 8
 
 
 def _where0(mask, x, other: float):

@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -181,7 +181,8 @@ def fields_from_params(params: dict, sh_degree: int) -> dict[str, np.ndarray]:
 @dataclass
 class TrainResult:
     """What :func:`train` made and how: ``params`` (the kept state), the SH degree, the
-    iterations run and why it stopped, the held-out PSNR curve, the loss curve, seconds."""
+    iterations run and why it stopped, the held-out PSNR curve, the loss curve, seconds, the
+    back end, the Gaussians kept, whether a non-finite value stopped it."""
     params: dict
     sh_degree: int
     iterations: int
@@ -191,11 +192,13 @@ class TrainResult:
     time_s: float
     backend: str
     gaussians: int
-    nan: bool = False
-    history: list[dict] = field(default_factory=list)
+    nan: bool
+    kept_iteration: int
+    """The iteration whose state ``params`` is (0: the initialisation)."""
 
     def summary(self) -> dict:
-        return {"iterations": self.iterations, "stop": self.stop, "gaussians": self.gaussians,
+        return {"iterations": self.iterations, "kept_iteration": self.kept_iteration, "stop": self.stop,
+                "gaussians": self.gaussians,
                 "sh_degree": self.sh_degree, "backend": self.backend, "time_s": self.time_s,
                 "heldout_psnr_db": self.heldout_psnr_db, "loss": self.loss[::max(1, len(self.loss) // 50)],
                 "nan": self.nan}
@@ -354,7 +357,7 @@ def train(views: Sequence[TrainView], init_fields: dict, sh_degree: int, config:
                 n += int(m.sum()) * 3
         return -10 * math.log10(max(se / max(n, 1), 1e-12))
 
-    best = snapshot()
+    best, best_it = snapshot(), 0
     best_psnr = -math.inf
     since_best = 0
     curve, losses = [], []
@@ -408,7 +411,8 @@ def train(views: Sequence[TrainView], init_fields: dict, sh_degree: int, config:
             if progress:
                 progress(it, float(loss.detach()))
             if math.isnan(p) or p > best_psnr + cfg.min_gain_db:
-                best, best_psnr, since_best = snapshot(), max(p, best_psnr) if not math.isnan(p) else best_psnr, 0
+                best, best_it, since_best = snapshot(), it, 0
+                best_psnr = best_psnr if math.isnan(p) else p
             else:
                 since_best += 1
                 # A stop only once densification is over: before that the model is still growing.
@@ -422,12 +426,12 @@ def train(views: Sequence[TrainView], init_fields: dict, sh_degree: int, config:
         p = heldout_psnr(degree)
         curve.append((it, p))
         if math.isnan(p) or p > best_psnr:
-            best, best_psnr = snapshot(), p
+            best, best_it = snapshot(), it
     elif not nan and curve and curve[-1][1] >= best_psnr:
-        best = snapshot()
+        best, best_it = snapshot(), it
     final = {k: v.requires_grad_(False) for k, v in best.items()}
     return TrainResult(final, sh_degree, it, stop, curve, losses, time.perf_counter() - t0, backend,
-                       len(final["means"]), nan)
+                       len(final["means"]), nan, best_it)
 
 
 # --------------------------------------------------------------------------------------------

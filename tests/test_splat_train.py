@@ -133,7 +133,7 @@ def test_non_finite_training_stops_and_keeps_the_last_good_state(tiny_lab):
     res = train(train_views(views, 0.5), fields, 0, cfg)
     assert res.nan and "non-finite" in res.stop
     assert all(bool(torch.isfinite(v).all()) for v in res.params.values())
-    assert res.iterations == 1
+    assert res.iterations == 1 and res.kept_iteration == 0
     np.testing.assert_allclose(res.params["means"].numpy(), np.stack([fields[c] for c in "xyz"], 1))
 
 
@@ -173,7 +173,7 @@ def test_run_writes_what_stock_tools_open_and_warm_starts_frame_2(tiny_lab, tmp_
         degree = ns.sh_degree
         assert degree == made[n]["sh_degree"] and ns.images == "images_centred"
         plys = list((model / "point_cloud").glob("iteration_*/point_cloud.ply"))
-        assert len(plys) == 1 and plys[0].parent.name == f"iteration_{made[n]['iterations']}"
+        assert len(plys) == 1 and plys[0].parent.name == f"iteration_{made[n]['kept_iteration']}"
         ply = read_ply(plys[0])
         assert sum(k.startswith("f_rest_") for k in ply) == 3 * (degree + 1) ** 2 - 3
         assert np.isfinite(np.stack([ply[k] for k in ply], 1)).all()
