@@ -19,8 +19,10 @@ through the first camera's lens at the same scale.
   the evaluation views, per kind too), training time, Gaussians, PLY size; and the sizes per
   component of the reference PLY (the paper's Table 5 row).
 - ``warm``: frame 2 trained from scratch and warm-started from frame 1's trained splats
-  (``process.splat_train.warm_start``), both for the time from-scratch training takes for
-  ``--iterations``; held-out PSNR against time of both, and the novel-view PSNR each reaches.
+  (``process.splat_train.warm_start``), the same schedule, the warm one stopped at the time
+  from-scratch training took for ``--iterations``; the held-out PSNR curves of both, the
+  iterations the warm start needs to reach scratch's final held-out PSNR, and the novel-view
+  PSNR each reaches.
 """
 from __future__ import annotations
 
@@ -135,8 +137,7 @@ def warm(args) -> dict:
     tv2 = train_views(views2, 1.0)
     scratch = train(tv2, fields2, sh, cfg)
     warm_fields, counts = warm_start(fields_from_params(first.params, sh), fields2, views2, args.voxel)
-    warm_cfg = replace(cfg, densify_from=cfg.densify_from, iterations=iters * 4)
-    warmed = train(tv2, warm_fields, sh, warm_cfg, time_budget_s=scratch.time_s)
+    warmed = train(tv2, warm_fields, sh, cfg, time_budget_s=scratch.time_s)
     init = params_from_fields(fields2, 0, scratch.params["means"].device)
     ev_s = summarise(evaluate(scratch.params, init, sh, 0, refs))
     ev_w = summarise(evaluate(warmed.params, init, sh, 0, refs))

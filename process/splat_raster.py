@@ -254,10 +254,11 @@ def render(params: dict, sh_degree: int, K, world_to_camera, width_px: int, heig
         colours, alphas, meta = rasterization(
             means, quats, torch.exp(log_scales), opacity, sh, world_to_camera[None], K[None], width_px, height_px,
             sh_degree=sh_degree, backgrounds=background[None], packed=False, absgrad=False)
-        means2d = meta.get("means2d")
-        if means2d is not None and means2d.requires_grad:
+        means2d = meta["means2d"]                  # (1, N, 2) pixels; its gradient drives densification
+        if means2d.requires_grad:
             means2d.retain_grad()
-        return Rendering(colours[0], alphas[0, ..., 0], means2d, meta.get("radii"))
+        radii = meta["radii"][0]                   # (N,) or, from gsplat 1.5, (N, 2) per axis
+        return Rendering(colours[0], alphas[0, ..., 0], means2d, radii.max(-1).values if radii.dim() == 2 else radii)
     depth, uv, conic, radius, visible = project(means, quats, log_scales, opacity, K, world_to_camera, width_px,
                                                 height_px)
     if uv.requires_grad:

@@ -215,13 +215,15 @@ def resolve_device(name: str):
 
 
 def cpu_note(n_gaussians: int, n_views: int, width_px: int, height_px: int, iterations: int) -> str:
-    """One line: the CPU path and its rough time (measured: ~0.6 µs per Gaussian-tile-pixel
-    pair per view, forward and backward, on this 2-core machine; docs/benchmarks.md)."""
-    pairs = n_gaussians * 1.5 * 64          # a Gaussian touches ~1.5 tiles of 64 pixels, median
-    per_iter_s = max(pairs, width_px * height_px) * 0.6e-6 + 0.01
+    """One line: the CPU path and its rough time. Measured on this project's 2-core machine:
+    0.4–1 s an iteration at 160 × 90 (2 k Gaussians, shared CPU); the work grows with the pixels
+    the Gaussians cover, about the image's area (docs/accuracy.md, "Trained splats")."""
+    per_iter_s = 0.5 * width_px * height_px / (160 * 90)
+    total_s = per_iter_s * iterations
+    when = f"{total_s / 3600:.0f} h" if total_s >= 5400 else f"{max(total_s / 60, 1):.0f} min"
     return (f"no CUDA device: training on the CPU ({n_gaussians} Gaussians, {n_views} views at "
-            f"{width_px}×{height_px}, ≤ {iterations} iterations), expect about "
-            f"{per_iter_s * iterations / 60:.0f} min (a GPU takes seconds)")
+            f"{width_px}×{height_px}, ≤ {iterations} iterations), expect about {when} "
+            f"(a GPU takes minutes; --splat-scale trains on smaller images)")
 
 
 def _holdout_masks(views: Sequence[TrainView], every: int, seed: int) -> list[np.ndarray]:
@@ -387,7 +389,7 @@ def train(views: Sequence[TrainView], init_fields: dict, sh_degree: int, config:
         loss.backward()
         _sh_grad_scale(params)
         if out.means2d is not None and out.means2d.grad is not None and it < cfg.densify_until:
-            g = out.means2d.grad.detach()
+            g = out.means2d.grad.detach().reshape(-1, 2)
             g = torch.stack([g[:, 0] * 0.5 * w, g[:, 1] * 0.5 * h], 1).norm(dim=1)
             seen = out.radii_px > 0
             grad_acc[seen] += g[seen]
