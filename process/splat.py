@@ -44,8 +44,8 @@ from .ply import point_fields, write_ply
 from .ptcl import PointCloud, voxel_downsample
 from .scene import ProcessError, View
 
-__all__ = ["SplatConfig", "SH_C0", "view_dependence", "sh_rest_count", "splat_fields", "write_splat_ply",
-           "write_colmap", "write_transforms_json", "make_splat"]
+__all__ = ["SplatConfig", "SH_C0", "view_dependence", "pixel_depth", "sh_rest_count", "splat_fields",
+           "write_splat_ply", "write_colmap", "write_transforms_json", "make_splat"]
 
 SH_C0 = 0.28209479177387814
 """The degree-0 real spherical harmonic, 1 / (2·sqrt(π)): DC = (rgb − 0.5) / C0."""
@@ -119,11 +119,10 @@ def _window_colour(color_bgr: np.ndarray, window_px: int, flat_dn_per_px: float)
     return mean, grad <= flat_dn_per_px
 
 
-def _samples(view: View, points_m: np.ndarray, cfg: SplatConfig) -> tuple[np.ndarray, np.ndarray, float]:
-    """This camera's window-mean colour of each point (M, 3), whether it sees the point in flat
-    texture (M,), and the noise variance of its window means there (NaN: nothing to measure)."""
-    k = cfg.measure_window_px
-    mean, flat = _window_colour(view.color, k, cfg.flat_dn_per_px)
+def pixel_depth(view: View, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Where world points (M, 3) fall in a view: their camera z (M,) m, the nearest pixel's
+    column and row (M,) (0 outside), whether they are in front and inside the image (M,), and
+    the view's depth there (M,) m (0: none)."""
     T = view.world_to_camera
     cam = points_m @ T[:3, :3].T + T[:3, 3]
     z = cam[:, 2]
@@ -135,7 +134,16 @@ def _samples(view: View, points_m: np.ndarray, cfg: SplatConfig) -> tuple[np.nda
     inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     ui = np.where(inside, u, 0).astype(np.intp)
     vi = np.where(inside, v, 0).astype(np.intp)
-    depth_m = view.depth_mm[vi, ui].astype(np.float64) * 1e-3
+    return z, ui, vi, inside, view.depth_mm[vi, ui].astype(np.float64) * 1e-3
+
+
+def _samples(view: View, points_m: np.ndarray, cfg: SplatConfig) -> tuple[np.ndarray, np.ndarray, float]:
+    """This camera's window-mean colour of each point (M, 3), whether it sees the point in flat
+    texture (M,), and the noise variance of its window means there (NaN: nothing to measure)."""
+    k = cfg.measure_window_px
+    mean, flat = _window_colour(view.color, k, cfg.flat_dn_per_px)
+    z, ui, vi, inside, depth_m = pixel_depth(view, points_m)
+    w = view.depth_mm.shape[1]
     used = inside & (depth_m > 0) & (np.abs(depth_m - z) <= cfg.visibility_rel * z) & flat[vi, ui]
     # The noise a window mean keeps, measured on the surfaces sampled: three windows a window
     # apart do not overlap, so their second difference is noise alone (variance 6σ²) where the

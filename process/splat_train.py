@@ -448,21 +448,12 @@ def warm_start(previous: dict, init: dict, views: Sequence[View], voxel_m: float
     ``voxel_m`` from every kept Gaussian (surface that appeared) are added. Returns the fields
     and counts (kept, dropped, added)."""
     from scipy.spatial import cKDTree
+    from .splat import pixel_depth
     pts = np.stack([previous[c] for c in "xyz"], 1).astype(np.float64)
     empty = np.zeros(len(pts), bool)
     for v in views:
-        T = v.world_to_camera
-        cam = pts @ T[:3, :3].T + T[:3, 3]
-        z = cam[:, 2]
-        h, w = v.depth_mm.shape
-        ok = z > 1e-3
-        zs = np.where(ok, z, 1.0)
-        u = np.round(v.K[0, 0] * cam[:, 0] / zs + v.K[0, 2]).astype(np.int64)
-        vv = np.round(v.K[1, 1] * cam[:, 1] / zs + v.K[1, 2]).astype(np.int64)
-        ok &= (u >= 0) & (u < w) & (vv >= 0) & (vv < h)
-        d = np.zeros(len(pts))
-        d[ok] = v.depth_mm[vv[ok], u[ok]] * 1e-3
-        empty |= ok & (d > 0) & (z < d * (1 - tol_rel))
+        z, _, _, inside, d = pixel_depth(v, pts)
+        empty |= inside & (d > 0) & (z < d * (1 - tol_rel))
     kept = {k: np.asarray(a)[~empty] for k, a in previous.items()}
     new_pts = np.stack([init[c] for c in "xyz"], 1).astype(np.float64)
     if len(kept["x"]):
