@@ -6,6 +6,7 @@ Output tree (the SceneHub4D geometry layout) under OUT (default: the session)::
     geometry/<scene>/<session>/ptcl/<f>.ply
     geometry/<scene>/<session>/mesh/<f>.obj, <f>.mtl, <f>.png, <f>.ply
     geometry/<scene>/<session>/3dgs/point_cloud/iteration_0/point_cloud_<f>.ply  (+ COLMAP, transforms)
+    geometry/<scene>/<session>/3dgs/model_<f>/…                                 (trained splats, 3DGS layout)
     camera_pose/cam_views/<scene>/…                                             (pose variants)
     geometry/<scene>/<session>/process.json                                      (what was made, how)
 
@@ -16,6 +17,11 @@ when that digest is today's and its files are all there at their sizes (PLYs as 
 headers say, PNGs with every chunk's CRC right: :func:`process.digests.whole`); anything else is removed from the record and from disk first, then re-made, so
 ``process.json`` never vouches for a file it does not describe, even after a kill -9. Records
 of frames outside ``--frames`` stay while their files are whole.
+
+Trained splats (``splat``) warm-start frame n from frame n − 1's trained model when it is on
+disk, so local runs make them in frame order in one process; on a Dask cluster a frame starts
+from scratch when its predecessor is not yet written. Their digest does not cover the
+predecessor: re-making frame n − 1 keeps frame n.
 
 A damaged input (a PNG that fails its CRC or does not decode, one image of a camera's pair
 missing) fails its frame, with the file and why, unless ``allow_missing`` (the CLI's

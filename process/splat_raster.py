@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-__all__ = ["SH_C", "eval_sh", "project", "rasterize_torch", "render", "Rendering", "backend_of"]
+__all__ = ["SH_C", "eval_sh", "project", "rasterize_torch", "render", "Rendering", "backend_of", "ssim_torch",
+           "psnr_db"]
 
 SH_C = (0.28209479177387814,
         (0.4886025119029199,),

@@ -26,14 +26,15 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from .scene import ProcessError, View
 
-__all__ = ["TrainConfig", "TrainResult", "TrainView", "train_views", "params_from_fields", "fields_from_params",
-           "train", "warm_start", "evaluate", "cpu_note", "MIN_POINTS"]
+__all__ = ["TrainConfig", "SCHEDULES", "TrainResult", "TrainView", "train_views", "to_train_view", "scaled_K",
+           "params_from_fields", "fields_from_params", "train", "warm_start", "evaluate", "render_numpy",
+           "image_metrics", "cpu_note", "resolve_device", "MIN_POINTS"]
 
 MIN_POINTS = 16
 """Fewer initial points than this: no splat can be trained for the frame (a clear error)."""
@@ -322,7 +323,7 @@ def train(views: Sequence[TrainView], init_fields: dict, sh_degree: int, config:
     module docstring. ``time_budget_s`` stops at that much training time (equal-time
     comparisons); ``progress(iteration, loss)`` is called every ``eval_every`` iterations."""
     import torch
-    from .splat_raster import backend_of, psnr_db, render, ssim_torch
+    from .splat_raster import backend_of, render, ssim_torch
     cfg = config or TrainConfig()
     if len(init_fields["x"]) < MIN_POINTS:
         raise ProcessError(f"{len(init_fields['x'])} points to initialise splats from (< {MIN_POINTS}): "
@@ -511,7 +512,3 @@ def evaluate(trained: dict, init: dict, sh_degree: int, init_sh_degree: int,
             row[label] = m
         rows.append(row)
     return rows
-
-
-def config_dict(cfg: TrainConfig) -> dict:
-    return asdict(cfg)

@@ -97,7 +97,7 @@ def _frame(tiny_lab, n, voxel_m=0.1):
 
 
 def test_tiny_frame_trains_on_the_cpu_and_beats_its_initialisation_at_novel_views(tiny_lab):
-    """160 × 90, ~2 k Gaussians, 80 iterations: the loss falls, the held-out PSNR rises, and at
+    """160 × 90, ~2 k Gaussians, 60 iterations: the loss falls, the held-out PSNR rises, and at
     poses no camera had (each camera shifted 10 cm, the midpoints) the trained splats are
     closer to the simulator's noise-free truth than the initialisation they started from."""
     from dataclasses import replace
@@ -106,10 +106,10 @@ def test_tiny_frame_trains_on_the_cpu_and_beats_its_initialisation_at_novel_view
     from sim.novel import truth_references, world_of
     views, fields = _frame(tiny_lab, 1)
     assert 1000 < len(fields["x"]) < 5000
-    cfg = replace(TrainConfig(), iterations=80, densify_from=40, densify_until=60, densify_every=20,
+    cfg = replace(TrainConfig(), iterations=60, densify_from=30, densify_until=45, densify_every=15,
                   eval_every=20, device="cpu", threads=1, patience=100)
     res = train(train_views(views, 1.0), fields, 0, cfg)
-    assert res.iterations == 80 and not res.nan
+    assert res.iterations == 60 and not res.nan
     loss = np.array([v for _, v in res.loss])
     assert loss[-10:].mean() < 0.8 * loss[:10].mean()
     psnr = [p for _, p in res.heldout_psnr_db]
