@@ -214,3 +214,23 @@ def test_run_fails_the_frame_with_too_few_points(tiny_lab, tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "frame 1 failed" in err and "points to initialise splats" in err
+
+
+def test_warm_start_drops_what_moved_out_of_free_space_and_adds_what_appeared():
+    """A wall at 2 m straight ahead: a previous Gaussian at 1 m lies where the camera now sees
+    through to the wall (dropped), one on the wall and one behind it stay; of the new
+    initialisation, a point beside a kept Gaussian is not added, one 0.5 m from all is."""
+    from process.scene import View
+    from process.splat_train import warm_start
+    K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+    view = View("cam0", 2, np.zeros((48, 64, 3), np.uint8), np.full((48, 64), 2000, np.uint16), K, np.eye(4))
+
+    def fields(points):
+        p = np.asarray(points, np.float32)
+        return {"x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "opacity": np.arange(len(p), dtype=np.float32)}
+    previous = fields([[0, 0, 2.0], [0.05, 0, 1.0], [0, 0.05, 3.0]])
+    init = fields([[0.005, 0, 2.0], [0.5, 0, 2.0]])
+    out, counts = warm_start(previous, init, [view], voxel_m=0.02)
+    assert counts == {"kept": 2, "dropped": 1, "added": 1}
+    np.testing.assert_allclose(np.c_[out["x"], out["y"], out["z"]], [[0, 0, 2], [0, 0.05, 3], [0.5, 0, 2]], atol=1e-6)
+    np.testing.assert_array_equal(out["opacity"], [0, 2, 1])       # kept ones carry their state, new ones the init's
