@@ -234,3 +234,21 @@ def test_warm_start_drops_what_moved_out_of_free_space_and_adds_what_appeared():
     assert counts == {"kept": 2, "dropped": 1, "added": 1}
     np.testing.assert_allclose(np.c_[out["x"], out["y"], out["z"]], [[0, 0, 2], [0, 0.05, 3], [0.5, 0, 2]], atol=1e-6)
     np.testing.assert_array_equal(out["opacity"], [0, 2, 1])       # kept ones carry their state, new ones the init's
+
+
+def test_leave_one_camera_out_evaluates_on_the_camera_not_trained_on(tiny_lab, tmp_path):
+    """A real session's novel view: train without cam3, evaluate on cam3's own image."""
+    from dataclasses import replace
+    from process.splat_model import make_trained_splat
+    from process.splat_train import TrainConfig
+    views, fields = _frame(tiny_lab, 1)
+    cfg = replace(TrainConfig(), iterations=5, eval_every=5, image_scale=0.5, device="cpu", threads=1)
+    out = make_trained_splat(views, fields, 0, {"sh_degree": 0}, cfg, tmp_path, 1, voxel_m=0.1, leave_out="cam3")
+    model = tmp_path / "model_1"
+    ev = json.loads((model / "splat_eval.json").read_text())
+    left = [r for r in ev["views"] if r["kind"] == "left_out_camera"]
+    assert [r["name"] for r in left] == ["cam3"] and left[0]["size_px"] == [80, 45]
+    assert {r["name"] for r in ev["views"] if r["kind"] == "heldout_pixels"} == {"cam0", "cam1", "cam2"}
+    assert json.loads((model / "train.json").read_text())["trained_on"] == ["cam0", "cam1", "cam2"]
+    assert {c["img_name"] for c in json.loads((model / "cameras.json").read_text())} == {"cam0", "cam1", "cam2"}
+    assert out["eval"]["left_out_camera"]["trained_psnr_db"] > out["eval"]["left_out_camera"]["init_psnr_db"]
