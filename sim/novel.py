@@ -22,7 +22,8 @@ __all__ = ["world_of", "render_truth", "truth_references", "write_eval_views", "
 
 
 def world_of(sim_session: str | Path) -> SimWorld:
-    """The :class:`SimWorld` a synthetic session was made from."""
+    """The :class:`SimWorld` a synthetic session was made from (its seed, sequence and frame
+    count; the actors are the seed's default, which is what ``station-sim make`` renders)."""
     m = json.loads((Path(sim_session) / "session.json").read_text(encoding="utf-8"))
     sim = m.get("capture", {}).get("sim")
     if not sim:
