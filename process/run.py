@@ -545,6 +545,11 @@ def check_config(cfg: ProcessConfig) -> None:
             raise ProcessError(f"{option} {value:g}: must be {'≥ 0' if zero_ok else '> 0'}")
     if cfg.n_random_views < 0:
         raise ProcessError(f"--n-random {cfg.n_random_views}: must be ≥ 0")
+    # Files the splat evaluation reads are checked before any training, not after a frame's.
+    if cfg.eval_views is not None and not (Path(cfg.eval_views) / "eval_views.json").is_file():
+        raise ProcessError(f"--eval-views {cfg.eval_views}: no eval_views.json there (python -m sim.novel writes one)")
+    if cfg.lpips_weights is not None and not Path(cfg.lpips_weights).is_file():
+        raise ProcessError(f"--lpips-weights {cfg.lpips_weights}: no such file")
 
 
 def _jsonable(x):

@@ -207,6 +207,16 @@ def test_run_writes_what_stock_tools_open_and_warm_starts_frame_2(tiny_lab, tmp_
         back[inner].astype(int) - src[inner].astype(int)).mean()
 
 
+def test_run_refuses_a_missing_evaluation_set_before_training(tiny_lab, tmp_path, capsys):
+    from process.cli import main
+    rc = main(["run", str(tiny_lab), "--outputs", "splat", "--out", str(tmp_path), "--eval-views",
+               str(tmp_path / "nowhere"), "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "nowhere" in err and "eval_views.json" in err and "Traceback" not in err
+    assert not (tmp_path / "geometry").exists()
+
+
 def test_run_fails_the_frame_with_too_few_points(tiny_lab, tmp_path, capsys):
     from process.cli import main
     rc = main(["run", str(tiny_lab), "--frames", "1", "--outputs", "splat", "--out", str(tmp_path),
