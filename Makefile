@@ -10,11 +10,11 @@ DEMO_DIR ?= demo_out
 
 setup: $(STAMP) syslibs browser
 
+# [splat]: torch for the splat trainer, pinned to the version whose CPU wheel is on the
+# find-links path (an open range would pull PyPI's multi-GB CUDA build).
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	# [splat]: torch for the splat trainer, pinned to the version whose CPU wheel is on the
-	# find-links path (an open range would pull PyPI's multi-GB CUDA build).
 	$(PY) -m pip install -q -e '.[splat]'
 	touch $(STAMP)
 

@@ -262,3 +262,22 @@ def test_leave_one_camera_out_evaluates_on_the_camera_not_trained_on(tiny_lab, t
     assert json.loads((model / "train.json").read_text())["trained_on"] == ["cam0", "cam1", "cam2"]
     assert {c["img_name"] for c in json.loads((model / "cameras.json").read_text())} == {"cam0", "cam1", "cam2"}
     assert out["eval"]["left_out_camera"]["trained_psnr_db"] > out["eval"]["left_out_camera"]["init_psnr_db"]
+
+
+def test_budget_caps_densification_and_the_held_out_stop_ends_training(tiny_lab):
+    from dataclasses import replace
+    from process.splat_train import TrainConfig, train, train_views
+    views, fields = _frame(tiny_lab, 1, voxel_m=0.3)
+    n0 = len(fields["x"])
+    tv = train_views(views, 0.5)
+    # A budget of 10 more than the initialisation, a gradient threshold every Gaussian passes.
+    cfg = replace(TrainConfig(), iterations=12, densify_from=4, densify_until=12, densify_every=4, densify_grad_ndc=0.0,
+                  max_gaussians=n0 + 10, eval_every=4, device="cpu", threads=1)
+    res = train(tv, fields, 0, cfg)
+    assert n0 < res.gaussians <= n0 + 10
+    # A gain nothing reaches: training stops `patience` checks after densification ends.
+    cfg = replace(TrainConfig(), iterations=200, densify_from=1000, densify_until=10, eval_every=5, patience=2,
+                  min_gain_db=100.0, device="cpu", threads=1)
+    res = train(tv, fields, 0, cfg)
+    assert res.iterations == 15 and "held-out PSNR rose" in res.stop
+    assert res.kept_iteration == max(res.heldout_psnr_db, key=lambda c: c[1])[0]    # the best state is kept
