@@ -5,6 +5,8 @@ Layout written by :func:`make_splat` under a scene's geometry folder::
 
     3dgs/point_cloud/iteration_0/point_cloud_<f>.ply   the initial splats (reference PLY layout)
     3dgs/colmap_<f>/images/<camera>.png                the frame's colour images
+    3dgs/colmap_<f>/images_centred/<camera>.png       the same, shifted so the principal point is the
+                                                      image centre (for trainers that ignore it)
     3dgs/colmap_<f>/sparse/0/cameras.txt, images.txt, points3D.txt   COLMAP text model
     3dgs/colmap_<f>/sparse/0/points3D.ply              the same points as 3DGS's loader reads them
     3dgs/transforms_<f>.json                           nerfstudio (paths relative to 3dgs/)
@@ -18,8 +20,12 @@ initialisation: a trainer writes its later iterations beside it.
 Pixel conventions: our intrinsics put pixel centres at integer coordinates (OpenCV); COLMAP puts
 the centre of the top-left pixel at (0.5, 0.5) and nerfstudio casts pixel (i, j) through
 (i + 0.5, j + 0.5) with the intrinsics it is given, so both files carry cx + 0.5, cy + 0.5.
-(The reference 3DGS rasteriser uses only the fields of view and assumes the principal point at
-the image centre.)
+The reference 3DGS rasteriser uses only the fields of view and assumes the principal point at
+the image centre: ``train.py -s colmap_<f> -i images_centred`` gives it the images shifted by
+(w/2 − cx', h/2 − cy') (bilinear, black where the shift uncovers the border), which its model
+then registers exactly. ``transforms.json`` lists its split explicitly (``train_filenames``:
+every camera but the last; ``val_filenames`` = ``test_filenames``: the last), since
+nerfstudio's default fraction leaves a 4-camera frame no evaluation image.
 """
 from __future__ import annotations
 
@@ -38,8 +44,8 @@ from geometry.ply import point_fields, write_ply
 from .ptcl import PointCloud, voxel_downsample
 from .scene import ProcessError, View
 
-__all__ = ["SplatConfig", "SH_C0", "view_dependence", "sh_rest_count", "splat_fields", "write_splat_ply",
-           "write_colmap", "write_transforms_json", "make_splat"]
+__all__ = ["SplatConfig", "SH_C0", "view_dependence", "pixel_depth", "sh_rest_count", "splat_fields",
+           "write_splat_ply", "write_colmap", "write_transforms_json", "make_splat"]
 
 SH_C0 = 0.28209479177387814
 """The degree-0 real spherical harmonic, 1 / (2·sqrt(π)): DC = (rgb − 0.5) / C0."""
@@ -113,11 +119,10 @@ def _window_colour(color_bgr: np.ndarray, window_px: int, flat_dn_per_px: float)
     return mean, grad <= flat_dn_per_px
 
 
-def _samples(view: View, points_m: np.ndarray, cfg: SplatConfig) -> tuple[np.ndarray, np.ndarray, float]:
-    """This camera's window-mean colour of each point (M, 3), whether it sees the point in flat
-    texture (M,), and the noise variance of its window means there (NaN: nothing to measure)."""
-    k = cfg.measure_window_px
-    mean, flat = _window_colour(view.color, k, cfg.flat_dn_per_px)
+def pixel_depth(view: View, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Where world points (M, 3) fall in a view: their camera z (M,) m, the nearest pixel's
+    column and row (M,) (0 outside), whether they are in front and inside the image (M,), and
+    the view's depth there (M,) m (0: none)."""
     T = view.world_to_camera
     cam = points_m @ T[:3, :3].T + T[:3, 3]
     z = cam[:, 2]
@@ -129,7 +134,16 @@ def _samples(view: View, points_m: np.ndarray, cfg: SplatConfig) -> tuple[np.nda
     inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     ui = np.where(inside, u, 0).astype(np.intp)
     vi = np.where(inside, v, 0).astype(np.intp)
-    depth_m = view.depth_mm[vi, ui].astype(np.float64) * 1e-3
+    return z, ui, vi, inside, view.depth_mm[vi, ui].astype(np.float64) * 1e-3
+
+
+def _samples(view: View, points_m: np.ndarray, cfg: SplatConfig) -> tuple[np.ndarray, np.ndarray, float]:
+    """This camera's window-mean colour of each point (M, 3), whether it sees the point in flat
+    texture (M,), and the noise variance of its window means there (NaN: nothing to measure)."""
+    k = cfg.measure_window_px
+    mean, flat = _window_colour(view.color, k, cfg.flat_dn_per_px)
+    z, ui, vi, inside, depth_m = pixel_depth(view, points_m)
+    w = view.depth_mm.shape[1]
     used = inside & (depth_m > 0) & (np.abs(depth_m - z) <= cfg.visibility_rel * z) & flat[vi, ui]
     # The noise a window mean keeps, measured on the surfaces sampled: three windows a window
     # apart do not overlap, so their second difference is noise alone (variance 6σ²) where the
@@ -288,6 +302,17 @@ def _place_image(src: Path | None, view: View, dst: Path) -> None:
         shutil.copyfile(src, dst)
 
 
+def _write_centred(view: View, dst: Path) -> None:
+    """The view's image translated so that its principal point lands on the image centre."""
+    import cv2
+    w, h = view.size
+    shift = np.array([[1.0, 0.0, (w - 1) / 2 - view.K[0, 2]], [0.0, 1.0, (h - 1) / 2 - view.K[1, 2]]])
+    img = cv2.warpAffine(view.color, shift, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(dst), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise ProcessError(f"{dst}: cannot write the image")
+
+
 def write_colmap(dir: str | os.PathLike, views: Sequence[View], cloud: PointCloud, *,
                  image_paths: Mapping[str, str | os.PathLike] | None = None) -> dict:
     """A COLMAP text model of the frame in ``dir`` (replaced atomically): ``images/<camera>.png``
@@ -314,6 +339,7 @@ def write_colmap(dir: str | os.PathLike, views: Sequence[View], cloud: PointClou
         src = None if image_paths is None or view.camera not in image_paths else Path(image_paths[view.camera])
         name = f"{view.camera}{src.suffix if src is not None else '.png'}"
         _place_image(src, view, tmp / "images" / name)
+        _write_centred(view, tmp / "images_centred" / f"{view.camera}.png")
         names.append(name)
         w, h = view.size
         K = view.K
@@ -361,7 +387,9 @@ def write_transforms_json(path: str | os.PathLike, views: Sequence[View], file_p
         frames.append({"file_path": str(rel), "camera": view.camera, "transform_matrix": c2w.tolist(),
                        "fl_x": float(view.K[0, 0]), "fl_y": float(view.K[1, 1]),
                        "cx": float(view.K[0, 2]) + 0.5, "cy": float(view.K[1, 2]) + 0.5, "w": int(w), "h": int(h)})
-    doc: dict = {"camera_model": "PINHOLE", "frames": frames}
+    doc: dict = {"camera_model": "PINHOLE", "frames": frames,
+                 "train_filenames": [str(r) for r in file_paths[:-1]] if len(file_paths) > 1 else [str(file_paths[0])],
+                 "val_filenames": [str(file_paths[-1])], "test_filenames": [str(file_paths[-1])]}
     if ply_file_path is not None:
         doc["ply_file_path"] = str(ply_file_path)
     path = Path(path)
