@@ -1,5 +1,5 @@
-"""OBJ text formatting: the column-wise numpy formatter ``process.texture`` writes with, against
-``np.savetxt`` (docs/benchmarks.md, "Processing (issue 6)" → "Mesh", "Other figures").
+"""OBJ text formatting: the compiled formatter ``process.texture`` writes with
+(``process.objtext``, issue 15), against ``np.savetxt`` (docs/benchmarks.md, "Processing (issue 6)" → "Mesh", "Other figures").
 
     .venv/bin/python bench/bench_obj_text.py [--rows 1000000] [--repeat 3] [--json FILE]
 
@@ -22,16 +22,17 @@ import numpy as np  # noqa: E402
 
 
 def ours_vertices(v: np.ndarray) -> bytes:
-    from process.texture import _fixed_chars, _lines
-    return _lines(b"v", [[_fixed_chars(v[:, i], 6)] for i in range(3)])
+    from process.objtext import write_fixed_rows
+    b = io.BytesIO()
+    write_fixed_rows(b, b"v", v)
+    return b.getvalue()
 
 
 def ours_faces(fv: np.ndarray, ft: np.ndarray) -> bytes:
-    from process.texture import _count_digits, _int_chars, _lines
-    wv = int(_count_digits(np.array([fv.max()]))[0])
-    wt = int(_count_digits(np.array([ft.max()]))[0])
-    slash = np.full((1, 1), ord("/"), np.uint8)
-    return _lines(b"f", [[_int_chars(fv[:, i], wv, False), slash, _int_chars(ft[:, i], wt, True)] for i in range(3)])
+    from process.objtext import write_face_rows
+    b = io.BytesIO()
+    write_face_rows(b, fv, ft)
+    return b.getvalue()
 
 
 def savetxt_vertices(v: np.ndarray) -> bytes:
@@ -64,6 +65,7 @@ def main() -> None:
     ways = {("vertices", "ours"): lambda: ours_vertices(v), ("vertices", "np.savetxt"): lambda: savetxt_vertices(v),
             ("faces", "ours"): lambda: ours_faces(fv, ft), ("faces", "np.savetxt"): lambda: savetxt_faces(fv, ft)}
     runs, texts = {k: [] for k in ways}, {}
+    ours_vertices(v[:10]), ours_faces(fv[:10], ft[:10])          # compile (or load numba's cache) first
     for _ in range(a.repeat):
         for k, fn in ways.items():
             t = now()

@@ -32,6 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .objtext import write_face_rows, write_fixed_rows
 from .ply import point_fields, write_ply
 from .scene import View
 
@@ -61,8 +62,6 @@ class TextureConfig:
     pad_px: int = 2
     """Replicated border around each view in the atlas, so bilinear lookups at a view's edge
     never reach its neighbour (1 px suffices for bilinear; 2 leaves room for mip-mapping)."""
-    batch_triangles: int = 1_000_000
-    """Triangles processed at once: bounds the temporary memory (~100 B a triangle a view)."""
 
 
 @dataclass
@@ -150,37 +149,8 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     anywhere (on the synthetic lab 18 % of the triangles face away from every camera that sees
     them); averaged over the one-ring, and once more over the triangle's corners, the normal is
     good enough to say which of two views is more frontal."""
-    n = np.zeros((3, len(vertices)))
-    for s in range(0, len(triangles), _BATCH_ROWS):
-        tri = triangles[s:s + _BATCH_ROWS]
-        p0 = vertices[tri[:, 0]]
-        a = vertices[tri[:, 1]] - p0
-        b = vertices[tri[:, 2]] - p0
-        flat = tri.ravel()
-        # a × b (length = 2 × area), each face's added to its three corners in index order
-        for i, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):
-            np.add.at(n[i], flat, np.repeat(a[:, j] * b[:, k] - a[:, k] * b[:, j], 3))
-    n = n.T
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-
-
-def _corner_codes(projections: Sequence[Projection]) -> tuple[list[np.ndarray], np.ndarray]:
-    """Per vertex, what each view knows of it, packed so that one gather per triangle corner and
-    two additions give every view's per-triangle counts: byte k % 4 of word k // 4 holds
-    1 (view k measured depth there) + 4 (…and it is beyond the visibility tolerance) + 16 (the
-    vertex is outside view k's image); three corners add up to at most 63, so the bytes never
-    carry into each other. Also each view's z-error where measured, else 0 (V, K) float32."""
-    n = len(projections[0].z_error)
-    words = [np.zeros(n, np.uint32) for _ in range(math.ceil(len(projections) / 4))]
-    err = np.empty((n, len(projections)), np.float32)
-    for k, pr in enumerate(projections):
-        measured = np.isfinite(pr.z_error)
-        code = measured.astype(np.uint32)
-        code += (measured & (pr.excess > 0)).astype(np.uint32) << 2
-        code += np.isinf(pr.z_error).astype(np.uint32) << 4
-        words[k // 4] |= code << np.uint32(8 * (k % 4))
-        err[:, k] = np.where(measured, pr.z_error, np.float32(0))
-    return words, err
+    return _texture_kernels()["normals"](np.ascontiguousarray(vertices, np.float64),
+                                         np.ascontiguousarray(triangles, np.int64))
 
 
 def select_views(vertices: np.ndarray, triangles: np.ndarray, projections: Sequence[Projection],
@@ -191,67 +161,151 @@ def select_views(vertices: np.ndarray, triangles: np.ndarray, projections: Seque
     (no depth at its corners in any view it projects into: the most frontal of those),
     ``none`` (in no view's image).
 
-    The per-corner tests are packed per vertex (:func:`_corner_codes`), and the normals, which
-    only break ties, are computed only for the triangles with a tie or no depth anywhere: the
-    same choice as testing every corner in every view, at a fraction of the memory traffic."""
+    One compiled pass over the triangles (:func:`_choose`); the normals, which only break ties,
+    are computed when some triangle has a tie or no depth anywhere, and only those triangles
+    are looked at again (:func:`_choose_frontal`)."""
     cfg = config or TextureConfig()
     T = len(triangles)
-    choice = np.full(T, -1, np.int64)
     counts = {"visible": 0, "nearest": 0, "frontal": 0, "none": 0}
-    n_views = len(projections)
-    if T == 0 or n_views == 0:
+    if T == 0 or not projections:
         counts["none"] = T
-        return choice, counts
-    words, corner_err = _corner_codes(projections)
-    normals = None
-    for s in range(0, T, cfg.batch_triangles):
-        tri = triangles[s:s + cfg.batch_triangles]
-        t0, t1, t2 = tri[:, 0], tri[:, 1], tri[:, 2]
-        summed = [w[t0] + w[t1] + w[t2] for w in words]
-        # the corners' errors summed as numpy's reduction over them sums (first + (second + third))
-        e_sum = (corner_err[t0] + (corner_err[t1] + corner_err[t2])).T                 # (K, B)
-        err = np.full((n_views, len(tri)), np.inf, np.float32)          # aggregated z-error where seen
-        nearest = np.full((n_views, len(tri)), np.inf, np.float32)      # the same wherever measured
-        in_image = np.empty((n_views, len(tri)), bool)
-        for k in range(n_views):
-            c = summed[k // 4] >> np.uint32(8 * (k % 4))
-            n_meas = (c & 3).astype(np.int64)
-            within = (c & 12) == 0
-            in_image[k] = (c & 48) == 0
-            agg = e_sum[k] / np.maximum(n_meas, 1)
-            has_depth = in_image[k] & (n_meas > 0)
-            err[k] = np.where(has_depth & within, agg, np.inf)
-            nearest[k] = np.where(has_depth, agg, np.inf)
-        best = err.min(0)
-        visible = np.isfinite(best)
-        tied = np.isfinite(err) & (err <= best + cfg.tie_m)
-        near_ok = ~visible & np.isfinite(nearest.min(0))
-        front_ok = ~visible & ~near_ok & in_image.any(0)
-        out = np.full(len(tri), -1, np.int64)
-        out[visible] = np.argmax(tied, 0)[visible]
-        out[near_ok] = np.argmin(nearest, 0)[near_ok]
-        frontal = (visible & (tied.sum(0) > 1)) | front_ok
-        if frontal.any():
-            if normals is None:
-                normals = vertex_normals(vertices, triangles)
-            rows = np.nonzero(frontal)[0]
-            sub = tri[rows]
-            centroid = vertices[sub].mean(1)
-            normal = normals[sub].sum(1)
-            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-30)
-            cos = np.full((n_views, len(rows)), -np.inf, np.float32)     # where in the image
-            for k, pr in enumerate(projections):
-                to_cam = pr.centre - centroid
-                c = np.einsum("ij,ij->i", normal, to_cam) / np.maximum(np.linalg.norm(to_cam, axis=1), 1e-30)
-                cos[k] = np.where(in_image[k, rows], c, -np.inf)
-            out[rows] = np.where(visible[rows], np.argmax(np.where(tied[:, rows], cos, -np.inf), 0),
-                                 np.argmax(cos, 0))
-        choice[s:s + len(tri)] = out
-        counts["visible"] += int(visible.sum())
-        counts["nearest"] += int(near_ok.sum())
-        counts["frontal"] += int(front_ok.sum())
-        counts["none"] += int((out < 0).sum())
+        return np.full(T, -1, np.int64), counts
+    k = _texture_kernels()
+    tri = np.ascontiguousarray(triangles, np.int64)
+    z_error = np.stack([pr.z_error for pr in projections]).astype(np.float32, copy=False)
+    excess = np.stack([pr.excess for pr in projections]).astype(np.float32, copy=False)
+    choice, kind, in_image, tied = k["choose"](tri, z_error, excess, np.float32(cfg.tie_m))
+    rows = np.flatnonzero(kind >= 3)
+    if len(rows):
+        V = np.ascontiguousarray(vertices, np.float64)
+        centres = np.stack([np.asarray(pr.centre, np.float64) for pr in projections])
+        k["frontal"](rows, tri, V, k["normals"](V, tri), centres, in_image, tied, kind, choice)
+    found = np.bincount(kind, minlength=5)
+    counts |= {"visible": int(found[1] + found[3]), "nearest": int(found[2]), "frontal": int(found[4])}
+    counts["none"] = int((choice < 0).sum())
     return choice, counts
+
+
+_KERNELS: dict = {}
+
+
+def _texture_kernels() -> dict:
+    from ._jit import kernels
+    return kernels(_KERNELS, normals=_normals, choose=_choose, frontal=_choose_frontal)
+
+
+def _normals(vertices, triangles):  # pragma: no cover - runs compiled
+    """:func:`vertex_normals`: each face's a × b added to its corners in index order, float64."""
+    n = np.zeros((vertices.shape[0], 3))
+    for t in range(triangles.shape[0]):
+        i0, i1, i2 = triangles[t, 0], triangles[t, 1], triangles[t, 2]
+        ax, ay, az = vertices[i1, 0] - vertices[i0, 0], vertices[i1, 1] - vertices[i0, 1], vertices[i1, 2] - vertices[i0, 2]
+        bx, by, bz = vertices[i2, 0] - vertices[i0, 0], vertices[i2, 1] - vertices[i0, 1], vertices[i2, 2] - vertices[i0, 2]
+        cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        for i in (i0, i1, i2):
+            n[i, 0] += cx
+            n[i, 1] += cy
+            n[i, 2] += cz
+    for v in range(n.shape[0]):
+        norm = max(np.sqrt(n[v, 0] * n[v, 0] + n[v, 1] * n[v, 1] + n[v, 2] * n[v, 2]), 1e-30)
+        n[v, 0] /= norm
+        n[v, 1] /= norm
+        n[v, 2] /= norm
+    return n
+
+
+def _choose(tri, z_error, excess, tie):  # pragma: no cover - runs compiled
+    """Per triangle and view the z-test of the module docstring. Returns the choice (first tied
+    view, or the nearest), how it was made (0 none, 1 visible, 2 nearest, 3 visible with a tie,
+    4 no depth anywhere: 3 and 4 are settled by :func:`_choose_frontal`), and per view whether
+    the triangle is in its image and among the tied."""
+    n_t, n_k = tri.shape[0], z_error.shape[0]
+    choice = np.full(n_t, -1, np.int64)
+    kind = np.zeros(n_t, np.int64)
+    in_image = np.zeros((n_t, n_k), np.bool_)
+    tied = np.zeros((n_t, n_k), np.bool_)
+    err = np.empty(n_k, np.float32)
+    near = np.empty(n_k, np.float32)
+    inf = np.float32(np.inf)
+    zero = np.float32(0.0)
+    for t in range(n_t):
+        best = inf
+        best_near = inf
+        nearest = -1
+        anywhere = False
+        for k in range(n_k):
+            n_meas = 0
+            beyond = False
+            outside = False
+            e0, e1, e2 = zero, zero, zero
+            for j in range(3):
+                ze = z_error[k, tri[t, j]]
+                if np.isfinite(ze):
+                    n_meas += 1
+                    if j == 0:
+                        e0 = ze
+                    elif j == 1:
+                        e1 = ze
+                    else:
+                        e2 = ze
+                    if excess[k, tri[t, j]] > 0:
+                        beyond = True
+                elif np.isinf(ze):
+                    outside = True
+            # summed as the array code summed (first + (second + third)), mean in float64
+            agg = np.float32(np.float64(e0 + (e1 + e2)) / max(n_meas, 1))
+            has_depth = not outside and n_meas > 0
+            err[k] = agg if has_depth and not beyond else inf
+            near[k] = agg if has_depth else inf
+            in_image[t, k] = not outside
+            anywhere |= not outside
+            if err[k] < best:
+                best = err[k]
+            if near[k] < best_near:
+                best_near, nearest = near[k], k
+        if best < inf:
+            limit = best + tie
+            n_tied = 0
+            for k in range(n_k):
+                if err[k] < inf and err[k] <= limit:
+                    tied[t, k] = True
+                    if n_tied == 0:
+                        choice[t] = k
+                    n_tied += 1
+            kind[t] = 3 if n_tied > 1 else 1
+        elif best_near < inf:
+            choice[t] = nearest
+            kind[t] = 2
+        elif anywhere:
+            kind[t] = 4
+    return choice, kind, in_image, tied
+
+
+def _choose_frontal(rows, tri, vertices, normals, centres, in_image, tied, kind, choice):  # pragma: no cover
+    """For ``rows`` (ties, no depth anywhere): the most frontal of the tied views, or of those
+    whose image it is in, judged by the corners' summed normal at the centroid."""
+    n_k = centres.shape[0]
+    for r in range(rows.size):
+        t = rows[r]
+        i0, i1, i2 = tri[t, 0], tri[t, 1], tri[t, 2]
+        nx = normals[i0, 0] + normals[i1, 0] + normals[i2, 0]
+        ny = normals[i0, 1] + normals[i1, 1] + normals[i2, 1]
+        nz = normals[i0, 2] + normals[i1, 2] + normals[i2, 2]
+        norm = max(np.sqrt(nx * nx + ny * ny + nz * nz), 1e-30)
+        nx, ny, nz = nx / norm, ny / norm, nz / norm
+        px = (vertices[i0, 0] + vertices[i1, 0] + vertices[i2, 0]) / 3.0
+        py = (vertices[i0, 1] + vertices[i1, 1] + vertices[i2, 1]) / 3.0
+        pz = (vertices[i0, 2] + vertices[i1, 2] + vertices[i2, 2]) / 3.0
+        best = -np.inf
+        pick = 0
+        for k in range(n_k):
+            if not in_image[t, k] or (kind[t] == 3 and not tied[t, k]):
+                continue
+            dx, dy, dz = centres[k, 0] - px, centres[k, 1] - py, centres[k, 2] - pz
+            c = np.float32((nx * dx + ny * dy + nz * dz) / max(np.sqrt(dx * dx + dy * dy + dz * dz), 1e-30))
+            if c > best:
+                best, pick = c, k
+        choice[t] = pick
 
 
 def atlas_of(images: Sequence[np.ndarray], pad_px: int = 2) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
@@ -349,139 +403,6 @@ def texture_mesh(vertices: np.ndarray, triangles: np.ndarray, views: Sequence[Vi
 
 # --------------------------------------------------------------------------- writing
 
-def _count_digits(n: np.ndarray) -> np.ndarray:
-    nd = np.ones(len(n), np.int64)
-    p, top = 10, int(n.max(initial=0))
-    while p <= top:
-        nd += n >= p
-        p *= 10
-    return nd
-
-
-def _digits(n: np.ndarray, width: int) -> np.ndarray:
-    """Non-negative integers as zero-padded ASCII digits (N, width). One scalar division per
-    column: numpy divides by a scalar many times faster than by an array of powers of ten."""
-    rest = n.astype(np.int32 if n.max(initial=0) < 2 ** 31 else np.int64)
-    out = np.empty((len(n), width), np.uint8)
-    for j in range(width - 1, -1, -1):
-        q = rest // 10
-        out[:, j] = rest - q * 10
-        rest = q
-    out += 48
-    return out
-
-
-def _ascii_tables():
-    """Four-character ASCII of 0…9999 as uint32 (little-endian: first character lowest):
-    zero-padded, right-aligned behind spaces, and their digit counts."""
-    n = np.arange(10_000)
-    digits = np.stack([n // 1000, n // 100 % 10, n // 10 % 10, n % 10], 1).astype(np.uint8) + 48
-    count = _count_digits(n).astype(np.uint8)
-    spaced = digits.copy()
-    spaced[np.arange(4)[None, :] < (4 - count)[:, None]] = 32
-    as_u32 = lambda a: np.ascontiguousarray(a).view(np.uint32).ravel()        # noqa: E731
-    return as_u32(digits), as_u32(spaced), count
-
-
-_ZEROS4, _SPACED4, _COUNT4 = _ascii_tables()
-_HIGH4 = _SPACED4.copy()
-_HIGH4[0] = 0x20202020                 # the upper four digits of a number below 10 000: blank
-_LOW4 = np.concatenate([_SPACED4, _ZEROS4])     # the lower four: spaced alone, zero-padded after the upper
-_COUNT_HIGH4 = np.where(np.arange(10_000) > 0, _COUNT4 + 4, 0).astype(np.uint8)
-_FAST_BELOW = 10 ** 8
-
-
-def _right8(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Integers 0 ≤ n < 10⁸ as eight ASCII characters right-aligned behind spaces, as uint64
-    (little-endian), and their digit counts: two table lookups of four digits each instead of
-    a division per digit."""
-    n = n.astype(np.int32)
-    hi = n // 10_000
-    lo = n - hi * 10_000
-    words = np.empty((len(n), 2), np.uint32)
-    words[:, 0] = _HIGH4[hi]
-    words[:, 1] = _LOW4[lo + 10_000 * np.minimum(hi, 1)]
-    # digits: 4 + those of the upper part where there is one (≥ 5), else those of the lower
-    count = np.maximum(_COUNT_HIGH4[hi], _COUNT4[lo])
-    return words.view(np.uint64).ravel(), count.astype(np.int64)
-
-
-def _int_chars(n: np.ndarray, width: int, left: bool) -> np.ndarray:
-    """Non-negative integers as ASCII (N, width): right-aligned behind spaces, or left-aligned
-    followed by spaces (OBJ's ``v/t`` tokens need the two numbers touching the slash)."""
-    if len(n) == 0 or n.max() >= _FAST_BELOW or width > 8:
-        return _int_chars_by_digit(n, width, left)
-    word, count = _right8(n)
-    chars = word.view(np.uint8).reshape(-1, 8)
-    if not left:
-        return chars[:, 8 - width:]
-    # Left-aligned: drop the leading blanks (the lowest bytes) by a shift, blank the top again.
-    shift = (8 * (8 - count)).astype(np.uint64)
-    blanks = np.where(count < 8, np.uint64(0x2020202020202020) << (np.uint64(8) * count.astype(np.uint64) % np.uint64(64)),
-                      np.uint64(0))
-    return ((word >> shift) | blanks).view(np.uint8).reshape(-1, 8)[:, :width]
-
-
-def _int_chars_by_digit(n: np.ndarray, width: int, left: bool) -> np.ndarray:
-    out = _digits(n, width)
-    pad = width - _count_digits(n)
-    col = np.arange(width)
-    if left:
-        src = col[None, :] + pad[:, None]
-        out = np.take_along_axis(out, np.minimum(src, width - 1), 1)
-        out[src >= width] = 32
-    else:
-        out[col[None, :] < pad[:, None]] = 32
-    return out
-
-
-def _fixed_chars(x: np.ndarray, decimals: int) -> np.ndarray:
-    """Floats as fixed-point ASCII (N, W), right-aligned with the sign against the first digit."""
-    scale = 10 ** decimals
-    q = np.round(np.abs(x.astype(np.float64)) * scale).astype(np.int64)
-    whole, frac = np.divmod(q, scale)
-    width = int(_count_digits(np.array([whole.max(initial=0)]))[0]) + 1     # room for the sign
-    if len(x) == 0 or width > 8 or decimals != 6:
-        ints = _int_chars_by_digit(whole, width, left=False)
-        rows = np.nonzero((x < 0) & (q > 0))[0]
-        ints[rows, width - _count_digits(whole[rows]) - 1] = ord("-")
-        return np.concatenate([ints, np.full((len(x), 1), ord("."), np.uint8), _digits(frac, decimals)], 1)
-    word, count = _right8(whole)
-    negative = (x < 0) & (q > 0)
-    chars = np.empty((len(x), width + 1 + 6), np.uint8)
-    chars[:, :width] = word.view(np.uint8).reshape(-1, 8)[:, 8 - width:]
-    rows = np.nonzero(negative)[0]
-    chars[rows, width - count[rows] - 1] = ord("-")         # the blank just before the first digit
-    chars[:, width] = ord(".")
-    hi, lo = np.divmod(frac, 10_000)                         # 6 decimals: 2 + 4 digits
-    chars[:, width + 1:width + 3] = _ZEROS4[hi].view(np.uint8).reshape(-1, 4)[:, 2:]
-    chars[:, width + 3:] = _ZEROS4[lo].view(np.uint8).reshape(-1, 4)
-    return chars
-
-
-def _lines(prefix: bytes, tokens: list[list[np.ndarray]]) -> bytes:
-    """Rows of ``prefix`` and the given tokens separated by spaces, one row per line; a token
-    is a list of character columns (N, w) or (1, w) written without spaces between them."""
-    n = max(len(part) for token in tokens for part in token)
-    width = len(prefix) + sum(1 + sum(part.shape[1] for part in token) for token in tokens) + 1
-    out = np.empty((n, width), np.uint8)
-    out[:, :len(prefix)] = np.frombuffer(prefix, np.uint8)
-    at = len(prefix)
-    for token in tokens:
-        out[:, at] = 32
-        at += 1
-        for part in token:
-            out[:, at:at + part.shape[1]] = part
-            at += part.shape[1]
-    out[:, at] = 10
-    return out.tobytes()
-
-
-def _write_rows(f, n: int, make_rows, batch: int = 500_000) -> None:
-    for s in range(0, n, batch):
-        f.write(make_rows(s, min(n, s + batch)))
-
-
 def write_textured_obj(path_obj: str | os.PathLike, vertices: np.ndarray, triangles: np.ndarray,
                        uvs: np.ndarray, atlas: np.ndarray, uv_index: np.ndarray | None = None) -> Path:
     """``NAME.obj`` + ``NAME.mtl`` + ``NAME.png`` (``atlas``, BGR), each written under a temporary
@@ -506,23 +427,13 @@ def write_textured_obj(path_obj: str | os.PathLike, vertices: np.ndarray, triang
         uv_table = unique_uv.view(np.float32).reshape(-1, 2)
     else:
         uv_table = np.asarray(uvs, np.float32).reshape(-1, 2)
-    f_v = (triangles.reshape(-1) + 1).astype(np.int64).reshape(-1, 3)
-    f_t = (uv_index.reshape(-1) + 1).astype(np.int64).reshape(-1, 3)
-    wv = int(_count_digits(np.array([f_v.max(initial=1)]))[0])
-    wt = int(_count_digits(np.array([f_t.max(initial=1)]))[0])
-    slash = np.full((1, 1), ord("/"), np.uint8)
-
-    def faces(s: int, e: int) -> bytes:
-        return _lines(b"f", [[_int_chars(f_v[s:e, i], wv, False), slash, _int_chars(f_t[s:e, i], wt, True)]
-                             for i in range(3)])
-
     tmp = path.with_name(f".{name}.obj.tmp")
     with open(tmp, "wb") as f:
         f.write(f"# {len(vertices)} vertices, {len(triangles)} triangles\nmtllib {name}.mtl\n".encode())
-        _write_rows(f, len(vertices), lambda s, e: _lines(b"v", [[_fixed_chars(vertices[s:e, i], 6)] for i in range(3)]))
-        _write_rows(f, len(uv_table), lambda s, e: _lines(b"vt", [[_fixed_chars(uv_table[s:e, i], 6)] for i in range(2)]))
+        write_fixed_rows(f, b"v", vertices)
+        write_fixed_rows(f, b"vt", uv_table)
         f.write(f"usemtl {name}\n".encode())
-        _write_rows(f, len(triangles), faces)
+        write_face_rows(f, triangles.reshape(-1, 3).astype(np.int64) + 1, uv_index.reshape(-1, 3).astype(np.int64) + 1)
     os.replace(tmp, path)
     return path
 

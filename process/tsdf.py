@@ -57,6 +57,7 @@ __all__ = ["MeshConfig", "MeshError", "tsdf_mesh", "make_mesh", "run_isolated", 
            "recycle_freed_memory", "peak_rss_gb"]
 
 _BLOCK_RES = 16               # voxels per block edge: Open3D's default, and what its kernels are tuned for
+_ENGINES = ("auto", "numba", "open3d")
 _INVALID_DEPTH_MM = 65535     # uint16 saturation: some writers mark "no measurement" with it
 
 
@@ -96,6 +97,12 @@ class MeshConfig:
     bounds_m: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     """World box ((x0, y0, z0), (x1, y1, z1)) to model, e.g. the capture volume; None: all
     depth up to ``depth_max_m``. Blocks outside are never allocated."""
+    engine: str = "auto"
+    """The kernels that fuse and extract: ``numba`` (:mod:`process.voxels`, compiled here; CPU
+    only), ``open3d`` (Open3D's ``VoxelBlockGrid``, on any device: the GPU path, which this
+    runs on the CPU in tests), or ``auto``: numba on the CPU, Open3D on a CUDA device. Both
+    give the same vertices, bit for bit; their marching-cubes tables triangulate some cells
+    differently (:mod:`process.voxels`)."""
     isolate: bool = True
     """Fuse in a child interpreter so a native crash becomes a :class:`MeshError`. It costs
     starting the interpreter and moving the images in and the mesh out: ~0.6–1 s at 2 cm,
@@ -113,6 +120,8 @@ class MeshConfig:
             raise MeshError(f"mesh depth_max {self.depth_max_m}: must be > 0 m")
         if self.min_views < 1:
             raise MeshError(f"mesh min_views {self.min_views}: must be ≥ 1")
+        if self.engine not in _ENGINES:
+            raise MeshError(f"mesh engine {self.engine!r}: expected one of {', '.join(_ENGINES)}")
         if self.chunk_blocks < 1:
             raise MeshError(f"mesh chunk_blocks {self.chunk_blocks}: must be ≥ 1")
         if self.bounds_m is not None and not np.all(np.less(*np.asarray(self.bounds_m, float))):
@@ -286,6 +295,16 @@ def resolve_device(name: str | None) -> str:
     return f"CUDA:{int(index or 0)}"
 
 
+def _engine(cfg: MeshConfig, device: str) -> str:
+    """``numba`` or ``open3d`` for ``cfg.engine`` on Open3D's ``device`` (``CPU:0``, ``CUDA:0``)."""
+    on_cpu = device.upper().startswith("CPU")
+    if cfg.engine == "auto":
+        return "numba" if on_cpu else "open3d"
+    if cfg.engine == "numba" and not on_cpu:
+        raise MeshError(f"mesh engine numba runs on the CPU, not {device}: use engine auto or open3d")
+    return cfg.engine
+
+
 def _block_box_mask(blocks: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.all((blocks >= lo) & (blocks < hi), axis=1)
 
@@ -340,42 +359,51 @@ def _triangle_areas_m2(vertices: np.ndarray, triangles: np.ndarray, batch: int =
     return out
 
 
-def _vertex_graph(triangles: np.ndarray, n: int):
-    """The triangles' edges (0–1, 1–2) as a CSR adjacency of ``n`` vertices, duplicates kept
-    (connected components do not mind them): scipy's own COO→CSR pass, without the
-    sort-and-sum of duplicates ``tocsr()`` adds, which was most of this step's time."""
-    from scipy.sparse import coo_matrix, csr_matrix
-    rows = np.concatenate([triangles[:, 0], triangles[:, 1]]).astype(np.int32)
-    cols = np.concatenate([triangles[:, 1], triangles[:, 2]]).astype(np.int32)
-    data = np.ones(len(rows), np.int8)
-    try:
-        from scipy.sparse._sparsetools import coo_tocsr
-    except ImportError:                                  # a scipy that moved it: the public, slower way
-        return coo_matrix((data, (rows, cols)), shape=(n, n)).tocsr()
-    indptr = np.empty(n + 1, np.int32)
-    indices = np.empty(len(rows), np.int32)
-    out = np.empty(len(rows), np.int8)
-    coo_tocsr(n, n, len(rows), rows, cols, data, indptr, indices, out)
-    return csr_matrix((out, indices, indptr), shape=(n, n))
+_COMPONENT_KERNELS: dict = {}
+
+
+def _component_roots(triangles, n):  # pragma: no cover - runs compiled
+    """Union-find over the triangles' edges (0–1, 1–2): each vertex's component, named by one of
+    its vertices."""
+    parent = np.arange(n, dtype=np.int32)
+    for i in range(triangles.shape[0]):
+        for j in range(2):
+            a, b = triangles[i, j], triangles[i, j + 1]
+            while parent[a] != a:                        # path halving
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            while parent[b] != b:
+                parent[b] = parent[parent[b]]
+                b = parent[b]
+            if a != b:
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+    for v in range(n):
+        parent[v] = parent[parent[v]]                   # roots are below v: already final
+    return parent
 
 
 def _remove_small_components(vertices: np.ndarray, triangles: np.ndarray, min_area_m2: float):
     """Drop connected components (triangles sharing vertices) smaller than ``min_area_m2``.
 
-    scipy's connected components, not Open3D's ``cluster_connected_triangles``: on the
-    16.5 M-triangle 5 mm lab mesh Open3D took 127 s and ~9 GB (its edge map), this ~5 s."""
+    A compiled union-find (:func:`_component_roots`): on the 16.5 M-triangle 5 mm lab mesh
+    Open3D's ``cluster_connected_triangles`` took 127 s and ~9 GB (its edge map), scipy's
+    connected components on the vertex graph ~5 s, most of it building the graph."""
     if min_area_m2 <= 0 or len(triangles) == 0:
         return vertices, triangles, 0, 0
-    from scipy.sparse.csgraph import connected_components
-    n_comp, label = connected_components(_vertex_graph(triangles, len(vertices)), directed=False)
-    tri_label = label[triangles[:, 0]]
-    area = np.bincount(tri_label, _triangle_areas_m2(vertices, triangles), n_comp)
+    from ._jit import kernels
+    roots = kernels(_COMPONENT_KERNELS, roots=_component_roots)["roots"](
+        np.ascontiguousarray(triangles, np.int32), len(vertices))
+    tri_root = roots[triangles[:, 0]]
+    area = np.bincount(tri_root, _triangle_areas_m2(vertices, triangles), len(vertices))
     small = area < min_area_m2
-    drop = small[tri_label]
+    drop = small[tri_root]
     if not drop.any():
         return vertices, triangles, 0, 0
     v, t = _compact(vertices, triangles[~drop])
-    return v, t, int(small.sum()), int(drop.sum())
+    return v, t, int((small & (roots == np.arange(len(vertices)))).sum()), int(drop.sum())
 
 
 def _chunk_origin(blocks: np.ndarray, chunk_blocks: int) -> np.ndarray:
@@ -390,18 +418,10 @@ def _chunk_origin(blocks: np.ndarray, chunk_blocks: int) -> np.ndarray:
     return origin
 
 
-def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], cfg: MeshConfig,
-          device: str = "CPU:0", stages: _Stages | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
-    """The chunked fusion and extraction (see the module docstring) on Open3D's ``device``;
-    runs in the child when ``cfg.isolate``. Returns float32 vertices, int32 triangles, uint8
-    stats (with ``stages``: their times and peak RSS recorded there too)."""
-    import open3d as o3d
+def _list_blocks(o3d, depths, Ks, poses, cfg: MeshConfig, dev):
+    """Each view's blocks (Open3D's frustum pass over its depth, cropped to ``cfg.bounds_m``) and
+    the Open3D images, intrinsics (pixel centres at +0.5) and extrinsics it was given."""
     o3c = o3d.core
-    dev = o3c.Device(device)
-    stages = stages or _Stages()
-    times: dict[str, float] = {}
-    t0 = time.perf_counter()
-    trunc = float(cfg.trunc_voxels)
     images, intrinsics, extrinsics, view_blocks = [], [], [], []
     scratch = _grid(o3d, cfg.voxel_m, 1, dev)
     for d, K, T in zip(depths, Ks, poses):
@@ -412,75 +432,178 @@ def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray
         # intrinsics and extrinsics stay on the CPU: Open3D reads them there for any device
         Kt, Tt = o3c.Tensor(Ko), o3c.Tensor(np.asarray(T, np.float64))
         _stage(f"listing the blocks of view {len(images) + 1}/{len(depths)}")
-        b = scratch.compute_unique_block_coordinates(img_d, Kt, Tt, 1000.0, cfg.depth_max_m, trunc).cpu().numpy()
+        b = scratch.compute_unique_block_coordinates(img_d, Kt, Tt, 1000.0, cfg.depth_max_m,
+                                                     float(cfg.trunc_voxels)).cpu().numpy()
         if cfg.bounds_m is not None:
             lo_b = np.floor(np.asarray(cfg.bounds_m[0]) / (cfg.voxel_m * _BLOCK_RES)).astype(np.int64)
             hi_b = np.floor(np.asarray(cfg.bounds_m[1]) / (cfg.voxel_m * _BLOCK_RES)).astype(np.int64) + 1
             b = b[_block_box_mask(b, lo_b, hi_b)]
         images.append(img_d)
-        intrinsics.append(Kt)
+        intrinsics.append(Ko)
         extrinsics.append(Tt)
         view_blocks.append(b.astype(np.int64))
-    del scratch
+    return images, intrinsics, extrinsics, view_blocks
+
+
+def _in_bounds(V: np.ndarray, T: np.ndarray, bounds_m) -> np.ndarray:
+    centroid = V[T].mean(1, dtype=np.float64)
+    return np.all((centroid >= bounds_m[0]) & (centroid < bounds_m[1]), axis=1)
+
+
+def _chunk_open3d(o3d, dev, sel, images, intrinsics, extrinsics, cfg: MeshConfig, core_lo, core_hi, stages):
+    """One chunk on Open3D's ``VoxelBlockGrid`` (the CUDA path, and ``engine="open3d"``): its
+    triangles owned by the core (see the module docstring) as (vertices, triangles), or None."""
+    o3c = o3d.core
+    capacity = sum(len(s) for s in sel)
+    with stages("integrate"):
+        vbg = _grid(o3d, cfg.voxel_m, capacity, dev)
+        for s, img_d, Ko, Tt in zip(sel, images, intrinsics, extrinsics):
+            if len(s):
+                vbg.integrate(o3c.Tensor(s.astype(np.int32)).to(dev), img_d, o3c.Tensor(Ko), Tt, 1000.0,
+                              cfg.depth_max_m, float(cfg.trunc_voxels))
+    with stages("extract"):
+        mesh = vbg.extract_triangle_mesh(cfg.min_views - 0.5).cpu()
+        del vbg
+        v = mesh.vertex.positions.numpy()
+        tri = mesh.triangle.indices.numpy() if "indices" in mesh.triangle else np.zeros((0, 3), np.int32)
+    if not len(tri):
+        return 0, None
+    # The owning cell: that of the triangle's lowest corner per axis (floor per vertex, then the
+    # minimum over the corners). Any function of the corners' exact float32 values would do,
+    # since neighbouring chunks extract the same triangle bit for bit; this one is a per-vertex
+    # pass, and within one voxel of the marching-cubes cell that made the triangle, so inside
+    # the margin.
+    vcell = np.floor(v / np.float32(cfg.voxel_m)).astype(np.int32)
+    cell = np.minimum(np.minimum(vcell[tri[:, 0]], vcell[tri[:, 1]]), vcell[tri[:, 2]])
+    keep = _block_box_mask(cell, core_lo * _BLOCK_RES, core_hi * _BLOCK_RES)
+    if cfg.bounds_m is not None:
+        keep &= _in_bounds(v, tri, cfg.bounds_m)
+    return len(tri), (_compact(v, tri[keep]) if keep.any() else None)
+
+
+class _BlockKeys:
+    """Block coordinates as sortable integers within the box of ``blocks`` (plus one block on
+    the upper sides, the margin a chunk reads)."""
+
+    def __init__(self, blocks: np.ndarray):
+        self.lo = blocks.min(0)
+        self.span = blocks.max(0) - self.lo + 2
+
+    def key(self, b: np.ndarray) -> np.ndarray:
+        r = b - self.lo
+        return (r[:, 0] * self.span[1] + r[:, 1]) * self.span[2] + r[:, 2]
+
+    def coords(self, k: np.ndarray) -> np.ndarray:
+        yz, z = np.divmod(k, self.span[2])
+        x, y = np.divmod(yz, self.span[1])
+        return np.stack([x, y, z], 1) + self.lo
+
+
+def _chunk_numba(keys: _BlockKeys, view_keys, sel_masks, depths, intrinsics, poses, cfg: MeshConfig, core_lo,
+                 core_hi, stages):
+    """One chunk with the compiled kernels (:mod:`process.voxels`): dense 16³ blocks for its
+    core and one block beyond its upper faces, where the cells of its last voxel layer read
+    their upper corners. Returns (triangles extracted, (vertices, triangles, edge keys, shared)
+    or None)."""
+    from . import voxels
+    chunk_keys = np.unique(np.concatenate([k[m] for k, m in zip(view_keys, sel_masks)]))
+    coords = keys.coords(chunk_keys)
+    with stages("integrate"):
+        tsdf = np.zeros((len(coords), voxels.BLOCK_RES ** 3), np.float32)
+        weight = np.zeros_like(tsdf)
+        for k, m, d, Ko, T in zip(view_keys, sel_masks, depths, intrinsics, poses):
+            if m.any():
+                voxels.integrate_blocks(tsdf, weight, coords, np.searchsorted(chunk_keys, k[m]), d, Ko, T, cfg.voxel_m,
+                                        cfg.voxel_m * cfg.trunc_voxels, cfg.depth_max_m)
+    with stages("extract"):
+        core = _block_box_mask(coords, core_lo, core_hi)
+        V, T, vkeys, shared = voxels.marching_cubes_blocks(
+            tsdf, weight, coords, voxels.neighbour_table(coords), core, cfg.min_views - 0.5, cfg.voxel_m,
+            keys.lo * _BLOCK_RES, keys.span * _BLOCK_RES, core_lo)
+        del tsdf, weight
+    n = len(T)
+    if n and cfg.bounds_m is not None:
+        keep = _in_bounds(V, T, cfg.bounds_m)
+        if not keep.all():
+            V, T, vkeys, shared = _compact(V, T[keep], vkeys, shared)
+    return n, ((V, T, vkeys, shared) if len(T) else None)
+
+
+def _weld_by_key(V: np.ndarray, T: np.ndarray, keys: np.ndarray, shared: np.ndarray):
+    """Merge the vertices neighbouring chunks both made for one voxel edge (same key): exact,
+    since a key names an edge, not a position."""
+    idx = np.flatnonzero(shared)
+    order = idx[np.argsort(keys[idx], kind="stable")]
+    k = keys[order]
+    repeat = np.flatnonzero(k[1:] == k[:-1]) + 1
+    if not len(repeat):
+        return V, T, 0
+    first = np.maximum.accumulate(np.where(np.r_[True, k[1:] != k[:-1]], np.arange(len(k)), 0))
+    remap = np.arange(len(V), dtype=np.int32)
+    remap[order[repeat]] = order[first[repeat]]
+    v, t = _compact(V, remap[T])
+    return v, t, int(len(repeat))
+
+
+def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray], cfg: MeshConfig,
+          device: str = "CPU:0", stages: _Stages | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The chunked fusion and extraction (see the module docstring) on Open3D's ``device``, with
+    the compiled kernels on the CPU unless ``cfg.engine`` says ``open3d``; runs in the child when
+    ``cfg.isolate``. Returns float32 vertices, int32 triangles, stats (with ``stages``: their
+    times and peak RSS recorded there too)."""
+    import open3d as o3d
+    dev = o3d.core.Device(device)
+    compiled = _engine(cfg, device) == "numba"
+    stages = stages or _Stages()
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
+    images, intrinsics, extrinsics, view_blocks = _list_blocks(o3d, depths, Ks, poses, cfg, dev)
     times["blocks_s"] = time.perf_counter() - t0
 
     cb = cfg.chunk_blocks
     all_blocks = np.unique(np.concatenate(view_blocks), axis=0)
     origin = _chunk_origin(all_blocks, cb)
     chunk_keys = np.unique(np.floor_divide(all_blocks - origin, cb), axis=0)
-    weight_threshold = cfg.min_views - 0.5
-    parts_v, parts_t = [], []
+    if compiled:
+        del images
+        keys = _BlockKeys(all_blocks)
+        view_keys = [keys.key(b) for b in view_blocks]
+    parts: list[tuple] = []
     n_vertices = extracted = max_blocks = max_triangles = 0
     for i, key in enumerate(chunk_keys):
         core_lo, core_hi = key * cb + origin, (key + 1) * cb + origin
-        lo, hi = core_lo - 1, core_hi + 1                    # one block of margin on every side
-        sel = [b[_block_box_mask(b, lo, hi)] for b in view_blocks]
-        # Open3D rehashes when size + (keys in this call) > capacity, counting duplicates, so
-        # the sum over views is the capacity that never rehashes.
-        capacity = sum(len(s) for s in sel)
+        # Open3D's ownership rule needs a block of margin on every side; the compiled cells,
+        # owned by their origin voxel, only on the upper ones.
+        lo, hi = (core_lo, core_hi + 1) if compiled else (core_lo - 1, core_hi + 1)
+        masks = [_block_box_mask(b, lo, hi) for b in view_blocks]
+        capacity = sum(int(m.sum()) for m in masks)
         where = f"chunk {i + 1}/{len(chunk_keys)} ({capacity} blocks)"
-        _stage(f"integrating {where}")
-        with stages("integrate"):
-            vbg = _grid(o3d, cfg.voxel_m, capacity, dev)
-            for s, img_d, Kt, Tt in zip(sel, images, intrinsics, extrinsics):
-                if len(s):
-                    vbg.integrate(o3c.Tensor(s.astype(np.int32)).to(dev), img_d, Kt, Tt, 1000.0, cfg.depth_max_m, trunc)
-        _stage(f"extracting {where}")
-        with stages("extract"):
-            mesh = vbg.extract_triangle_mesh(weight_threshold).cpu()
-            del vbg
-            v = mesh.vertex.positions.numpy()
-            tri = mesh.triangle.indices.numpy() if "indices" in mesh.triangle else np.zeros((0, 3), np.int32)
-        extracted += len(tri)
-        max_blocks, max_triangles = max(max_blocks, capacity), max(max_triangles, len(tri))
-        if len(tri):
-            # The owning cell: that of the triangle's lowest corner per axis (floor per vertex,
-            # then the minimum over the corners). Any function of the corners' exact float32
-            # values would do, since neighbouring chunks extract the same triangle bit for bit;
-            # this one is a per-vertex pass, and within one voxel of the marching-cubes cell
-            # that made the triangle, so inside the margin.
-            vcell = np.floor(v / np.float32(cfg.voxel_m)).astype(np.int32)
-            cell = np.minimum(np.minimum(vcell[tri[:, 0]], vcell[tri[:, 1]]), vcell[tri[:, 2]])
-            keep = _block_box_mask(cell, core_lo * _BLOCK_RES, core_hi * _BLOCK_RES)
-            if cfg.bounds_m is not None:
-                centroid = v[tri].mean(1, dtype=np.float64)
-                keep &= np.all((centroid >= cfg.bounds_m[0]) & (centroid < cfg.bounds_m[1]), axis=1)
-            if keep.any():
-                cv, ct = _compact(v, tri[keep])
-                parts_v.append(cv)
-                parts_t.append(ct + n_vertices)
-                n_vertices += len(cv)
+        _stage(f"fusing {where}")
+        if compiled:
+            n, part = _chunk_numba(keys, view_keys, masks, depths, intrinsics, poses, cfg, core_lo, core_hi, stages)
+        else:
+            n, part = _chunk_open3d(o3d, dev, [b[m] for b, m in zip(view_blocks, masks)], images, intrinsics,
+                                    extrinsics, cfg, core_lo, core_hi, stages)
+        extracted += n
+        max_blocks, max_triangles = max(max_blocks, capacity), max(max_triangles, n)
+        if part is not None:
+            parts.append((part[0], part[1] + n_vertices, *part[2:]))
+            n_vertices += len(part[0])
 
     _stage("merging the chunks")
     with stages("merge"):
-        if parts_t:
-            V = np.concatenate(parts_v)
-            T = np.concatenate(parts_t)
+        if parts:
+            V, T, *extra = (np.concatenate(p) for p in zip(*parts))
         else:
-            V, T = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32)
-        del parts_v, parts_t
-        V, T, welded = (_weld_seams(V, T, cfg.voxel_m, cb * _BLOCK_RES, origin * _BLOCK_RES)
-                        if len(chunk_keys) > 1 else (V, T, 0))
+            V, T, extra = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), []
+        del parts
+        if len(chunk_keys) <= 1 or not len(T):
+            welded = 0
+        elif compiled:
+            V, T, welded = _weld_by_key(V, T, *extra)
+        else:
+            V, T, welded = _weld_seams(V, T, cfg.voxel_m, cb * _BLOCK_RES, origin * _BLOCK_RES)
+        del extra
     _stage(f"removing small components of {len(T)} triangles")
     with stages("components"):
         V, T, n_small, tri_small = _remove_small_components(V, T, cfg.min_component_area_m2)
@@ -488,7 +611,8 @@ def _fuse(depths: list[np.ndarray], Ks: list[np.ndarray], poses: list[np.ndarray
     stats = {"blocks": int(len(all_blocks)), "chunks": int(len(chunk_keys)), "chunk_edge_m": cb * _BLOCK_RES * cfg.voxel_m,
              "chunk_max_blocks": int(max_blocks), "chunk_max_triangles": int(max_triangles),
              "triangles_extracted": int(extracted), "vertices_welded": int(welded),
-             "components_removed": n_small, "triangles_removed_small": tri_small, "time": times}
+             "components_removed": n_small, "triangles_removed_small": tri_small,
+             "engine": "numba" if compiled else "open3d", "time": times}
     return V.astype(np.float32, copy=False), T.astype(np.int32, copy=False), stats
 
 
@@ -538,6 +662,7 @@ def tsdf_mesh(views: Sequence[View], config: MeshConfig | None = None, device: s
         stats["time"]["total_s"] = time.perf_counter() - t0
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8) if colors else None, stats
     dev = resolve_device(device)
+    _engine(cfg, dev)
     args = (depths, [v.K for v in used], [v.world_to_camera for v in used], cfg, dev)
     if cfg.isolate:
         V, T, s = run_isolated(_fuse, args, f"TSDF mesh of frame {used[0].frame} at {cfg.voxel_m * 1000:g} mm")
@@ -601,6 +726,7 @@ def make_mesh(views: Sequence[View], config: MeshConfig | None, out_obj: str | o
     used, depths, stats = _usable(views, cfg)
     if used:
         dev = resolve_device(device)
+        _engine(cfg, dev)
         stats["device"] = dev
         args = (used, depths, cfg, out_obj, dev, stats)
         if cfg.isolate:

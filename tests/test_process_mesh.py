@@ -530,9 +530,9 @@ def _reference_choice(V, T, projections, cfg):
 
 
 def test_packed_view_selection_follows_the_rule_corner_by_corner():
-    """Random triangles and five views (two words of packed codes), with every case: seen,
+    """Random triangles and five views, with every case: seen,
     beyond the tolerance, no depth, outside the image, ties; checked against the rule applied
-    one triangle at a time, and in batches smaller than the mesh."""
+    one triangle at a time."""
     from process.texture import Projection
     rng = np.random.default_rng(7)
     n_v, n_t, k = 400, 1500, 5
@@ -547,7 +547,7 @@ def test_packed_view_selection_follows_the_rule_corner_by_corner():
         excess = (z_error - np.float32(0.015)).astype(np.float32)
         projections.append(Projection(np.zeros(n_v, np.float32), np.zeros(n_v, np.float32), z_error, excess,
                                       rng.uniform(-3, 3, 3)))
-    cfg = TextureConfig(batch_triangles=256)
+    cfg = TextureConfig()
     choice, counts = select_views(V, T, projections, cfg)
     expected = _reference_choice(V, T, projections, cfg)
     assert np.array_equal(choice, expected)
@@ -588,26 +588,33 @@ def test_vertex_colours_come_from_the_views_that_see_them():
 
 
 def test_obj_number_text_is_printf_text():
-    """The table-driven formatter against Python's own %d / %.6f, over the widths and edge
-    values a mesh writes (and the digit-by-digit fallback past 10⁸)."""
-    from process.texture import _fixed_chars, _int_chars
+    """The compiled OBJ rows against Python's own %d / %.6f, over the widths and edge values a
+    mesh writes, in batches smaller than the rows (number widths are per batch and column)."""
+    import io
+    from process.objtext import write_face_rows, write_fixed_rows
     rng = np.random.default_rng(0)
-    ints = np.concatenate([rng.integers(0, 10 ** 8, 3000), [0, 1, 9, 10, 9999, 10000, 10001, 99999999],
-                           np.arange(0, 120)])
-    for width in (8, 9):
-        for left in (False, True):
-            got = _int_chars(ints, width, left).tobytes()
-            want = b"".join((b"%-*d" if left else b"%*d") % (width, n) for n in ints)
-            assert got == want, (width, left)
-    big = np.array([10 ** 8, 123456789, 5])
-    assert _int_chars(big, 9, True).tobytes() == b"".join(b"%-9d" % n for n in big)
+    ints = np.concatenate([rng.integers(1, 10 ** 8, 3000), [1, 9, 10, 9999, 10000, 10001, 99999999, 10 ** 8, 123456789],
+                           np.arange(1, 120)])
+    fv, ft = rng.choice(ints, (1500, 3)), rng.choice(ints[ints < 10 ** 5], (1500, 3))
+    got = io.BytesIO()
+    write_face_rows(got, fv, ft, batch=400)
+    wv, wt = len(str(fv.max())), len(str(ft.max()))
+    want = b"".join(b"f" + b"".join(b" %*d/%-*d" % (wv, a, wt, b) for a, b in zip(rv, rt)) + b"\n" for rv, rt in zip(fv, ft))
+    assert got.getvalue() == want
     x = np.concatenate([rng.uniform(-12, 12, 3000), [0.0, -0.0, -4e-7, -6e-7, 4.9999995e-7, 0.5, -9.9999996, 1.0]])
+    x[1000:1400] /= 100                                 # a batch of narrower numbers
     for values in (x.astype(np.float32), np.abs(x) / 12.5):
-        chars = _fixed_chars(values, 6)
-        width = chars.shape[1]
-        want = b"".join(("%.6f" % abs(float(v)) if not (v < 0 and round(abs(float(v)) * 1e6) > 0)
-                         else "-%.6f" % abs(float(v))).rjust(width).encode() for v in values.astype(np.float64))
-        assert chars.tobytes() == want
+        rows = values[:len(values) // 2 * 2].reshape(-1, 2)
+        got = io.BytesIO()
+        write_fixed_rows(got, b"vt", rows, batch=300)
+        want = []
+        for s in range(0, len(rows), 300):
+            tokens = [[("-" if v < 0 and round(abs(float(v)) * 1e6) > 0 else "") + "%.6f" % abs(float(v)) for v in column]
+                      for column in rows[s:s + 300].T.astype(np.float64)]
+            widths = [max(len(t.lstrip("-")) for t in column) + 1 for column in tokens]
+            want += [b"vt" + b"".join(b" " + t.rjust(w).encode() for t, w in zip(row, widths)) + b"\n"
+                     for row in zip(*tokens)]
+        assert got.getvalue() == b"".join(want)
 
 
 def test_make_mesh_records_its_device_stages_and_memory(tmp_path):
