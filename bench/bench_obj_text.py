@@ -31,7 +31,7 @@ def ours_vertices(v: np.ndarray) -> bytes:
 def ours_faces(fv: np.ndarray, ft: np.ndarray) -> bytes:
     from process.objtext import write_face_rows
     b = io.BytesIO()
-    write_face_rows(b, fv, ft)
+    write_face_rows(b, fv - 1, ft - 1)
     return b.getvalue()
 
 

@@ -52,18 +52,19 @@ def write_fixed_rows(f, prefix: bytes, values: np.ndarray, batch: int = BATCH_RO
 
 
 def write_face_rows(f, vertex_index: np.ndarray, uv_index: np.ndarray, batch: int = BATCH_ROWS) -> None:
-    """Write ``f v/t v/t v/t`` rows to ``f`` from 1-based (T, 3) vertex and texture indices:
-    vertex indices right-aligned to the widest of the file, texture indices left-aligned."""
+    """Write ``f v/t v/t v/t`` rows to ``f`` from 0-based (T, 3) vertex and texture indices,
+    1-based as OBJ counts: vertex indices right-aligned to the widest of the file, texture
+    indices left-aligned."""
     n = len(vertex_index)
     if n == 0:
         return
-    wv = count_digits(int(vertex_index.max()))
-    wt = count_digits(int(uv_index.max()))
+    wv = count_digits(int(vertex_index.max()) + 1)
+    wt = count_digits(int(uv_index.max()) + 1)
     buf = np.empty(min(n, batch) * (1 + 3 * (wv + wt + 2) + 1), np.uint8)
     faces = _kernels()["faces"]
     for s in range(0, n, batch):
-        fv = np.ascontiguousarray(vertex_index[s:s + batch], np.int64)
-        ft = np.ascontiguousarray(uv_index[s:s + batch], np.int64)
+        fv = np.ascontiguousarray(vertex_index[s:s + batch])
+        ft = np.ascontiguousarray(uv_index[s:s + batch])
         f.write(memoryview(buf)[:faces(fv, ft, wv, wt, buf)])
 
 
@@ -105,13 +106,15 @@ def _fixed_rows(values, prefix, out):  # pragma: no cover - runs compiled
                 out[at] = 45
                 at += 1
             for k in range(nd - 1, -1, -1):
-                out[at + k] = 48 + whole % 10
-                whole //= 10
+                r = whole // 10
+                out[at + k] = 48 + (whole - 10 * r)
+                whole = r
             at += nd
             out[at] = 46
             for k in range(6, 0, -1):
-                out[at + k] = 48 + frac % 10
-                frac //= 10
+                r = frac // 10
+                out[at + k] = 48 + (frac - 10 * r)
+                frac = r
             at += 7
         out[at] = 10
         at += 1
@@ -119,39 +122,43 @@ def _fixed_rows(values, prefix, out):  # pragma: no cover - runs compiled
 
 
 def _face_rows(fv, ft, wv, wt, out):  # pragma: no cover - runs compiled
+    """Rows ``f v/t v/t v/t`` of the 0-based indices ``fv``, ``ft`` written 1-based."""
     at = 0
     for i in range(fv.shape[0]):
         out[at] = 102                                  # f
         at += 1
         for j in range(3):
             out[at] = 32
-            at += 1
-            v = fv[i, j]
-            nd, rest = 1, v
-            while rest >= 10:
-                rest //= 10
-                nd += 1
-            for _ in range(wv - nd):
-                out[at] = 32
-                at += 1
-            for k in range(nd - 1, -1, -1):
-                out[at + k] = 48 + v % 10
-                v //= 10
-            at += nd
+            v = np.int64(fv[i, j]) + 1                 # right-aligned in at + 1 … at + wv
+            p = at + wv
+            while True:
+                q = v // 10
+                out[p] = 48 + (v - 10 * q)
+                p -= 1
+                v = q
+                if v == 0:
+                    break
+            while p > at:
+                out[p] = 32
+                p -= 1
+            at += wv + 1
             out[at] = 47                               # /
-            at += 1
-            t = ft[i, j]
-            nd, rest = 1, t
-            while rest >= 10:
-                rest //= 10
+            t = np.int64(ft[i, j]) + 1                 # left-aligned in at + 1 … at + wt
+            nd, top = 1, np.int64(10)
+            while t >= top:
                 nd += 1
-            for k in range(nd - 1, -1, -1):
-                out[at + k] = 48 + t % 10
-                t //= 10
-            at += nd
-            for _ in range(wt - nd):
-                out[at] = 32
-                at += 1
+                top *= 10
+            p = at + nd
+            while True:
+                q = t // 10
+                out[p] = 48 + (t - 10 * q)
+                p -= 1
+                t = q
+                if t == 0:
+                    break
+            for p in range(at + nd + 1, at + wt + 1):
+                out[p] = 32
+            at += wt + 1
         out[at] = 10
         at += 1
     return at

@@ -433,7 +433,7 @@ def write_textured_obj(path_obj: str | os.PathLike, vertices: np.ndarray, triang
         write_fixed_rows(f, b"v", vertices)
         write_fixed_rows(f, b"vt", uv_table)
         f.write(f"usemtl {name}\n".encode())
-        write_face_rows(f, triangles.reshape(-1, 3).astype(np.int64) + 1, uv_index.reshape(-1, 3).astype(np.int64) + 1)
+        write_face_rows(f, triangles.reshape(-1, 3), uv_index.reshape(-1, 3))
     os.replace(tmp, path)
     return path
 

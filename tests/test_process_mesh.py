@@ -597,7 +597,7 @@ def test_obj_number_text_is_printf_text():
                            np.arange(1, 120)])
     fv, ft = rng.choice(ints, (1500, 3)), rng.choice(ints[ints < 10 ** 5], (1500, 3))
     got = io.BytesIO()
-    write_face_rows(got, fv, ft, batch=400)
+    write_face_rows(got, fv - 1, ft - 1, batch=400)
     wv, wt = len(str(fv.max())), len(str(ft.max()))
     want = b"".join(b"f" + b"".join(b" %*d/%-*d" % (wv, a, wt, b) for a, b in zip(rv, rt)) + b"\n" for rv, rt in zip(fv, ft))
     assert got.getvalue() == want
