@@ -129,36 +129,26 @@ def _face_rows(fv, ft, wv, wt, out):  # pragma: no cover - runs compiled
         at += 1
         for j in range(3):
             out[at] = 32
-            v = np.int64(fv[i, j]) + 1                 # right-aligned in at + 1 … at + wv
-            p = at + wv
-            while True:
-                q = v // 10
-                out[p] = 48 + (v - 10 * q)
-                p -= 1
-                v = q
-                if v == 0:
-                    break
-            while p > at:
-                out[p] = 32
-                p -= 1
-            at += wv + 1
-            out[at] = 47                               # /
-            t = np.int64(ft[i, j]) + 1                 # left-aligned in at + 1 … at + wt
-            nd, top = 1, np.int64(10)
-            while t >= top:
-                nd += 1
-                top *= 10
-            p = at + nd
-            while True:
-                q = t // 10
-                out[p] = 48 + (t - 10 * q)
-                p -= 1
-                t = q
-                if t == 0:
-                    break
-            for p in range(at + nd + 1, at + wt + 1):
-                out[p] = 32
-            at += wt + 1
+            at += 1
+            for half in range(2):                      # v right-aligned, / , t left-aligned
+                x = np.int64(fv[i, j] if half == 0 else ft[i, j]) + 1
+                width = wv if half == 0 else wt
+                nd, top = 1, np.int64(10)
+                while x >= top:
+                    nd += 1
+                    top *= 10
+                for p in range(at, at + width):
+                    out[p] = 32
+                p = at + (width - 1 if half == 0 else nd - 1)
+                for _ in range(nd):
+                    q = x // 10
+                    out[p] = 48 + (x - 10 * q)
+                    p -= 1
+                    x = q
+                at += width
+                if half == 0:
+                    out[at] = 47
+                    at += 1
         out[at] = 10
         at += 1
     return at

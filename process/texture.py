@@ -13,13 +13,14 @@ tiled, and a corner's UV is its projected pixel in the chosen view's tile — no
 Conventions: OpenCV intrinsics (pixel centres at integer coordinates); OBJ texture coordinates
 with v up and texel centres at (i + 0.5) / size, as :mod:`align.mesh` reads them.
 
-Speed (issue 15; docs/benchmarks.md, "Mesh stage: baseline against today"). Per vertex and view
-the z-test's outcome is packed into one byte (four views to a uint32), so a triangle's test in
-every view is three gathers and two additions; the normals, which only break ties, are made
-for the triangles that have one; the UV table is indexed by (vertex, view) pairs marked in a
-bitmap, not found by sorting 3 × T corner coordinates; the OBJ's numbers come from tables of
-four ASCII digits, two lookups a number where a division per digit was. Per-element passes run
-in batches of 2²⁰ rows, so their temporaries are recycled memory, not fresh pages.
+Speed (issue 15; docs/benchmarks.md, "Mesh stage: baseline against today"). The view choice is
+one compiled pass over the triangles (numba: every view's z-test of the three corners, no
+per-view temporaries), 5× faster than the array code it replaced and the same choice on the
+5 mm lab's 16.6 M triangles; the normals, which only break ties, are made when some triangle
+has one; the UV table is indexed by (vertex, view) pairs marked in a bitmap, not found by
+sorting 3 × T corner coordinates; the OBJ's text is formatted compiled (:mod:`process.objtext`),
+the same bytes as before. Per-element array passes run in batches of 2²⁰ rows, so their
+temporaries are recycled memory, not fresh pages.
 """
 from __future__ import annotations
 

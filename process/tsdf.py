@@ -1,34 +1,44 @@
-"""The TSDF mesh of a frameset: every view's registered depth fused into Open3D's
-``VoxelBlockGrid`` and extracted by marching cubes, in spatial chunks; small components
-removed; then textured from the views (:mod:`process.texture`) by :func:`make_mesh`.
+"""The TSDF mesh of a frameset: every view's registered depth fused into a truncated signed
+distance on 16³-voxel blocks and extracted by marching cubes, in spatial chunks; small
+components removed; then textured from the views (:mod:`process.texture`) by :func:`make_mesh`.
+
+Two engines (``MeshConfig.engine``). On the CPU the integration and the marching cubes are
+compiled here (:mod:`process.voxels`, numba): Open3D's integration number for number, so the
+same vertices bit for bit, but dense per-chunk block arrays, one vertex per voxel edge shared by
+the cells around it, and no hash map. On a CUDA device (``--device``) it is Open3D's
+``VoxelBlockGrid``; ``engine="open3d"`` runs that path on the CPU too (the tests do). The block
+listing (Open3D's frustum pass over each view's depth, cheap) and everything after extraction
+are the same code for both.
 
 Why chunks. A lab-sized room at 5 mm voxels is ~25 k blocks and ~17 M triangles from four
 Kinects (measured on the synthetic lab, docs/accuracy.md "Processing"); Open3D's CPU extraction
-has been seen to die with a segmentation fault past ~10 M triangles (facts.md). So the
-grid is never built whole: the blocks each view touches are listed first (Open3D's own frustum
-pass, cheap), grouped into cubes of ``chunk_blocks`` blocks, and each cube gets its own grid,
-preallocated to exactly what it will hold (no rehash: a rehash cost 15–24 s at room scale),
-integrating only its blocks plus one block of margin on every side, so the marching-cubes cells
-at its faces see the same voxels a whole-room grid would. Each triangle is kept by the one
-chunk that owns the cell of its lowest corner (per axis); the margin guarantees that chunk
-extracted it (a cell's triangles have their corners on the cell's edges, or by float rounding
-just outside), so no triangle is lost or doubled, and vertices on chunk faces — the same float32 values from the same voxels — are
-welded.
+has been seen to die with a segmentation fault past ~10 M triangles (facts.md), and a whole
+room's dense blocks would hold ~2 GB. So the grid is never built whole: the listed blocks are
+grouped into cubes of ``chunk_blocks`` blocks, and each cube gets its own grid of exactly the
+blocks it needs (Open3D's preallocated: a rehash cost 15–24 s at room scale). Compiled, a chunk
+integrates its core and one block beyond its upper faces, and extracts the cells whose origin
+voxel is in its core; a vertex is named by its voxel edge, so the vertices that neighbouring
+chunks both made on their shared faces are welded by that name, exactly. Open3D's chunks carry
+one block of margin on every side and keep each triangle in the one chunk that owns the cell of
+its lowest corner (per axis); the margin guarantees that chunk extracted it (a cell's triangles
+have their corners on the cell's edges, or by float rounding just outside), so no triangle is
+lost or doubled, and vertices on chunk faces — the same float32 values from the same voxels —
+are welded where bit-identical.
 
-Why a child process. Extraction is native code; by default the whole fusion runs in a fresh
-interpreter (``isolate``), so a segfault or the OOM killer becomes a :class:`MeshError` naming
-the stage and chunk instead of killing the caller (a ``station-process run`` worker, a Dask
-task) without a word. It is a ``subprocess``, not ``multiprocessing``: pool workers are daemons
-and may not have children. :func:`make_mesh` runs all of a frameset there — fusion, texture,
+Why a child process. By default the whole fusion runs in a fresh interpreter (``isolate``), so
+a segfault in native code (Open3D's) or the OOM killer becomes a :class:`MeshError` naming the
+stage and chunk instead of killing the caller (a ``station-process run`` worker, a Dask task)
+without a word. It is a ``subprocess``, not ``multiprocessing``: pool workers are daemons and
+may not have children. :func:`make_mesh` runs all of a frameset there — fusion, texture,
 writing — so the mesh never crosses back, and the child keeps freed memory for reuse
 (:func:`recycle_freed_memory`), which the caller, a long-lived process, should not.
 
 Speed (issue 15; docs/benchmarks.md, "Mesh stage: baseline against today"). The grid holds no
 colour: integrating colour cost 3.7× the geometry and made extraction 1.7× slower; the PLY's
 vertex colours come from the views (:func:`process.texture.vertex_colors`) in the texture pass,
-which projects every vertex anyway. The geometry is the same, bit for bit. ``device`` puts the
-grid, the images and the marching cubes on Open3D's CUDA device when asked (``--device``); the
-chunking and everything after extraction are the same code on either.
+which projects every vertex anyway. The compiled engine took the 5 mm lab's fusion from ~50 to
+~17 CPU-seconds (integration 4.4, marching cubes 4.7, weld 2.4, small components 3.6 by
+union-find, against scipy's graph).
 
 Conventions: world metres, world→camera poses, OpenCV intrinsics (pixel centres at integer
 coordinates). Open3D's integration truncates the projected coordinate to pick a pixel, i.e.
@@ -86,9 +96,10 @@ class MeshConfig:
     4-camera rig see, i.e. a fraction of a room."""
     chunk_blocks: int = 24
     """Chunk edge in blocks (24 × 16 voxels × 5 mm = 1.92 m; it scales with the voxel). It
-    bounds what one native extraction holds: on the synthetic lab at 5 mm the largest of 39
-    chunks had 1.45 M triangles (5.7 k blocks), an order of magnitude below the ~10 M where
-    Open3D has crashed, while the margins cost 13 % more triangles extracted than kept."""
+    bounds what one extraction holds: on the synthetic lab at 5 mm the largest of 39 chunks had
+    1.45 M triangles (5.7 k blocks; ~0.5 GB of dense blocks and edge slots compiled), an order
+    of magnitude below the ~10 M where Open3D has crashed, while Open3D's margins cost 13 % more
+    triangles extracted than kept (the compiled engine extracts each cell once)."""
     min_component_area_m2: float = 0.01
     """Connected components smaller than this (10 × 10 cm) are dropped: they are the sheets
     that flying pixels at depth edges and isolated noise leave in free space (27.5 k
