@@ -399,9 +399,10 @@ def _component_roots(triangles, n):  # pragma: no cover - runs compiled
 def _remove_small_components(vertices: np.ndarray, triangles: np.ndarray, min_area_m2: float):
     """Drop connected components (triangles sharing vertices) smaller than ``min_area_m2``.
 
-    A compiled union-find (:func:`_component_roots`): on the 16.5 M-triangle 5 mm lab mesh
-    Open3D's ``cluster_connected_triangles`` took 127 s and ~9 GB (its edge map), scipy's
-    connected components on the vertex graph ~5 s, most of it building the graph."""
+    A compiled union-find (:func:`_component_roots`): on the 16.5 M-triangle 5 mm lab mesh it
+    and the areas take ~3.6 CPU-s, where scipy's connected components on the vertex graph took
+    ~5 s (most of it building the graph) and Open3D's ``cluster_connected_triangles`` 127 s and
+    ~9 GB (its edge map)."""
     if min_area_m2 <= 0 or len(triangles) == 0:
         return vertices, triangles, 0, 0
     from ._jit import kernels
