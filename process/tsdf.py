@@ -463,8 +463,9 @@ def _in_bounds(V: np.ndarray, T: np.ndarray, bounds_m) -> np.ndarray:
 
 
 def _chunk_open3d(o3d, dev, sel, images, intrinsics, extrinsics, cfg: MeshConfig, core_lo, core_hi, stages):
-    """One chunk on Open3D's ``VoxelBlockGrid`` (the CUDA path, and ``engine="open3d"``): its
-    triangles owned by the core (see the module docstring) as (vertices, triangles), or None."""
+    """One chunk on Open3D's ``VoxelBlockGrid`` (the CUDA path, and ``engine="open3d"``):
+    (triangles extracted, (vertices, triangles) of those its core owns (see the module
+    docstring), or None)."""
     o3c = o3d.core
     capacity = sum(len(s) for s in sel)
     with stages("integrate"):
