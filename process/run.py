@@ -273,7 +273,7 @@ def _train_splat(scene: Scene, n: int, views, init: dict, config: ProcessConfig,
     """Frame ``n``'s trained splats from the initialisation just written, warm from frame
     n − 1's trained splats when the config says so and they are there."""
     import sys
-    from .ply import read_ply
+    from geometry.ply import read_ply
     from .splat_model import latest_iteration_ply, make_trained_splat, model_dir
     cfg = config.train_config
     root = geometry_root(out_root, scene) / "3dgs"

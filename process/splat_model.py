@@ -64,7 +64,7 @@ def write_model(final: Path, fields: dict, iteration: int, sh_degree: int, views
                 source_path: Path, train_record: dict, eval_record: dict) -> Path:
     """The model folder (module docstring) under a temporary name, then renamed into place;
     ``splat_eval.json`` is written last. Returns the trained PLY's path."""
-    from .ply import write_ply
+    from geometry.ply import write_ply
     from .splat import _replace_dir
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -159,7 +159,7 @@ def make_trained_splat(views: Sequence[View], init_fields: dict, sh_degree: int,
     """Train frame ``frame``'s splats (warm from the trained PLY ``warm_from`` when given),
     evaluate them and write the model folder. ``note(line)`` receives the one-line CPU-time
     note. Returns the record for process.json."""
-    from .ply import read_ply
+    from geometry.ply import read_ply
     from .splat_train import (cpu_note, evaluate, fields_from_params, params_from_fields, resolve_device, train,
                               train_views, warm_start)
     t0 = time.perf_counter()

@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .render import RaycastRenderer, shade
+from geometry.raycast import MeshRenderer
+
+from .render import shade
 from .world import SimWorld
 
 __all__ = ["world_of", "render_truth", "truth_references", "write_eval_views", "main"]
@@ -33,16 +35,16 @@ def world_of(sim_session: str | Path) -> SimWorld:
 
 
 def render_truth(world: SimWorld, n: int, K: np.ndarray, world_to_camera: np.ndarray, width_px: int,
-                 height_px: int, *, renderer: RaycastRenderer | None = None) -> np.ndarray:
+                 height_px: int, *, renderer: MeshRenderer | None = None) -> np.ndarray:
     """Frame ``n`` of ``world`` through an ideal pinhole ``K`` (pixel centres at integers) at
     ``world_to_camera``: (H, W, 3) uint8 BGR, black where no surface is hit. Pass ``renderer``
-    (:class:`RaycastRenderer` of ``world.mesh_at(n)``) to render many poses of one frame."""
-    renderer = renderer or RaycastRenderer(world.mesh_at(n))
+    (:class:`MeshRenderer` of ``world.mesh_at(n)``) to render many poses of one frame."""
+    renderer = renderer or MeshRenderer(world.mesh_at(n), mipmaps=True)
     u, v = np.meshgrid(np.arange(width_px, dtype=np.float32), np.arange(height_px, dtype=np.float32))
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
     rays = rays.astype(np.float32)
     T = np.asarray(world_to_camera, np.float64)
-    hits = renderer.cast(T, rays)
+    hits = renderer.cast_camera(T, rays)
     R = T[:3, :3].astype(np.float32)
     ray_len = np.sqrt(np.einsum("ij,ij->i", rays, rays))
     dirs = (rays @ R) / ray_len[:, None]
@@ -64,7 +66,7 @@ def truth_references(world: SimWorld, n: int, poses: dict[str, np.ndarray], K: n
     """Truth views of frame ``n`` at every pose of ``poses`` (kind → (M, 4, 4) world→camera),
     all through ``K``: ``kind``, ``name`` (kind and index), ``image`` (H, W, 3) float32 RGB in
     [0, 1], ``K``, ``world_to_camera`` — what :func:`process.splat_train.evaluate` takes."""
-    renderer = RaycastRenderer(world.mesh_at(n))
+    renderer = MeshRenderer(world.mesh_at(n), mipmaps=True)
     out = []
     for kind, Ts in poses.items():
         for i, T in enumerate(np.asarray(Ts, np.float64)):
