@@ -13,17 +13,16 @@ camera: the mesh rendered from the camera blended over its colour frame.
 """
 from __future__ import annotations
 
-import copy
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from calibrate.camera import invert_pose, transform_points
-from calibrate.compare import load_calibration
+from calibrate.calibration import CALIBRATION_NAME, read_calibration, write_calibration
 
 from .icp import IcpResult, icp_refine
 from .mesh import MeshRenderer, read_obj, sample_surface, scale_obj
@@ -99,7 +98,7 @@ class AlignResult:
     their residuals check it."""
 
 
-def session_views(session, calibration: dict, *, frames: int, depth_bias: bool = True) -> list[CameraView]:
+def session_views(session, calibration, *, frames: int, depth_bias: bool = True) -> list[CameraView]:
     """``frames`` evenly spread camera-frames of every camera, as the tag stage reads them."""
     from calibrate.depth_bias import apply_depth_bias, calibration_depth_bias
     from capture.session import depth_relpath
@@ -182,11 +181,11 @@ def align_session(session_path, mesh_path, calibration, *, tags_file=None, confi
     timing: dict[str, float] = {}
     say = progress or (lambda *a: None)
     session = open_session(session_path)
-    cal = load_calibration(calibration)
-    poses = {c["name"]: np.asarray(c["world_to_camera"], np.float64) for c in cal["cameras"]}
+    cal = read_calibration(calibration)
+    poses = cal.require_poses()
     missing = [c for c in session.camera_names if c not in poses]
     if missing:
-        raise ValueError(f"{cal['_where']}: no pose for camera(s) {missing} of {session.root}")
+        raise ValueError(f"{cal.where}: no pose for camera(s) {missing} of {session.root}")
 
     t = time.perf_counter()
     mesh = read_obj(mesh_path)
@@ -318,17 +317,15 @@ def write_alignment(result: AlignResult, out_dir, *, session_path, mesh_path, ca
                     overlays: bool = True) -> dict[str, Path | list]:
     """Write align.json, calibration.json (world = mesh frame, metres), camera_pose/, the mesh
     in metres (``mesh/<name>.obj``) and ``overlay_<cam>.png``, ``residuals.png``."""
-    from capture.device import Intrinsics
     from capture.session import open_session, write_camera_pose
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sim = result.mesh_from_world
-    cal = copy.deepcopy(load_calibration(calibration))        # its cameras are rewritten below
-    where = cal.pop("_where")
+    cal = read_calibration(calibration)
+    where = cal.where
     new_from_old = world_from_old(sim)
     old_from_new = invert_pose(new_from_old)
-    for c in cal["cameras"]:
-        c["world_to_camera"] = (np.asarray(c["world_to_camera"]) @ old_from_new).tolist()
+    cams = [c.with_pose(c.world_to_camera @ old_from_new) for c in cal.cameras]
     mesh_path = Path(mesh_path)
     metric = out / "mesh" / mesh_path.name
     scale_obj(mesh_path, metric, 1.0 / sim.scale)
@@ -358,24 +355,22 @@ def write_alignment(result: AlignResult, out_dir, *, session_path, mesh_path, ca
                    "detector": asdict(result.config.detector)},
     }
     _write_json(out / ALIGN_NAME, align_doc)
-    cal["world"] = f"mesh {mesh_path.name} (metres; p_mesh = {sim.scale:.9g} · p_world)"
-    cal["alignment"] = {"align": str(out / ALIGN_NAME), "mesh_metric": str(metric)}
-    _write_json(out / "calibration.json", cal)
-    written: dict = {"align": out / ALIGN_NAME, "calibration": out / "calibration.json", "mesh": metric,
-                     "overlays": []}
-    cams = cal["cameras"]
-    names = [c["name"] for c in cams]
+    cal = replace(cal, cameras=tuple(cams), metadata={
+        **cal.metadata, "world": f"mesh {mesh_path.name} (metres; p_mesh = {sim.scale:.9g} · p_world)",
+        "alignment": {"align": str(out / ALIGN_NAME), "mesh_metric": str(metric)}})
+    written: dict = {"align": out / ALIGN_NAME, "calibration": write_calibration(out / CALIBRATION_NAME, cal),
+                     "mesh": metric, "overlays": []}
+    names = cal.names
     if all(n.startswith("cam") and n[3:].isdigit() for n in names):
-        intr = [Intrinsics(*c["image_size"], np.asarray(c["K"]), np.asarray(c["dist"])) for c in cams]
-        opt = [Intrinsics(*c["image_size"], np.asarray(c["K_optimal"]), np.zeros(8)) for c in cams]
-        written["camera_pose"] = write_camera_pose(out, "aligned", names, [c.get("serial") or c["name"] for c in cams],
-                                                   intr, opt, np.array([c["world_to_camera"] for c in cams]))
+        written["camera_pose"] = write_camera_pose(out, "aligned", names, [c.serial or c.name for c in cams],
+                                                   [c.color for c in cams], [c.optimal for c in cams],
+                                                   np.array([c.world_to_camera for c in cams]))
     cv2.imwrite(str(out / "residuals.png"), _residual_plot(result))
     written["plot"] = out / "residuals.png"
     if overlays:
         session = open_session(session_path)
         renderer = MeshRenderer(read_obj(mesh_path))
-        old = {c["name"]: np.asarray(c["world_to_camera"]) @ new_from_old for c in cams}
+        old = {c.name: c.world_to_camera @ new_from_old for c in cams}
         Ks = session.rgbd_intrinsics()
         for cam in session.camera_names:
             frames = session.camera_frames(cam)

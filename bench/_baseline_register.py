@@ -15,7 +15,7 @@ import numpy as np
 
 from calibrate.camera import pixel_rays
 
-from capture.device import FactoryCalibration, Intrinsics
+from calibrate.camera import FactoryCalibration, Intrinsics
 
 __all__ = ["undistort_color", "register_depth", "depth_rays"]
 

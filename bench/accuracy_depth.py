@@ -113,7 +113,7 @@ def direct(ses_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100", colour="tru
 
     from calibrate.depth_camera import detect_ir, estimate_depth_calibration, format_depth_calibration
     from calibrate.targets import detect, parse_board
-    from capture.device import FactoryCalibration, Intrinsics
+    from calibrate.camera import FactoryCalibration, Intrinsics
     from capture.session import open_session
     board = parse_board(board_spec)
     ses = open_session(ses_dir)

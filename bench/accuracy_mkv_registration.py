@@ -95,7 +95,7 @@ def main() -> None:
     a = ap.parse_args()
     if not a.mkv.is_file():
         sys.exit(f"{a.mkv}: not found")
-    from capture.device import FactoryCalibration, Intrinsics
+    from calibrate.camera import FactoryCalibration, Intrinsics
     from capture.mkv import import_mkv
     from capture.register import register_depth
     from capture.session import open_session

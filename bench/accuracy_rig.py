@@ -127,7 +127,7 @@ def _heldout_observations(root):
 def _zhang(truth, board, single):
     """``station-calibrate intrinsics`` on each camera's single views."""
     from calibrate.intrinsics import View, calibrate_intrinsics
-    from capture.device import Intrinsics
+    from calibrate.camera import Intrinsics
     intr, models = {}, {}
     for cam, c in truth["cameras"].items():
         size = tuple(c["image_size"])

@@ -6,20 +6,96 @@ y down, z forward); pixel centres at integer coordinates; distortion in OpenCV o
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import cv2
 import numpy as np
 
 __all__ = [
-    "distort", "project", "undistort_pixels", "pixel_rays", "backproject_depth", "optimal_intrinsics", "look_at",
+    "Intrinsics", "FactoryCalibration", "dist8", "distort", "project", "undistort_pixels", "pixel_rays", "backproject_depth", "optimal_intrinsics", "look_at",
     "invert_pose", "transform_points", "rotation_angle_deg", "board_pose",
 ]
 
 
-def _dist8(dist) -> np.ndarray:
-    d = np.zeros(8)
+def dist8(dist, *, strict: bool = False) -> np.ndarray:
+    """``dist`` as the 8 OpenCV terms (k1, k2, p1, p2, k3, k4, k5, k6): missing terms are zero,
+    terms past the eighth (thin prism, tilt) are dropped, or with ``strict`` refused (a
+    ``ValueError``) when any of them is non-zero."""
     dist = np.asarray(dist, dtype=np.float64).ravel()
+    if strict and dist.size > 8 and np.any(dist[8:] != 0):
+        raise ValueError(f"distortion has {dist.size} terms; at most 8 are taken (k1, k2, p1, p2, k3, k4, k5, k6)")
+    d = np.zeros(8)
     d[:min(8, dist.size)] = dist[:8]
     return d
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """A pinhole camera with OpenCV distortion.
+
+    ``K`` is 3×3 in pixels for an image of ``width_px`` × ``height_px``; ``dist`` in OpenCV
+    order (see module docstring).
+    """
+    width_px: int
+    height_px: int
+    K: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(8))
+
+    def __post_init__(self):
+        K = np.asarray(self.K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"K must be 3×3, got shape {K.shape}")
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "dist", np.asarray(self.dist, dtype=np.float64).ravel())
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels, OpenCV's order."""
+        return (self.width_px, self.height_px)
+
+    def scaled(self, factor: float) -> "Intrinsics":
+        """The same lens at another resolution: focal lengths and principal point multiplied.
+
+        Pixel centres sit at integer coordinates, so an exact half-resolution image has
+        cx' = (cx + 0.5)·f − 0.5; the published SceneHub4D files scale by plain
+        multiplication, which is what ``factor`` does here (the 0.25 px difference is the
+        dataset's own convention).
+        """
+        K = self.K.copy()
+        K[:2] *= factor
+        return Intrinsics(round(self.width_px * factor), round(self.height_px * factor), K, self.dist)
+
+    def to_dict(self) -> dict:
+        return {"width_px": self.width_px, "height_px": self.height_px,
+                "K": self.K.tolist(), "dist": self.dist.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Intrinsics":
+        return cls(int(d["width_px"]), int(d["height_px"]), np.asarray(d["K"]), np.asarray(d["dist"]))
+
+
+@dataclass(frozen=True)
+class FactoryCalibration:
+    """What a Kinect's factory calibration gives for the recorded modes, in OpenCV form."""
+    color: Intrinsics
+    depth: Intrinsics
+    depth_to_color: np.ndarray  # 4×4, metres
+
+    def __post_init__(self):
+        T = np.asarray(self.depth_to_color, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"depth_to_color must be 4×4, got shape {T.shape}")
+        object.__setattr__(self, "depth_to_color", T)
+
+    def to_dict(self) -> dict:
+        return {"color": self.color.to_dict(), "depth": self.depth.to_dict(),
+                "depth_to_color": self.depth_to_color.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FactoryCalibration":
+        return cls(Intrinsics.from_dict(d["color"]), Intrinsics.from_dict(d["depth"]),
+                   np.asarray(d["depth_to_color"]))
+
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -43,7 +119,7 @@ def distort(xy: np.ndarray, dist) -> np.ndarray:
     The same polynomial as ``cv2.projectPoints`` (rational radial term and tangential
     p1, p2), vectorised: OpenCV's own call is several times slower on a full image.
     """
-    k1, k2, p1, p2, k3, k4, k5, k6 = _dist8(dist)
+    k1, k2, p1, p2, k3, k4, k5, k6 = dist8(dist)
     x, y = xy[..., 0], xy[..., 1]
     r2 = x * x + y * y
     radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
@@ -74,7 +150,7 @@ def undistort_pixels(pixels: np.ndarray, K: np.ndarray, dist, *,
     never converge (the polynomial folds over) are reported, never returned as wrong rays.
     """
     pix = np.asarray(pixels, np.float64).reshape(-1, 1, 2)
-    d = _dist8(dist)
+    d = dist8(dist)
     K = np.asarray(K, np.float64)
     norm = np.empty((pix.shape[0], 2))
     todo = np.arange(pix.shape[0])

@@ -33,12 +33,14 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .calibration import (CALIBRATION_NAME, FORMAT, Calibration, CameraCalibration, read_calibration,
+                          write_calibration)
 from .camera import invert_pose
 
 __all__ = ["CheckConfig", "DepthImage", "Moved", "CameraHealth", "CheckResult", "Background", "HealthMonitor",
@@ -576,16 +578,13 @@ def check_session(path, *, calibration=None, camera_pose=None, scene=None, frame
     return run_check(images_at, todo, dict(sc.world_to_camera), config), sc
 
 
-def repaired_calibration(base: dict, result: CheckResult) -> dict:
-    """``base`` (a calibration.json document) with a ``valid_from`` list: from each move's
-    frameset on, the moved camera's re-estimated world→camera (``station-process run`` takes
-    the pose valid for each frame)."""
-    doc = {k: v for k, v in base.items() if not k.startswith("_")}
-    doc["valid_from"] = [{"frameset": int(m.frameset), "camera": m.camera,
+def repaired_calibration(base: Calibration, result: CheckResult) -> Calibration:
+    """``base`` with a ``valid_from`` list: from each move's frameset on, the moved camera's
+    re-estimated world→camera (``station-process run`` takes the pose valid for each frame)."""
+    return replace(base, metadata={**base.metadata, "valid_from": [{"frameset": int(m.frameset), "camera": m.camera,
                           "world_to_camera": np.asarray(m.world_to_camera).tolist(),
                           "rotation_deg": m.rotation_deg, "translation_mm": m.translation_mm,
-                          "source": "station-calibrate check --repair"} for m in result.moved]
-    return doc
+                          "source": "station-calibrate check --repair"} for m in result.moved]})
 
 
 def format_result(result: CheckResult) -> str:
@@ -612,13 +611,12 @@ def check_command(args) -> int:
     result, sc = check_session(args.session, calibration=args.calibration, camera_pose=args.camera_pose,
                                scene=args.scene, frames=args.frames, config=cfg)
     if args.repair:
-        from .compare import load_calibration
-        base = load_calibration(args.calibration) if args.calibration else _calibration_of(sc)
+        base = read_calibration(args.calibration) if args.calibration else _calibration_of(sc)
         out = Path(args.repair)
         if out.suffix != ".json":
-            out = out / "calibration.json"
+            out = out / CALIBRATION_NAME
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(repaired_calibration(base, result), indent=1) + "\n")
+        write_calibration(out, repaired_calibration(base, result))
     if args.json:
         print(json.dumps(result.to_dict(), indent=1))
     else:
@@ -628,8 +626,9 @@ def check_command(args) -> int:
     return 0
 
 
-def _calibration_of(sc) -> dict:
-    """A calibration document of the poses and rgbd intrinsics a session was opened with."""
-    return {"format": "station-calibration", "source": sc.pose_source,
-            "cameras": [{"name": c, "K": np.asarray(sc.K[c]).tolist(),
-                         "world_to_camera": np.asarray(sc.world_to_camera[c]).tolist()} for c in sc.cameras]}
+def _calibration_of(sc) -> Calibration:
+    """A calibration of the poses and rgbd intrinsics a session was opened with."""
+    return Calibration(tuple(CameraCalibration(c, np.asarray(sc.K[c], np.float64),
+                                               world_to_camera=np.asarray(sc.world_to_camera[c], np.float64))
+                             for c in sc.cameras),
+                       {"format": FORMAT, "source": sc.pose_source})

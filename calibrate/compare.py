@@ -14,17 +14,15 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from capture._io import load_json
-
+from calibrate.calibration import read_calibration
 from calibrate.camera import invert_pose, rotation_angle_deg
 
-__all__ = ["CameraChange", "CompareReport", "Thresholds", "compare", "compare_command", "load_calibration"]
+__all__ = ["CameraChange", "CompareReport", "Thresholds", "compare", "compare_command"]
 
 
 @dataclass(frozen=True)
@@ -95,31 +93,6 @@ class CompareReport:
         return "\n".join(lines)
 
 
-def load_calibration(source) -> dict:
-    """A calibration.json as a dict (a dict passes through), checked for what compare needs."""
-    if isinstance(source, Mapping):
-        doc, where = dict(source), "calibration"
-    else:
-        path = Path(source)
-        if path.is_dir():
-            path = path / "calibration.json"
-        where = str(path)
-        doc = load_json(path)
-    cams = doc.get("cameras") if isinstance(doc, dict) else None
-    if not isinstance(cams, list) or not cams:
-        raise ValueError(f"{where}: no 'cameras' list")
-    for i, c in enumerate(cams):
-        for key in ("name", "K", "world_to_camera"):
-            if not isinstance(c, dict) or key not in c:
-                raise ValueError(f"{where}: cameras[{i}] lacks {key!r}")
-        T = np.asarray(c["world_to_camera"], float)
-        K = np.asarray(c["K"], float)
-        if T.shape != (4, 4) or K.shape != (3, 3):
-            raise ValueError(f"{where}: cameras[{i}] ({c['name']}) needs a 4×4 world_to_camera and 3×3 K")
-    doc["_where"] = where
-    return doc
-
-
 def _centre(T: np.ndarray) -> np.ndarray:
     return -T[:3, :3].T @ T[:3, 3]
 
@@ -128,30 +101,31 @@ def compare(old, new, *, thresholds: Thresholds | None = None) -> CompareReport:
     """Per-camera change from ``old`` to ``new`` (paths to calibration.json, their folders, or
     dicts), judged against ``thresholds``."""
     th = thresholds or Thresholds()
-    a, b = load_calibration(old), load_calibration(new)
-    ca = {c["name"]: c for c in a["cameras"]}
-    cb = {c["name"]: c for c in b["cameras"]}
+    a, b = read_calibration(old), read_calibration(new)
+    pa, pb = a.require_poses(), b.require_poses()
+    ca = {c.name: c for c in a.cameras}
+    cb = {c.name: c for c in b.cameras}
     common = [n for n in ca if n in cb]
     missing = [n for n in ca if n not in cb]
     added = [n for n in cb if n not in ca]
     if not common:
-        raise ValueError(f"{a['_where']} and {b['_where']} share no camera (old: {list(ca)}, new: {list(cb)})")
-    if a.get("world") is not None and a.get("world") == b.get("world"):
-        frame = f"in the world of both ({a['world']})"
+        raise ValueError(f"{a.where} and {b.where} share no camera (old: {list(ca)}, new: {list(cb)})")
+    if a.world is not None and a.world == b.world:
+        frame = f"in the world of both ({a.world})"
         ref_a = ref_b = np.eye(4)
     else:
         ref = common[0]
-        frame = f"relative to {ref} (the calibrations declare different worlds: {a.get('world')!r}, {b.get('world')!r})"
-        ref_a = invert_pose(np.asarray(ca[ref]["world_to_camera"], float))
-        ref_b = invert_pose(np.asarray(cb[ref]["world_to_camera"], float))
+        frame = f"relative to {ref} (the calibrations declare different worlds: {a.world!r}, {b.world!r})"
+        ref_a = invert_pose(pa[ref])
+        ref_b = invert_pose(pb[ref])
     changes = []
     for n in common:
-        Ta = np.asarray(ca[n]["world_to_camera"], float) @ ref_a
-        Tb = np.asarray(cb[n]["world_to_camera"], float) @ ref_b
-        Ka, Kb = np.asarray(ca[n]["K"], float), np.asarray(cb[n]["K"], float)
-        sa, sb = ca[n].get("image_size"), cb[n].get("image_size")
+        Ta = pa[n] @ ref_a
+        Tb = pb[n] @ ref_b
+        Ka, Kb = ca[n].K, cb[n].K
+        sa, sb = ca[n].image_size_px, cb[n].image_size_px
         if sa is not None and sb is not None and list(sa) != list(sb):
-            raise ValueError(f"{n}: image size changed from {sa} to {sb}; compare calibrations of the same mode")
+            raise ValueError(f"{n}: image size changed from {list(sa)} to {list(sb)}; compare calibrations of the same mode")
         rot = rotation_angle_deg(Tb[:3, :3] @ Ta[:3, :3].T)
         tr = float(np.linalg.norm(_centre(Tb) - _centre(Ta)) * 1e3)
         fx = float((Kb[0, 0] / Ka[0, 0] - 1) * 100)

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from calibrate.calibration import Calibration
+
 __all__ = [
     "DepthBias",
     "apply_depth_bias",
@@ -69,11 +71,12 @@ class DepthBias:
         return d
 
 
-def calibration_depth_bias(calibration: Mapping | None) -> dict[str, tuple[float, float]]:
-    """Per camera (scale, offset_mm) from a calibration.json's ``depth_bias`` (as
+def calibration_depth_bias(calibration: Calibration | Mapping | None) -> dict[str, tuple[float, float]]:
+    """Per camera (scale, offset_mm) from a calibration's ``depth_bias`` (as
     :func:`calibrate.rig.write_calibration` records it), for :func:`apply_depth_bias`."""
+    doc = calibration.metadata if isinstance(calibration, Calibration) else (calibration or {})
     out = {}
-    for cam, b in ((calibration or {}).get("depth_bias") or {}).items():
+    for cam, b in (doc.get("depth_bias") or {}).items():
         # A falsy estimate (no board pixels) records n_pixels 0 and says why; it removes nothing.
         if b and b.get("scale") and b.get("n_pixels", 1) and b.get("offset_mm") is not None:
             out[cam] = (float(b["scale"]), float(b["offset_mm"]))

@@ -40,7 +40,7 @@ from scipy.spatial.transform import Rotation
 
 from calibrate.camera import board_pose, invert_pose, project, rotation_angle_deg
 from calibrate.depth_bias import DepthBias, board_outline
-from capture.device import FactoryCalibration, Intrinsics
+from calibrate.camera import FactoryCalibration, Intrinsics
 
 __all__ = ["DepthCalibration", "FACTORY_STD", "RECOMMENDED_VIEWS", "ir_to_gray8", "detect_ir", "ir_guess", "color_pose",
            "estimate_depth_calibration",

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import time
 from collections.abc import Callable, Hashable, Mapping, Sequence
@@ -49,13 +48,18 @@ from scipy.sparse.csgraph import shortest_path
 from scipy.sparse.linalg import aslinearoperator
 from scipy.spatial.transform import Rotation
 
+from capture._io import jsonable
+
+from calibrate.calibration import CALIBRATION_NAME, FORMAT, FORMAT_VERSION
+from calibrate.calibration import write_calibration as write_calibration_file
 from calibrate.camera import (
+    Intrinsics,
+    dist8,
     invert_pose,
     optimal_intrinsics,
     project,
     rotation_angle_deg,
 )
-from capture.device import Intrinsics
 
 __all__ = [
     "CALIBRATION_NAME",
@@ -293,14 +297,11 @@ def _pose_error(T: np.ndarray) -> tuple[float, float]:
     return rotation_angle_deg(T[:3, :3]), float(np.linalg.norm(T[:3, 3]) * 1e3)
 
 
-def _dist8(intr: Intrinsics, name: str) -> np.ndarray:
-    d = np.asarray(intr.dist, np.float64).ravel()
-    if d.size > 8 and np.any(d[8:] != 0):
-        raise ValueError(f"{name}: distortion has {d.size} terms; the rig model takes at most 8 "
-                         "(k1, k2, p1, p2, k3, k4, k5, k6)")
-    out = np.zeros(8)
-    out[:min(8, d.size)] = d[:8]
-    return out
+def _rig_dist(intr: Intrinsics, name: str) -> np.ndarray:
+    try:
+        return dist8(intr.dist, strict=True)
+    except ValueError as e:
+        raise ValueError(f"{name}: {e} by the rig model") from None
 
 
 def board_point_lookup(board) -> Callable[[np.ndarray], np.ndarray]:
@@ -1246,7 +1247,7 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
         if abs(i.K[0, 1]) > 1e-9 * abs(i.K[0, 0]):
             raise ValueError(f"{names[k]}: K has a skew term ({i.K[0, 1]:g}); the rig model has none")
         intr[k, :4] = i.K[0, 0], i.K[1, 1], i.K[0, 2], i.K[1, 2]
-        intr[k, 4:] = _dist8(i, names[k])
+        intr[k, 4:] = _rig_dist(i, names[k])
         free_dist.append(_free_distortion(cfg.refine_distortion, min(8, np.asarray(i.dist).size)))
 
     # 1. per-view poses
@@ -1431,9 +1432,6 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
 # output
 # --------------------------------------------------------------------------------------------
 
-FORMAT = "station-calibration"
-FORMAT_VERSION = 1
-CALIBRATION_NAME = "calibration.json"
 _CAM_NAME = re.compile(r"^cam(\d+)$")
 
 
@@ -1497,22 +1495,10 @@ def calibration_dict(result: RigCalibration, *, serials=None, board_spec: str | 
                                      "translation_mm": lc.translation_mm} for lc in result.loop_closures]},
         "views": [{"camera": v.camera, "frame": _json_frame(v.frame), "rms_px": v.rms_px, "max_px": v.max_px,
                    "n_corners": v.n_corners} for v in result.view_errors],
-        "depth_bias": {cam: _jsonable(b.to_dict()) for cam, b in (depth_bias or {}).items()},
+        "depth_bias": {cam: jsonable(b.to_dict()) for cam, b in (depth_bias or {}).items()},
         "solver": result.solver,
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in result.config.to_dict().items()},
     }
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(_json_frame(k)): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return _finite(float(x))
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
 
 
 def _serial_map(names: list[str], serials) -> dict[str, str]:
@@ -1564,10 +1550,7 @@ def write_calibration(result: RigCalibration, out_dir, *, serials=None, board_sp
     out.mkdir(parents=True, exist_ok=True)
     doc = calibration_dict(result, serials=serials, board_spec=board_spec, source=source, depth_bias=depth_bias,
                            depth_calibration=depth_calibration)
-    path = out / CALIBRATION_NAME
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    path = write_calibration_file(out / CALIBRATION_NAME, doc)
     written: dict[str, Any] = {"calibration": path, "config": None, "extrinsics": None, "plots": []}
     names = result.names
     indices = [_CAM_NAME.match(n) for n in names]

@@ -1,14 +1,18 @@
-"""Private helpers shared by :mod:`capture.session` and :mod:`capture.camera_pose`.
+"""The station's file helpers: :class:`SessionError`, the one atomic (temp-and-rename) writer,
+JSON reading and :func:`jsonable`.
 
-Holds :class:`SessionError` and the small file helpers both modules need, so that neither has to
-import the other for them.
+They import nothing of the station, so every package may use them (the calibration file in
+:mod:`calibrate.calibration` included, which ``capture`` itself reads).
 """
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from pathlib import Path
+
+import numpy as np
 
 _CAM_RE = re.compile(r"^cam(\d+)$")
 
@@ -51,3 +55,22 @@ def load_json(path: Path) -> object:
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise SessionError(f"{path}: invalid JSON (line {e.lineno}: {e.msg})") from None
+
+
+def jsonable(x):
+    """JSON-safe: numpy scalars and arrays to Python, NaN and ±inf to None (strict JSON has neither)."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    if isinstance(x, Path):
+        return str(x)
+    return x

@@ -24,7 +24,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from capture._io import SessionError, _atomic_write_bytes, _camera_index, load_json
-from capture.device import Intrinsics
+from calibrate.camera import Intrinsics, dist8
 from capture.integrity import check_camera_matrix, check_finite, check_rigid, load_npy
 
 __all__ = ["CameraPose", "write_camera_pose", "read_camera_pose", "CONFIG_SCALE"]
@@ -42,16 +42,6 @@ _CONFIG_RE = re.compile(r"^(.+)_config\.json$")
 
 def _K_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-
-def _dist8(dist: np.ndarray, where: str) -> np.ndarray:
-    d = np.asarray(dist, dtype=np.float64).ravel()
-    if d.size > 8 and np.any(d[8:] != 0):
-        raise SessionError(f"{where}: distortion has {d.size} terms; the config holds only 8 "
-                           "(k1, k2, p1, p2, k3, k4, k5, k6)")
-    out = np.zeros(8)
-    out[:min(8, d.size)] = d[:8]
-    return out
 
 
 @dataclass(frozen=True)
@@ -130,7 +120,10 @@ def write_camera_pose(root: str | os.PathLike, scene: str, names: Sequence[str],
     device_calibration: dict[str, dict] = {}
     for k in order:
         intr, opt, serial = intrinsics_1080p[k], optimal_1080p[k], str(serials[k])
-        dist = _dist8(intr.dist, f"{where}: {names[k]}")
+        try:
+            dist = dist8(intr.dist, strict=True)
+        except ValueError as e:
+            raise SessionError(f"{where}: {names[k]}: {e} by the config") from None
         camera_config[str(indices[k])] = serial
         device_calibration[serial] = {
             "intrinsics": _intrinsic_dict(intr.K),

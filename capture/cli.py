@@ -136,11 +136,10 @@ def _record(args) -> int:
 
 def _preview_poses(args) -> dict:
     """world→camera per camera for the preview: the calibration named, or a sim source's own."""
-    import numpy as np
     cal = args.check_calibration or args.preview_calibration
     if cal:
-        from calibrate.compare import load_calibration
-        return {c["name"]: np.asarray(c["world_to_camera"], float) for c in load_calibration(cal)["cameras"]}
+        from calibrate.calibration import read_calibration
+        return read_calibration(cal).require_poses()
     if args.rig == "sim" and args.source:
         from .session import open_session
         s = open_session(args.source)
@@ -203,11 +202,9 @@ def _report(command: str, problems: list[str]) -> int:
 def _live_check(calibration: str):
     """A factory of the live calibration check against ``calibration`` (its warnings go to
     stderr as they come)."""
-    import numpy as np
-    from calibrate.compare import load_calibration
+    from calibrate.calibration import read_calibration
     from calibrate.live import LiveCheck
-    doc = load_calibration(calibration)
-    poses = {c["name"]: np.asarray(c["world_to_camera"], float) for c in doc["cameras"]}
+    poses = read_calibration(calibration).require_poses()
 
     def make(info):
         missing = [c.name for c in info.cameras if c.name not in poses]

@@ -1,12 +1,8 @@
 """The device interface every rig implements (Kinect, sim, replay).
 
-Conventions (stated once for the whole station):
-- Poses are 4×4 float64 arrays, world→camera, metres, OpenCV camera axes
-  (x right, y down, z forward). ``depth_to_color`` maps depth-camera coordinates to
-  colour-camera coordinates.
-- Pixel centres are at integer coordinates (OpenCV).
-- Distortion vectors are in OpenCV order (k1, k2, p1, p2, k3, k4, k5, k6); shorter vectors
-  mean the missing terms are zero.
+The camera model (poses, pixel centres, distortion order, :class:`~calibrate.camera.Intrinsics`,
+:class:`~calibrate.camera.FactoryCalibration`) is stated once in :mod:`calibrate.camera`; this
+module adds what devices deliver:
 - Device timestamps are microseconds of the device clock; host timestamps are nanoseconds of
   ``time.time_ns()`` when the host received the capture.
 
@@ -20,8 +16,10 @@ from typing import Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
+from calibrate.camera import FactoryCalibration
+
 __all__ = [
-    "Intrinsics", "FactoryCalibration", "CameraInfo", "RigInfo", "CameraFrame", "FrameSet",
+    "CameraInfo", "RigInfo", "CameraFrame", "FrameSet",
     "Rig", "Role", "DepthGeometry", "DeviceError", "DeviceTimeout",
     "depth_delays_usec", "MIN_DEPTH_DELAY_STEP_USEC",
 ]
@@ -48,74 +46,6 @@ class DepthGeometry(str, enum.Enum):
     """Which camera's pixel grid a depth image lives on."""
     DEPTH_CAMERA = "depth_camera"            # raw sensor geometry (e.g. 640×576 NFOV unbinned)
     COLOR_UNDISTORTED = "color_undistorted"  # registered to colour, undistorted (dataset layout)
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """A pinhole camera with OpenCV distortion.
-
-    ``K`` is 3×3 in pixels for an image of ``width_px`` × ``height_px``; ``dist`` in OpenCV
-    order (see module docstring).
-    """
-    width_px: int
-    height_px: int
-    K: np.ndarray
-    dist: np.ndarray = field(default_factory=lambda: np.zeros(8))
-
-    def __post_init__(self):
-        K = np.asarray(self.K, dtype=np.float64)
-        if K.shape != (3, 3):
-            raise ValueError(f"K must be 3×3, got shape {K.shape}")
-        object.__setattr__(self, "K", K)
-        object.__setattr__(self, "dist", np.asarray(self.dist, dtype=np.float64).ravel())
-
-    @property
-    def size(self) -> tuple[int, int]:
-        """(width, height) in pixels, OpenCV's order."""
-        return (self.width_px, self.height_px)
-
-    def scaled(self, factor: float) -> "Intrinsics":
-        """The same lens at another resolution: focal lengths and principal point multiplied.
-
-        Pixel centres sit at integer coordinates, so an exact half-resolution image has
-        cx' = (cx + 0.5)·f − 0.5; the published SceneHub4D files scale by plain
-        multiplication, which is what ``factor`` does here (the 0.25 px difference is the
-        dataset's own convention).
-        """
-        K = self.K.copy()
-        K[:2] *= factor
-        return Intrinsics(round(self.width_px * factor), round(self.height_px * factor), K, self.dist)
-
-    def to_dict(self) -> dict:
-        return {"width_px": self.width_px, "height_px": self.height_px,
-                "K": self.K.tolist(), "dist": self.dist.tolist()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Intrinsics":
-        return cls(int(d["width_px"]), int(d["height_px"]), np.asarray(d["K"]), np.asarray(d["dist"]))
-
-
-@dataclass(frozen=True)
-class FactoryCalibration:
-    """What a Kinect's factory calibration gives for the recorded modes, in OpenCV form."""
-    color: Intrinsics
-    depth: Intrinsics
-    depth_to_color: np.ndarray  # 4×4, metres
-
-    def __post_init__(self):
-        T = np.asarray(self.depth_to_color, dtype=np.float64)
-        if T.shape != (4, 4):
-            raise ValueError(f"depth_to_color must be 4×4, got shape {T.shape}")
-        object.__setattr__(self, "depth_to_color", T)
-
-    def to_dict(self) -> dict:
-        return {"color": self.color.to_dict(), "depth": self.depth.to_dict(),
-                "depth_to_color": self.depth_to_color.tolist()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "FactoryCalibration":
-        return cls(Intrinsics.from_dict(d["color"]), Intrinsics.from_dict(d["depth"]),
-                   np.asarray(d["depth_to_color"]))
 
 
 @dataclass(frozen=True)

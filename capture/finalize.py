@@ -80,7 +80,7 @@ import numpy as np
 
 from capture._io import SessionError, _atomic_write_bytes, _camera_index, load_json
 from capture.camera_pose import write_camera_pose
-from capture.device import Intrinsics
+from calibrate.camera import Intrinsics
 from capture.finalize_calibration import (CameraGeometry, calibration_geometry, factory_geometry,
                                           geometry_digest)
 from capture.register import load_depth_rays, register_depth, save_depth_rays, undistort_color

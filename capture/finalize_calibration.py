@@ -22,9 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from capture._io import SessionError, load_json
+from calibrate.calibration import (CALIBRATION_NAME, Calibration, CalibrationError, CameraCalibration,
+                                   read_calibration)
+from calibrate.camera import FactoryCalibration, Intrinsics
+from capture._io import SessionError
 from capture.integrity import check_camera_matrix, check_finite, check_rigid, digest
-from capture.device import FactoryCalibration, Intrinsics
 
 __all__ = ["CameraGeometry", "factory_geometry", "calibration_geometry", "geometry_digest",
            "UNDISTORTED_K_TOLERANCE"]
@@ -96,54 +98,31 @@ def geometry_digest(geometry: dict[str, CameraGeometry]) -> str:
 # reading a calibration.json
 # --------------------------------------------------------------------------------------------
 
-def _array(value, shape: tuple[int, ...] | None, path: Path, where: str) -> np.ndarray:
-    return check_finite(value, shape, f"{path}: {where}")
-
-
-def _size(value, path: Path, where: str) -> tuple[int, int]:
-    if (not isinstance(value, (list, tuple)) or len(value) != 2
-            or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)):
-        raise SessionError(f"{path}: {where} must be [width, height] in pixels, got {value!r}")
-    return int(value[0]), int(value[1])
-
-
-def _lens(entry: dict, path: Path, where: str) -> Intrinsics:
-    for key in ("image_size", "K", "dist"):
-        if key not in entry:
-            raise SessionError(f"{path}: missing key {where}.{key}")
-    w, h = _size(entry["image_size"], path, f"{where}.image_size")
-    K = _pinhole(entry["K"], path, f"{where}.K", (w, h))
-    dist = _array(entry["dist"], None, path, f"{where}.dist").ravel()
+def _lens(intr: Intrinsics, path: Path, where: str) -> Intrinsics:
+    K = _pinhole(intr.K, path, f"{where}.K", intr.size)
+    dist = check_finite(intr.dist, None, f"{path}: {where}.dist").ravel()
     if dist.size not in _DIST_SIZES:
         raise SessionError(f"{path}: {where}.dist has {dist.size} coefficients (OpenCV takes "
                            f"{', '.join(map(str, _DIST_SIZES))})")
-    return Intrinsics(w, h, K, dist)
+    return Intrinsics(intr.width_px, intr.height_px, K, dist)
 
 
 def _pinhole(value, path: Path, where: str, size_px: tuple[int, int] | None = None) -> np.ndarray:
     return check_camera_matrix(value, size_px, f"{path}: {where}")
 
 
-def _rigid(value, path: Path, where: str) -> np.ndarray:
-    return check_rigid(value, f"{path}: {where}")
-
-
-def _entries(doc, path: Path, session) -> dict[str, dict]:
-    if not isinstance(doc, dict) or not isinstance(doc.get("cameras"), list) or not doc["cameras"]:
-        raise SessionError(f"{path}: missing key cameras (a non-empty list)")
-    by_name: dict[str, dict] = {}
-    for i, c in enumerate(doc["cameras"]):
-        if not isinstance(c, dict) or not isinstance(c.get("name"), str):
-            raise SessionError(f"{path}: cameras[{i}] is not an object with a name")
-        if c["name"] in by_name:
-            raise SessionError(f"{path}: camera {c['name']!r} appears twice")
-        by_name[c["name"]] = c
+def _entries(cal: Calibration, path: Path, session) -> dict[str, CameraCalibration]:
+    by_name: dict[str, CameraCalibration] = {}
+    for c in cal.cameras:
+        if c.name in by_name:
+            raise SessionError(f"{path}: camera {c.name!r} appears twice")
+        by_name[c.name] = c
     names = list(session.camera_names)
     if sorted(by_name) != sorted(names):
         raise SessionError(f"{path}: calibrates cameras {sorted(by_name)} but the session "
                            f"{session.root} has {names}")
     for cam in names:
-        serial, rig_serial = str(by_name[cam].get("serial") or ""), session.rig.camera(cam).serial
+        serial, rig_serial = by_name[cam].serial or "", session.rig.camera(cam).serial
         if serial and rig_serial and serial != rig_serial:
             raise SessionError(f"{path}: {cam} is serial {serial!r}, the session's {cam} is {rig_serial!r}")
     return {cam: by_name[cam] for cam in names}
@@ -159,30 +138,36 @@ def calibration_geometry(path: str | Path, session, rgbd_now: dict[str, CameraGe
     """
     path = Path(path)
     if path.is_dir():
-        path = path / "calibration.json"
-    entries = _entries(load_json(path), path, session)
+        path = path / CALIBRATION_NAME
+    try:
+        cal = read_calibration(path)
+    except CalibrationError as e:
+        raise SessionError(str(e)) from None
+    entries = _entries(cal, path, session)
     out, notes = {}, []
     for cam, c in entries.items():
         where = f"{cam}"
         factory = session.rig.camera(cam).factory
-        lens = _lens(c, path, where)
+        for key in ("image_size", "dist"):
+            if key not in c.key_order:
+                raise SessionError(f"{path}: missing key {where}.{key}")
+        lens = _lens(c.color, path, where)
         if lens.size != factory.color.size:
             raise SessionError(f"{path}: {cam}'s image_size is {lens.width_px}×{lens.height_px} px but the "
                                f"session recorded {factory.color.width_px}×{factory.color.height_px} px")
-        if "K_optimal" not in c:
+        if c.K_optimal is None:
             raise SessionError(f"{path}: missing key {where}.K_optimal")
-        K_opt = _pinhole(c["K_optimal"], path, f"{where}.K_optimal", lens.size)
-        pose = c.get("world_to_camera")
-        pose = None if pose is None else _rigid(pose, path, f"{where}.world_to_camera")
+        K_opt = _pinhole(c.K_optimal, path, f"{where}.K_optimal", lens.size)
+        pose = None if c.world_to_camera is None else check_rigid(c.world_to_camera, f"{path}: {where}.world_to_camera")
         # "factory" (the unit's own values, copied) or what measured them: "ir", "planes", …
-        source = c.get("depth_source", "factory")
+        source = c.extra.get("depth_source", "factory")
         if not isinstance(source, str) or not source:
             raise SessionError(f"{path}: {where}.depth_source must be a non-empty string, got {source!r}")
         sources = {"colour": str(path), "depth_source": source}
-        if "depth" in c:
-            if not isinstance(c["depth"], dict):
+        if "depth" in c.key_order:
+            if c.depth is None:
                 raise SessionError(f"{path}: {where}.depth is not an object")
-            depth = _lens(c["depth"], path, f"{where}.depth")
+            depth = _lens(c.depth, path, f"{where}.depth")
             if depth.size != factory.depth.size:
                 raise SessionError(f"{path}: {cam}'s depth.image_size is {depth.width_px}×{depth.height_px} px "
                                    f"but the session recorded {factory.depth.width_px}×{factory.depth.height_px} px")
@@ -190,8 +175,8 @@ def calibration_geometry(path: str | Path, session, rgbd_now: dict[str, CameraGe
         else:
             depth = factory.depth
             sources["depth"] = "factory"
-        if "depth_to_color" in c:
-            d2c = _rigid(c["depth_to_color"], path, f"{where}.depth_to_color")
+        if c.depth_to_color is not None:
+            d2c = check_rigid(c.depth_to_color, f"{path}: {where}.depth_to_color")
             sources["depth_to_color"] = str(path)
         else:
             d2c = factory.depth_to_color

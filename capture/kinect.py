@@ -57,8 +57,8 @@ import numpy as np
 
 from .assemble import FrameAssembler
 from .device import (MIN_DEPTH_DELAY_STEP_USEC, CameraFrame, CameraInfo, DepthGeometry, DeviceError,
-                     DeviceTimeout, FactoryCalibration, FrameSet, Intrinsics, RigInfo, Role,
-                     depth_delays_usec)
+                     DeviceTimeout, FrameSet, RigInfo, Role, depth_delays_usec)
+from calibrate.camera import FactoryCalibration, Intrinsics
 
 __all__ = ["KinectConfig", "KinectRig", "discover", "COLOR_SIZE_PX", "DEPTH_SIZE_PX",
            "PYK4A_MISSING"]

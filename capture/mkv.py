@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from capture.device import (CameraFrame, CameraInfo, DepthGeometry, FactoryCalibration, FrameSet,
-                            Intrinsics, RigInfo, Role)
+from capture.device import CameraFrame, CameraInfo, DepthGeometry, FrameSet, RigInfo, Role
+from calibrate.camera import FactoryCalibration, Intrinsics
 from capture.session import SessionWriter
 
 __all__ = ["import_mkv", "kinect_calibration", "read_mkv", "MkvRecording", "MkvCapture",

@@ -20,7 +20,7 @@ import numpy as np
 
 from calibrate.camera import pixel_rays
 
-from .device import FactoryCalibration, Intrinsics
+from calibrate.camera import FactoryCalibration, Intrinsics
 
 __all__ = ["undistort_color", "register_depth", "depth_rays", "save_depth_rays", "load_depth_rays",
            "warm_up"]

@@ -60,9 +60,9 @@ from typing import Callable, Sequence
 import cv2
 import numpy as np
 
-from calibrate.camera import optimal_intrinsics
-
-from capture.device import (CameraFrame, DepthGeometry, FrameSet, Intrinsics, RigInfo)
+from calibrate.calibration import CalibrationError, read_calibration
+from calibrate.camera import Intrinsics, optimal_intrinsics
+from capture.device import CameraFrame, DepthGeometry, FrameSet, RigInfo
 # SessionError and the camera_pose API live in their own modules; re-exported here.
 from capture._io import (_CAM_RE, SessionError, _atomic_write_bytes, _camera_index,
                          load_json)
@@ -236,34 +236,23 @@ class SessionCamera:
 
 
 def _read_calibration(path: Path, names: Sequence[str]) -> dict[str, SessionCamera]:
-    cal = load_json(path)
-    if not isinstance(cal, dict) or not isinstance(cal.get("cameras"), list):
-        raise SessionError(f"{path}: missing key cameras (a list)")
+    try:
+        cal = read_calibration(path)
+    except CalibrationError as e:
+        raise SessionError(str(e)) from None
     by_name: dict[str, SessionCamera] = {}
-    for i, c in enumerate(cal["cameras"]):
+    for i, c in enumerate(cal.cameras):
         where = f"cameras[{i}]"
-        if not isinstance(c, dict):
-            raise SessionError(f"{path}: {where} is not an object")
-        for key in ("name", "serial", "image_size", "K", "dist", "K_optimal"):
-            if key not in c:
+        for key in ("serial", "image_size", "dist", "K_optimal"):
+            if key not in c.key_order:
                 raise SessionError(f"{path}: missing key {where}.{key}")
-        try:
-            w, h = (int(v) for v in c["image_size"])
-            K = np.asarray(c["K"], dtype=np.float64)
-            K_opt = np.asarray(c["K_optimal"], dtype=np.float64)
-            dist = np.asarray(c["dist"], dtype=np.float64).ravel()
-            pose = c.get("world_to_camera")
-            pose = None if pose is None else np.asarray(pose, dtype=np.float64)
-        except (TypeError, ValueError) as e:
-            raise SessionError(f"{path}: {where} has a malformed value ({e})") from None
-        K = check_camera_matrix(K, (w, h), f"{path}: {where}.K")
-        K_opt = check_camera_matrix(K_opt, (w, h), f"{path}: {where}.K_optimal")
-        check_finite(dist, None, f"{path}: {where}.dist")
-        if pose is not None:
-            pose = check_rigid(pose, f"{path}: {where}.world_to_camera")
-        by_name[str(c["name"])] = SessionCamera(
-            str(c["name"]), str(c["serial"]), Intrinsics(w, h, K, dist),
-            Intrinsics(w, h, K_opt, np.zeros(8)), pose, str(path))
+        w, h = c.image_size_px
+        K = check_camera_matrix(c.K, (w, h), f"{path}: {where}.K")
+        K_opt = check_camera_matrix(c.K_optimal, (w, h), f"{path}: {where}.K_optimal")
+        check_finite(c.dist, None, f"{path}: {where}.dist")
+        pose = None if c.world_to_camera is None else check_rigid(c.world_to_camera, f"{path}: {where}.world_to_camera")
+        by_name[c.name] = SessionCamera(c.name, c.serial, Intrinsics(w, h, K, c.dist),
+                                        Intrinsics(w, h, K_opt, np.zeros(8)), pose, str(path))
     lacking = [nm for nm in names if nm not in by_name]
     if lacking:
         raise SessionError(f"{path}: no entry for camera(s) {lacking}")

@@ -183,9 +183,9 @@ class MainWindow(QMainWindow):
         poses = {}
         cal = self._calibration_in_use()
         if cal is not None:
-            from calibrate.compare import load_calibration
+            from calibrate.calibration import read_calibration
             try:
-                poses = {c["name"]: np.asarray(c["world_to_camera"], float) for c in load_calibration(cal)["cameras"]}
+                poses = read_calibration(cal).require_poses()
             except (OSError, ValueError) as e:
                 self.preview_label.setText(f"{cal}: {e}; cameras drawn in their own frames")
         try:

@@ -328,11 +328,9 @@ class Recording(_Job):
         without one, or for a calibration take, whose cameras are meant to see a moving board)."""
         if self.check_calibration is None:
             return None
-        import numpy as np
-        from calibrate.compare import load_calibration
+            from calibrate.calibration import read_calibration
         from calibrate.live import LiveCheck
-        doc = load_calibration(self.check_calibration)
-        poses = {c["name"]: np.asarray(c["world_to_camera"], float) for c in doc["cameras"]}
+        poses = read_calibration(self.check_calibration).require_poses()
 
         def make(info):
             if any(c.name not in poses for c in info.cameras):
@@ -473,7 +471,7 @@ class ViewNeeds:
     lens and the depth→colour (``calibrate.needs.camera_needs``), from the views collected so far.
 
     Each view's board normal comes from a PnP under the lens the rig reports (``lenses``: camera
-    → ``capture.device.Intrinsics``), computed once per view and kept. ``ir_views`` (camera →
+    → ``calibrate.camera.Intrinsics``), computed once per view and kept. ``ir_views`` (camera →
     board instants found in both the IR and the colour image) is None while the rig delivers no
     IR image: depth→colour then cannot be refined from board views and the text says so.
     """

@@ -123,17 +123,17 @@ def open_scene(path: str | os.PathLike, *, calibration: str | os.PathLike | None
         K = s.rgbd_intrinsics()
     except SessionError as e:
         raise ProcessError(str(e)) from None
-    from calibrate.compare import load_calibration
-    doc = None
+    from calibrate.calibration import read_calibration
+    cal = None
     if calibration is not None:
-        doc = load_calibration(calibration)
-        poses = {c["name"]: np.asarray(c["world_to_camera"], np.float64) for c in doc["cameras"]}
-        source = doc["_where"]
+        cal = read_calibration(calibration)
+        poses = cal.require_poses()
+        source = cal.where
     else:
         poses = {c: s.cameras[c].world_to_camera for c in s.camera_names if s.cameras[c].world_to_camera is not None}
         source = next((s.cameras[c].source for c in s.camera_names), "")
         if source.endswith("calibration.json"):
-            doc = load_calibration(source)
+            cal = read_calibration(source)
     lacking = [c for c in s.camera_names if c not in poses]
     if lacking:
         raise ProcessError(f"{calibration or s.root}: no world_to_camera for {lacking} (calibrate the rig, or pass "
@@ -142,11 +142,12 @@ def open_scene(path: str | os.PathLike, *, calibration: str | os.PathLike | None
     if not s.frame_numbers:
         raise ProcessError(f"{s.root}: no frames in rgbd/")
     from calibrate.depth_bias import calibration_depth_bias
-    bias = calibration_depth_bias(doc) if depth_bias else {}
+    bias = calibration_depth_bias(cal) if depth_bias else {}
     return Scene(Path(s.root), s.name, _scene_name(s), list(s.camera_names), list(s.frame_numbers), K,
                  {c: poses[c] for c in s.camera_names}, frames, str(source),
                  {c: b for c, b in bias.items() if c in s.camera_names},
-                 [e for e in (doc or {}).get("valid_from") or [] if e.get("camera") in s.camera_names])
+                 [e for e in (cal.metadata.get("valid_from") if cal else None) or []
+                  if e.get("camera") in s.camera_names])
 
 
 def parse_frames(spec: str | None, available: list[int]) -> list[int]:

@@ -15,7 +15,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from calibrate.camera import invert_pose, look_at, optimal_intrinsics, pixel_rays
-from capture.device import CameraInfo, FactoryCalibration, Intrinsics, Role, depth_delays_usec
+from capture.device import CameraInfo, Role, depth_delays_usec
+from calibrate.camera import FactoryCalibration, Intrinsics
 
 from .scene import CAPTURE_CENTER_M
 

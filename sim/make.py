@@ -30,7 +30,8 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from calibrate.camera import transform_points
-from capture.device import CameraFrame, DepthGeometry, FrameSet, Intrinsics, RigInfo
+from capture.device import CameraFrame, DepthGeometry, FrameSet, RigInfo
+from calibrate.camera import Intrinsics
 from capture.register import register_depth, undistort_color
 from capture.session import SessionWriter, write_camera_pose
 

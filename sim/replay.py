@@ -38,9 +38,9 @@ from typing import Iterable, Iterator, Sequence, Union
 import cv2
 import numpy as np
 
-from capture.device import (CameraFrame, CameraInfo, DepthGeometry, DeviceError,
-                            FactoryCalibration, FrameSet, Intrinsics, RigInfo, Role,
+from capture.device import (CameraFrame, CameraInfo, DepthGeometry, DeviceError, FrameSet, RigInfo, Role,
                             depth_delays_usec)
+from calibrate.camera import FactoryCalibration, Intrinsics
 from capture.session import Session, open_session
 
 from .bump import Bump, bumped_pose, colour_maps, parse_bump, warp_depth

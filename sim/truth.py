@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from calibrate.camera import invert_pose, project, rotation_angle_deg
-from capture.device import Intrinsics
+from calibrate.camera import Intrinsics
 
 __all__ = ["calibration_errors", "truth_calibration", "alignment_errors", "truth_mesh", "lens_errors",
            "registration_surface_error_mm", "lens_of", "transform_error"]

@@ -14,7 +14,7 @@ import open3d as o3d
 from scipy.ndimage import map_coordinates
 
 from calibrate.camera import project, transform_points, undistort_pixels
-from capture.device import FactoryCalibration, Intrinsics
+from calibrate.camera import FactoryCalibration, Intrinsics
 from capture.register import register_depth
 from capture.session import open_session
 

@@ -21,8 +21,8 @@ import cv2
 import numpy as np
 import pytest
 
-from capture.device import (CameraFrame, CameraInfo, DepthGeometry, FactoryCalibration, FrameSet,
-                            Intrinsics, RigInfo, Role, depth_delays_usec)
+from capture.device import CameraFrame, CameraInfo, DepthGeometry, FrameSet, RigInfo, Role, depth_delays_usec
+from calibrate.camera import FactoryCalibration, Intrinsics
 from capture.session import SessionWriter, write_camera_pose
 
 

@@ -23,7 +23,7 @@ from calibrate.depth_camera import (
     ir_to_gray8,
 )
 from calibrate.targets import parse_board, render_board
-from capture.device import FactoryCalibration, Intrinsics
+from calibrate.camera import FactoryCalibration, Intrinsics
 
 BOARD = parse_board("charuco:8x6:0.09:0.07:DICT_5X5_100")        # 0.72 × 0.54 m, 35 inner corners
 TRUE_DEPTH = Intrinsics(640, 576, np.array([[503.1, 0, 327.4], [0, 503.6, 311.9], [0, 0, 1]]),

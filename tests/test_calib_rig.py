@@ -32,7 +32,7 @@ from calibrate.depth_bias import (
     estimate_depth_bias,
 )
 from calibrate.rig import RigConfig, calibrate_rig, write_calibration
-from capture.device import Intrinsics
+from calibrate.camera import Intrinsics
 from capture.session import read_camera_pose
 from sim.kinect import SimCamera, make_rig
 from sim.scene import CAPTURE_CENTER_M, CHARUCO_SPEC

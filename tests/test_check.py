@@ -228,7 +228,7 @@ def test_monitor_locates_the_step_and_refuses_a_bare_floor():
 # ---- the replay fault and the live check ----------------------------------------------------
 
 def test_replayed_bump_re_sees_a_plane_from_the_moved_pose():
-    from capture.device import Intrinsics
+    from calibrate.camera import Intrinsics
     from sim.replay import parse_fault
     assert parse_fault("bump:cam1:0.5deg:10mm@3") == Bump("cam1", 0.5, 10.0, 3)
     lens = Intrinsics(64, 48, [[60.0, 0, 31.5], [0, 60.0, 23.5], [0, 0, 1]], [0.1, -0.05, 0, 0, 0.01, 0, 0, 0])

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from capture.device import FactoryCalibration, Intrinsics
+from calibrate.camera import FactoryCalibration, Intrinsics
 from capture.finalize import FINALIZE_NAME, finalize
 from capture.register import register_depth, undistort_color
 from capture.session import SessionError, depth_relpath, open_session, rgb_relpath

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from capture.device import FactoryCalibration, Intrinsics
+from calibrate.camera import FactoryCalibration, Intrinsics
 from capture.mkv import MkvCapture, import_mkv, kinect_calibration, read_mkv
 from capture.register import register_depth
 from capture.session import open_session

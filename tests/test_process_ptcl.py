@@ -245,7 +245,7 @@ def test_every_output_of_a_frame_through_the_command(calibrated, tmp_path, capsy
 def test_a_published_scene_is_read_like_our_sessions(calibrated, tmp_path):
     """A SceneHub4D scene: rgbd/ only, the camera files beside the scenes (``--camera-pose``)
     or inside the scene; one set is used whatever its name, ``scene`` picks among several."""
-    from capture.device import Intrinsics
+    from calibrate.camera import Intrinsics
     from capture.session import write_camera_pose
     ours = open_scene(calibrated)
     family = tmp_path / "family"

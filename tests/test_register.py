@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from calibrate.camera import optimal_intrinsics
-from capture.device import FactoryCalibration, Intrinsics
+from calibrate.camera import FactoryCalibration, Intrinsics
 import capture.register as register
 from capture.register import depth_rays, load_depth_rays, register_depth, save_depth_rays
 
