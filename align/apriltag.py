@@ -79,9 +79,9 @@ class AlignConfig:
 
 @dataclass
 class AlignResult:
-    """``mesh_from_world``: the final similarity (calibration world, metres → mesh units);
+    """``world_to_mesh``: the final similarity (calibration world, metres → mesh units);
     ``from_tags``: before ICP. Residuals per tag in mm (worst corner, metres of the world)."""
-    mesh_from_world: Similarity
+    world_to_mesh: Similarity
     from_tags: Similarity
     inliers: list[int]
     residuals_tags_mm: dict[int, float]
@@ -258,7 +258,7 @@ def align_session(session_path, mesh_path, calibration, *, tags_file=None, confi
 # outputs
 # --------------------------------------------------------------------------------------------
 
-def world_from_old(sim: Similarity) -> np.ndarray:
+def old_world_to_world(sim: Similarity) -> np.ndarray:
     """Rigid 4×4 from the calibration's world to the aligned one (the mesh frame in metres)."""
     T = np.eye(4)
     T[:3, :3] = sim.R
@@ -320,12 +320,12 @@ def write_alignment(result: AlignResult, out_dir, *, session_path, mesh_path, ca
     from capture.session import open_session, write_camera_pose
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    sim = result.mesh_from_world
+    sim = result.world_to_mesh
     cal = read_calibration(calibration)
     where = cal.where
-    new_from_old = world_from_old(sim)
-    old_from_new = invert_pose(new_from_old)
-    cams = [c.with_pose(c.world_to_camera @ old_from_new) for c in cal.cameras]
+    old_to_new = old_world_to_world(sim)
+    new_to_old = invert_pose(old_to_new)
+    cams = [c.with_pose(c.world_to_camera @ new_to_old) for c in cal.cameras]
     mesh_path = Path(mesh_path)
     metric = out / "mesh" / mesh_path.name
     scale_obj(mesh_path, metric, 1.0 / sim.scale)
@@ -334,7 +334,7 @@ def write_alignment(result: AlignResult, out_dir, *, session_path, mesh_path, ca
         "calibration_in": where, "mesh_metric": str(metric),
         "world": "the mesh's frame in metres: p_mesh = scale · p_world",
         "mesh_from_old_world": _json_sim(sim), "from_tags": _json_sim(result.from_tags),
-        "world_from_old_world": new_from_old.tolist(), "scale_mesh_units_per_m": sim.scale,
+        "world_from_old_world": old_to_new.tolist(), "scale_mesh_units_per_m": sim.scale,
         "tags": [{"id": i, "inlier": i in result.inliers, "check": i in result.checks,
                   "cameras": result.world_tags[i].cameras,
                   "reprojection_px": result.world_tags[i].reprojection_px,
@@ -370,7 +370,7 @@ def write_alignment(result: AlignResult, out_dir, *, session_path, mesh_path, ca
     if overlays:
         session = open_session(session_path)
         renderer = MeshRenderer(read_obj(mesh_path))
-        old = {c.name: c.world_to_camera @ new_from_old for c in cams}
+        old = {c.name: c.world_to_camera @ old_to_new for c in cams}
         Ks = session.rgbd_intrinsics()
         for cam in session.camera_names:
             frames = session.camera_frames(cam)
@@ -389,7 +389,7 @@ def _write_json(path: Path, doc) -> None:
 
 
 def format_result(result: AlignResult) -> str:
-    s = result.mesh_from_world
+    s = result.world_to_mesh
     lines = [f"scale {s.scale:.6f} mesh units per metre; {len(result.inliers)} tags used "
              f"({', '.join(map(str, result.inliers))})"]
     if result.unmatched_world or result.unmatched_mesh:
@@ -406,31 +406,3 @@ def format_result(result: AlignResult) -> str:
                      f"(fitness {result.icp.fitness:.2f}, inlier RMS {result.icp.inlier_rmse_mm:.1f} mm, "
                      f"{result.icp.time_s:.1f} s)")
     return "\n".join(lines)
-
-
-def apriltag_command(args, detector: DetectorConfig) -> int:
-    """``station-align apriltag``."""
-    from tqdm import tqdm
-    session = Path(args.session)
-    calibration = Path(args.calibration) if args.calibration else session / "calibration.json"
-    if not calibration.exists():
-        raise ValueError(f"{calibration}: no calibration (run station-calibrate rig, or pass --calibration)")
-    cfg = AlignConfig(corners=args.corners, tag_size_m=args.tag_size, with_scale=not args.no_scale,
-                      icp=not args.no_icp, frames=args.frames, detector=detector)
-    bars: dict[str, tqdm] = {}
-
-    def progress(stage, done, total):
-        bar = bars.get(stage)
-        if bar is None:
-            bar = bars[stage] = tqdm(total=total, desc=stage, unit="view", leave=False)
-        bar.update(done - bar.n)
-        if done == total:
-            bar.close()
-
-    result = align_session(session, args.mesh, calibration, tags_file=args.tags, config=cfg, progress=progress)
-    written = write_alignment(result, args.out, session_path=session, mesh_path=args.mesh,
-                              calibration=calibration, overlays=not args.no_overlays)
-    print(format_result(result))
-    print(f"wrote {written['align']}, {written['calibration']}, {written['mesh']}, "
-          f"{len(written['overlays'])} overlays, {written['plot']}")
-    return 0

@@ -66,13 +66,44 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _detect(args):
-    from .tags import detect_command
-    return detect_command(args, _detector_config(args))
+    from .tags import detect_images
+    found = detect_images(args.images, args.out, _detector_config(args), intrinsics=args.intrinsics,
+                          tag_size_m=args.tag_size)
+    print(found.format())
+    return 0
 
 
 def _apriltag(args):
-    from .apriltag import apriltag_command
-    return apriltag_command(args, _detector_config(args))
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from calibrate.calibration import CALIBRATION_NAME
+
+    from .apriltag import AlignConfig, align_session, format_result, write_alignment
+    session = Path(args.session)
+    calibration = Path(args.calibration) if args.calibration else session / CALIBRATION_NAME
+    if not calibration.exists():
+        raise ValueError(f"{calibration}: no calibration (run station-calibrate rig, or pass --calibration)")
+    cfg = AlignConfig(corners=args.corners, tag_size_m=args.tag_size, with_scale=not args.no_scale,
+                      icp=not args.no_icp, frames=args.frames, detector=_detector_config(args))
+    bars: dict[str, tqdm] = {}
+
+    def progress(stage, done, total):
+        bar = bars.get(stage)
+        if bar is None:
+            bar = bars[stage] = tqdm(total=total, desc=stage, unit="view", leave=False)
+        bar.update(done - bar.n)
+        if done == total:
+            bar.close()
+
+    result = align_session(session, args.mesh, calibration, tags_file=args.tags, config=cfg, progress=progress)
+    written = write_alignment(result, args.out, session_path=session, mesh_path=args.mesh,
+                              calibration=calibration, overlays=not args.no_overlays)
+    print(format_result(result))
+    print(f"wrote {written['align']}, {written['calibration']}, {written['mesh']}, "
+          f"{len(written['overlays'])} overlays, {written['plot']}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

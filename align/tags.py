@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -180,22 +181,36 @@ def _intrinsics_K(path) -> np.ndarray:
     return K
 
 
-def detect_command(args, config: DetectorConfig) -> int:
-    """``station-align detect``."""
-    paths = _expand(args.images)
-    K = _intrinsics_K(args.intrinsics) if args.intrinsics else None
-    if (K is None) != (args.tag_size is None):
+@dataclass
+class DetectRun:
+    """What :func:`detect_images` found: image → its tags, the detections file written, and how
+    many images were named (a file matched by two patterns counts twice, as it is read twice)."""
+    per_image: dict
+    out: Path
+    n_images: int
+
+    def format(self) -> str:
+        """The lines ``station-align detect`` prints."""
+        n = sum(len(v) for v in self.per_image.values())
+        lines = [f"{n} tags in {self.n_images} images → {self.out}"]
+        lines += [f"  {Path(p).name}: {', '.join(str(d.id) for d in dets) or 'none'}" for p, dets in self.per_image.items()]
+        return "\n".join(lines)
+
+
+def detect_images(patterns: Sequence[str], out, config: DetectorConfig, *, intrinsics=None,
+                  tag_size_m: float | None = None) -> DetectRun:
+    """``station-align detect``'s work: the tags in every image matching ``patterns``, with poses
+    when ``intrinsics`` (a JSON with ``K`` or ``K_optimal``) and ``tag_size_m`` are given, written
+    to ``out``."""
+    paths = _expand(patterns)
+    K = _intrinsics_K(intrinsics) if intrinsics else None
+    if (K is None) != (tag_size_m is None):
         raise ValueError("poses need both --intrinsics and --tag-size")
-    if args.tag_size is not None and not args.tag_size > 0:
-        raise ValueError(f"--tag-size must be positive, got {args.tag_size}")
+    if tag_size_m is not None and not tag_size_m > 0:
+        raise ValueError(f"--tag-size must be positive, got {tag_size_m}")
     det = config.detector()
-    per_image = {p: detect_tags(read_grey(p), config, detector=det, K=K, tag_size_m=args.tag_size) for p in paths}
-    out = write_detections(args.out, per_image, config,
-                           intrinsics=None if K is None else {"K": K.tolist(), "source": str(args.intrinsics)},
-                           tag_size_m=args.tag_size)
-    n = sum(len(v) for v in per_image.values())
-    print(f"{n} tags in {len(paths)} images → {out}")
-    for p, dets in per_image.items():
-        ids = ", ".join(str(d.id) for d in dets) or "none"
-        print(f"  {Path(p).name}: {ids}")
-    return 0
+    per_image = {p: detect_tags(read_grey(p), config, detector=det, K=K, tag_size_m=tag_size_m) for p in paths}
+    written = write_detections(out, per_image, config,
+                               intrinsics=None if K is None else {"K": K.tolist(), "source": str(intrinsics)},
+                               tag_size_m=tag_size_m)
+    return DetectRun(per_image, written, len(paths))

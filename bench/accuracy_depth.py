@@ -96,7 +96,7 @@ def rig(ses_dir, out_dir, board_spec="charuco:7x5:0.15:0.11:DICT_5X5_100", ir=Tr
     the planes-only figures."""
     from types import SimpleNamespace
 
-    from calibrate.rig import rig_command
+    from calibrate.cli import rig_command
     from capture.session import Session
     if not ir:
         Session.read_spool_ir = lambda self, cam, n: None

@@ -10,7 +10,7 @@ import sys, time, json, os, itertools, statistics
 sys.path.insert(0, "tests")
 import numpy as np
 from test_calib_rig import _scenario, BOARD_POINTS
-import calibrate.rig as rig
+import calibrate.rig.pipeline as rig
 from calibrate.camera import invert_pose, rotation_angle_deg
 from calibrate.rig import calibrate_rig, RigConfig
 

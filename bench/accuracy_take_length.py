@@ -23,7 +23,8 @@ import cv2
 import numpy as np
 
 from calibrate.depth_rig import session_depth_calibration
-from calibrate.rig import _detect_each, calibrate_rig, write_calibration
+from calibrate.rig import calibrate_rig, write_calibration
+from calibrate.rig.command import _detect_each
 from calibrate.targets import parse_board
 from capture.session import open_session
 from sim.truth import calibration_errors, lens_errors, lens_of, registration_surface_error_mm
@@ -36,7 +37,7 @@ def colour_observations(ses, board) -> dict:
     def loader(cam, n):
         return lambda: cv2.imdecode(np.frombuffer(ses.read_spool(cam, n)[0], np.uint8), cv2.IMREAD_COLOR)
     return {cam: _detect_each(board, {n: loader(cam, n) for n in ses.spool_frames(cam)},
-                              ses.cameras[cam].intrinsics.size, cam, "images") for cam in ses.camera_names}
+                              ses.cameras[cam].intrinsics.size, cam, "images", say=print) for cam in ses.camera_names}
 
 
 def _worst(rows, key):

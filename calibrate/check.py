@@ -30,7 +30,6 @@ is reported as ``cannot judge`` with the reason, never as fine.
 """
 from __future__ import annotations
 
-import json
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, replace
@@ -39,12 +38,12 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .calibration import (CALIBRATION_NAME, FORMAT, Calibration, CameraCalibration, read_calibration,
-                          write_calibration)
+from .calibration import FORMAT, Calibration, CameraCalibration
 from .camera import invert_pose
 
 __all__ = ["CheckConfig", "DepthImage", "Moved", "CameraHealth", "CheckResult", "Background", "HealthMonitor",
-           "self_register", "run_check", "check_session", "change_vector", "apply_change", "repaired_calibration"]
+           "self_register", "run_check", "check_session", "change_vector", "apply_change", "repaired_calibration",
+           "calibration_of_scene"]
 
 
 @dataclass(frozen=True)
@@ -605,28 +604,7 @@ def format_result(result: CheckResult) -> str:
     return "\n".join(lines)
 
 
-def check_command(args) -> int:
-    from pathlib import Path
-    cfg = CheckConfig(window=args.window, step=args.step)
-    result, sc = check_session(args.session, calibration=args.calibration, camera_pose=args.camera_pose,
-                               scene=args.scene, frames=args.frames, config=cfg)
-    if args.repair:
-        base = read_calibration(args.calibration) if args.calibration else _calibration_of(sc)
-        out = Path(args.repair)
-        if out.suffix != ".json":
-            out = out / CALIBRATION_NAME
-        out.parent.mkdir(parents=True, exist_ok=True)
-        write_calibration(out, repaired_calibration(base, result))
-    if args.json:
-        print(json.dumps(result.to_dict(), indent=1))
-    else:
-        print(format_result(result))
-        if args.repair:
-            print(f"wrote {out}")
-    return 0
-
-
-def _calibration_of(sc) -> Calibration:
+def calibration_of_scene(sc) -> Calibration:
     """A calibration of the poses and rgbd intrinsics a session was opened with."""
     return Calibration(tuple(CameraCalibration(c, np.asarray(sc.K[c], np.float64),
                                                world_to_camera=np.asarray(sc.world_to_camera[c], np.float64))

@@ -1,5 +1,8 @@
-"""``station-calibrate``: boards, intrinsics, rig calibration and recalibration checks
-(parses and delegates)."""
+"""``station-calibrate``: boards, intrinsics, rig calibration and recalibration checks.
+
+Each command parses, calls its library (which returns a record and prints nothing) and prints
+what it returned; the ``*_command`` functions are the commands' bodies, callable with a
+namespace of the command's options."""
 from __future__ import annotations
 
 import argparse
@@ -63,36 +66,102 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _board(args):
-    from .targets import board_command
-    return board_command(args)
+def board_command(args) -> int:
+    """``station-calibrate board SPEC --out board.png --dpi 300``."""
+    from .targets import write_board
+    print(write_board(args.spec, args.out, float(getattr(args, "dpi", 300.0) or 300.0)).format())
+    return 0
 
 
-def _intrinsics(args):
-    from .intrinsics import intrinsics_command
-    return intrinsics_command(args)
+def intrinsics_command(args) -> int:
+    """``station-calibrate intrinsics --images GLOB... --board SPEC --out intr.json``."""
+    from .intrinsics import MODELS, format_intrinsics, intrinsics_from_images
+    models = tuple(m.strip() for m in str(getattr(args, "models", None) or ",".join(MODELS)).split(",") if m.strip())
+    result = intrinsics_from_images(args.images, args.board, models=models)
+    result.save(args.out)
+    print(format_intrinsics(result))
+    print(f"wrote {args.out}")
+    return 0
 
 
-def _rig(args):
-    from .rig import rig_command
-    return rig_command(args)
+def rig_command(args) -> int:
+    """``station-calibrate rig``: ``args.images`` (NAME=DIR …, or one session directory),
+    ``args.board`` (spec; default: the session's recorded board), ``args.intrinsics``
+    (NAME=intr.json …, optional), ``args.out``; optional ``args.views``, ``args.refine_intrinsics``
+    (True/False/None), ``args.scene``, ``args.session``. Progress lines print as the work goes."""
+    from .rig import format_run, run_rig
+    done = run_rig(getattr(args, "images", None) or [], args.out, board_spec=getattr(args, "board", None),
+                   intrinsics=getattr(args, "intrinsics", None), views=getattr(args, "views", None),
+                   scene=getattr(args, "scene", None), refine_intrinsics=getattr(args, "refine_intrinsics", None),
+                   session=getattr(args, "session", None), say=print)
+    print(format_run(done))
+    return 0
 
 
-def _compare(args):
-    from .compare import compare_command
-    return compare_command(args)
+def compare_command(args) -> int:
+    """``station-calibrate compare OLD NEW``: ``args.old``, ``args.new``; optional
+    ``args.max_rotation_deg``, ``args.max_translation_mm``, ``args.max_focal_pct`` and
+    ``args.json`` (print the report as JSON). Returns 0 when every camera is within the
+    thresholds, 1 otherwise."""
+    import json
+
+    from .compare import Thresholds, compare
+    d = Thresholds()
+    th = Thresholds(
+        rotation_deg=_threshold(args, "max_rotation_deg", d.rotation_deg),
+        translation_mm=_threshold(args, "max_translation_mm", d.translation_mm),
+        focal_pct=_threshold(args, "max_focal_pct", d.focal_pct))
+    report = compare(args.old, args.new, thresholds=th)
+    if getattr(args, "json", False):
+        print(json.dumps(report.to_dict(), indent=2))
+    else:
+        print(report.format_table())
+    sys.stdout.flush()
+    return 0 if report.ok else 1
 
 
-def _check(args):
-    from .check import check_command
+def _threshold(args, name: str, default: float) -> float:
+    v = getattr(args, name, None)
+    if v is None:
+        return default
+    v = float(v)
+    if not v >= 0:
+        raise ValueError(f"--{name.replace('_', '-')} must be a non-negative number, got {v}")
+    return v
+
+
+def check_command(args) -> int:
+    """``station-calibrate check SESSION``: which camera moved when; with ``--repair`` a
+    calibration with each moved camera's pose valid from the frameset it moved at."""
+    import json
+    from pathlib import Path
+
+    from .calibration import CALIBRATION_NAME, read_calibration, write_calibration
+    from .check import CheckConfig, calibration_of_scene, check_session, format_result, repaired_calibration
     if args.window < 2 or args.step < 1:
         raise ValueError(f"--window must be ≥ 2 and --step ≥ 1 (got {args.window}, {args.step})")
-    return check_command(args)
+    cfg = CheckConfig(window=args.window, step=args.step)
+    result, sc = check_session(args.session, calibration=args.calibration, camera_pose=args.camera_pose,
+                               scene=args.scene, frames=args.frames, config=cfg)
+    if args.repair:
+        base = read_calibration(args.calibration) if args.calibration else calibration_of_scene(sc)
+        out = Path(args.repair)
+        if out.suffix != ".json":
+            out = out / CALIBRATION_NAME
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_calibration(out, repaired_calibration(base, result))
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=1))
+    else:
+        print(format_result(result))
+        if args.repair:
+            print(f"wrote {out}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run(_parser(), argv, {"board": _board, "intrinsics": _intrinsics, "rig": _rig, "compare": _compare,
-                                 "check": _check})
+    return run(_parser(), argv, {"board": board_command, "intrinsics": intrinsics_command, "rig": rig_command,
+                                 "compare": compare_command, "check": check_command})
 
 
 if __name__ == "__main__":

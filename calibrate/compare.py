@@ -1,8 +1,9 @@
 """Recalibration check: how far each camera moved between two ``calibration.json`` files.
 
-``station-calibrate compare OLD NEW`` prints per camera the rotation change (deg), the camera
-centre's displacement (mm) and the focal-length change (%), and exits 1 when any exceeds its
-threshold, so a station can check drift before each capture day.
+:func:`compare` gives per camera the rotation change (deg), the camera centre's displacement
+(mm) and the focal-length change (%) as a :class:`CompareReport`; ``station-calibrate compare
+OLD NEW`` prints it and exits 1 when any exceeds its threshold, so a station can check drift
+before each capture day.
 
 Both calibrations are compared in one frame: when they declare the same world (``"world"``:
 the camera whose frame is the world, as :func:`calibrate.rig.write_calibration` writes it) the
@@ -12,17 +13,14 @@ construction.
 """
 from __future__ import annotations
 
-import json
-import sys
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from calibrate.calibration import read_calibration
 from calibrate.camera import invert_pose, rotation_angle_deg
 
-__all__ = ["CameraChange", "CompareReport", "Thresholds", "compare", "compare_command"]
+__all__ = ["CameraChange", "CompareReport", "Thresholds", "compare"]
 
 
 @dataclass(frozen=True)
@@ -140,32 +138,3 @@ def compare(old, new, *, thresholds: Thresholds | None = None) -> CompareReport:
             ch.exceeded.append(f"focal {ch.focal_pct:.3f}% > {th.focal_pct}%")
         changes.append(ch)
     return CompareReport(changes, missing, added, frame, th)
-
-
-def compare_command(args) -> int:
-    """``station-calibrate compare OLD NEW``: ``args.old``, ``args.new``; optional
-    ``args.max_rotation_deg``, ``args.max_translation_mm``, ``args.max_focal_pct`` and
-    ``args.json`` (print the report as JSON). Returns 0 when every camera is within the
-    thresholds, 1 otherwise."""
-    d = Thresholds()
-    th = Thresholds(
-        rotation_deg=_arg(args, "max_rotation_deg", d.rotation_deg),
-        translation_mm=_arg(args, "max_translation_mm", d.translation_mm),
-        focal_pct=_arg(args, "max_focal_pct", d.focal_pct))
-    report = compare(args.old, args.new, thresholds=th)
-    if getattr(args, "json", False):
-        print(json.dumps(report.to_dict(), indent=2))
-    else:
-        print(report.format_table())
-    sys.stdout.flush()
-    return 0 if report.ok else 1
-
-
-def _arg(args, name: str, default: float) -> float:
-    v = getattr(args, name, None)
-    if v is None:
-        return default
-    v = float(v)
-    if not v >= 0:
-        raise ValueError(f"--{name.replace('_', '-')} must be a non-negative number, got {v}")
-    return v

@@ -45,10 +45,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera import project
+from .camera import dist8, project
 
 __all__ = ["MODELS", "K_MODELS", "View", "Candidate", "IntrinsicsConfig", "IntrinsicsResult", "calibrate_intrinsics",
-           "views_from_images", "intrinsics_command", "add_intrinsics_parser"]
+           "views_from_images", "intrinsics_from_images", "format_intrinsics", "add_intrinsics_parser"]
 
 #: Candidate distortion models, simplest first: name → calibrateCamera flags.
 MODELS: dict[str, int] = {
@@ -256,8 +256,7 @@ class _Fit:
 
     def params(self) -> dict[str, float]:
         p = {"fx": self.K[0, 0], "fy": self.K[1, 1], "cx": self.K[0, 2], "cy": self.K[1, 2]}
-        d = np.zeros(8)
-        d[:self.dist.size] = self.dist[:8]
+        d = dist8(self.dist)
         p.update({n: d[_DIST_NAMES.index(n)] for n in _MODEL_DIST[self.model]})
         return {k: float(v) for k, v in p.items()}
 
@@ -787,7 +786,7 @@ def views_from_images(paths: Sequence[str | os.PathLike], board) -> tuple[list[V
 
 
 def add_intrinsics_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``intrinsics --images GLOB... --board SPEC --out JSON``; handler: :func:`intrinsics_command`."""
+    """Add ``intrinsics --images GLOB... --board SPEC --out JSON``; handler: :func:`calibrate.cli.intrinsics_command`."""
     p = subparsers.add_parser("intrinsics", help="calibrate one camera from board images (Zhang)",
                               description="Detect the board in every image, reject outlier views, fit the "
                                           "distortion models k1k2, k1k2p1p2, k1k2p1p2k3 and rational, keep the "
@@ -822,24 +821,25 @@ def format_candidates(result: IntrinsicsResult) -> str:
     return "\n".join(lines)
 
 
-def intrinsics_command(args: argparse.Namespace) -> int:
-    """``station-calibrate intrinsics --images GLOB... --board SPEC --out intr.json``."""
-    models = tuple(m.strip() for m in str(getattr(args, "models", None) or ",".join(MODELS)).split(",") if m.strip())
-    config = IntrinsicsConfig(models=models)
-    paths = _expand(args.images)
-    views, size, skipped = views_from_images(paths, args.board)
-    result = calibrate_intrinsics(views, size, config=config, board=args.board, rejected=skipped)
-    result.save(args.out)
+def intrinsics_from_images(patterns: Sequence[str], board: str, *, models: Sequence[str] = MODELS
+                           ) -> IntrinsicsResult:
+    """``station-calibrate intrinsics``'s work: the board in the images matching ``patterns``
+    (files or globs), the candidate ``models`` fitted, one chosen."""
+    views, size, skipped = views_from_images(_expand(patterns), board)
+    return calibrate_intrinsics(views, size, config=IntrinsicsConfig(models=tuple(models)), board=board,
+                                rejected=skipped)
+
+
+def format_intrinsics(result: IntrinsicsResult) -> str:
+    """What ``station-calibrate intrinsics`` prints: the candidates, the choice, the lens with its
+    1-σ, the views set aside and the warnings."""
     s = {k: result.sigma(k) for k in ("fx", "fy", "cx", "cy")}
-    print(format_candidates(result))
-    print(f"chosen {result.selection}")
-    print(f"camera matrix: {K_MODELS[result.k_model][1]}" + (" (weak views)" if result.k_model != "free" else ""))
-    print(f"{result.n_views} views, {size[0]}×{size[1]} px: rms {result.rms_px:.3f} px, "
-          f"fx {result.K[0, 0]:.2f} ± {s['fx']:.2f}, fy {result.K[1, 1]:.2f} ± {s['fy']:.2f}, "
-          f"cx {result.K[0, 2]:.2f} ± {s['cx']:.2f}, cy {result.K[1, 2]:.2f} ± {s['cy']:.2f} px (1 σ)")
-    for name, why in result.rejected_views.items():
-        print(f"rejected {name}: {why}")
-    for w in result.warnings:
-        print(f"warning: {w}")
-    print(f"wrote {args.out}")
-    return 0
+    size = result.image_size
+    lines = [format_candidates(result), f"chosen {result.selection}",
+             f"camera matrix: {K_MODELS[result.k_model][1]}" + (" (weak views)" if result.k_model != "free" else ""),
+             f"{result.n_views} views, {size[0]}×{size[1]} px: rms {result.rms_px:.3f} px, "
+             f"fx {result.K[0, 0]:.2f} ± {s['fx']:.2f}, fy {result.K[1, 1]:.2f} ± {s['fy']:.2f}, "
+             f"cx {result.K[0, 2]:.2f} ± {s['cx']:.2f}, cy {result.K[1, 2]:.2f} ± {s['cy']:.2f} px (1 σ)"]
+    lines += [f"rejected {name}: {why}" for name, why in result.rejected_views.items()]
+    lines += [f"warning: {w}" for w in result.warnings]
+    return "\n".join(lines)

@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["Board", "Detection", "parse_board", "detect", "render_board", "board_command",
+__all__ = ["Board", "Detection", "parse_board", "detect", "render_board", "write_board", "BoardPrint",
            "add_board_parser"]
 
 _MAX_SQUARE_M = 0.5          # larger "metres" are almost surely millimetres
@@ -315,7 +315,7 @@ def render_board(spec: str | Board, dpi: float = 300) -> tuple[np.ndarray, tuple
     square (chessboard) or half a square (ChArUco), and its printed size (width_mm, height_mm).
 
     Squares are a whole number of pixels, so the printed square is
-    ``round(square_m · dpi / 0.0254) / dpi · 25.4`` mm — :func:`board_command` reports it.
+    ``round(square_m · dpi / 0.0254) / dpi · 25.4`` mm — :func:`write_board` reports it.
     """
     board = parse_board(spec) if isinstance(spec, str) else spec
     if not dpi > 0:
@@ -354,7 +354,7 @@ def _png_with_dpi(image: np.ndarray, dpi: float) -> bytes:
 
 
 def add_board_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``board SPEC --out PNG --dpi N`` to a sub-command parser set; handler: :func:`board_command`."""
+    """Add ``board SPEC --out PNG --dpi N`` to a sub-command parser set; handler: :func:`calibrate.cli.board_command`."""
     p = subparsers.add_parser("board", help="write a printable calibration board (PNG at a given dpi)",
                               description="Render the board named by SPEC (checker:COLSxROWS:SQUARE_M or "
                                           "charuco:SQXxSQY:SQUARE_M:MARKER_M:DICT) as a PNG that prints "
@@ -365,21 +365,37 @@ def add_board_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def board_command(args: argparse.Namespace) -> int:
-    """``station-calibrate board SPEC --out board.png --dpi 300``."""
-    board = parse_board(args.spec)
-    dpi = float(getattr(args, "dpi", 300.0) or 300.0)
-    img, (w_mm, h_mm) = render_board(board, dpi)
-    out = Path(args.out)
+@dataclass(frozen=True)
+class BoardPrint:
+    """A board written as a PNG by :func:`write_board`: where, and the size it prints at."""
+    path: Path
+    board: Board
+    size_px: tuple[int, int]
+    dpi: float
+    size_mm: tuple[float, float]
+    square_mm: float
+    """The printed square: a whole number of pixels at ``dpi``."""
+
+    def format(self) -> str:
+        """The two lines ``station-calibrate board`` prints."""
+        b = self.board
+        line = (f"{self.path}: {b.spec}, {self.size_px[0]}×{self.size_px[1]} px at {self.dpi:g} dpi = "
+                f"{self.size_mm[0]:.1f} × {self.size_mm[1]:.1f} mm; square {self.square_mm:.3f} mm "
+                f"(nominal {b.square_m * 1000:g} mm)")
+        if b.kind == "charuco":
+            line += f", marker ≈ {b.marker_m / b.square_m * self.square_mm:.2f} mm"
+        return line + "\nprint at 100 % (actual size), then measure a square and use that size in the spec"
+
+
+def write_board(spec: str, out, dpi: float = 300.0) -> BoardPrint:
+    """``station-calibrate board SPEC --out board.png --dpi 300``'s work: the board as a PNG that
+    carries its print resolution."""
+    board = parse_board(spec)
+    img, size_mm = render_board(board, dpi)
+    out = Path(out)
     if out.suffix.lower() != ".png":
         raise ValueError(f"--out {out}: write a .png (it carries the print resolution)")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(_png_with_dpi(img, dpi))
     sq_mm = round(board.square_m / 0.0254 * dpi) / dpi * 25.4
-    line = (f"{out}: {board.spec}, {img.shape[1]}×{img.shape[0]} px at {dpi:g} dpi = "
-            f"{w_mm:.1f} × {h_mm:.1f} mm; square {sq_mm:.3f} mm (nominal {board.square_m * 1000:g} mm)")
-    if board.kind == "charuco":
-        line += f", marker ≈ {board.marker_m / board.square_m * sq_mm:.2f} mm"
-    print(line)
-    print("print at 100 % (actual size), then measure a square and use that size in the spec")
-    return 0
+    return BoardPrint(out, board, (img.shape[1], img.shape[0]), dpi, size_mm, sq_mm)

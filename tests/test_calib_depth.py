@@ -391,7 +391,7 @@ def rig_session(tmp_path_factory):
 def _run_rig(root, out, monkeypatch, capsys, ir=True):
     from types import SimpleNamespace
 
-    from calibrate.rig import rig_command
+    from calibrate.cli import rig_command
     from capture.session import Session
     if not ir:
         monkeypatch.setattr(Session, "read_spool_ir", lambda self, cam, n: None)      # a take without IR

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from calib_synth import board_poses, synthetic_views
+from calibrate.cli import board_command, intrinsics_command
 from calibrate.intrinsics import (IntrinsicsConfig, IntrinsicsResult, View, add_intrinsics_parser,
-                                  calibrate_intrinsics, intrinsics_command, views_from_images)
-from calibrate.targets import add_board_parser, board_command, detect, parse_board, render_board
+                                  calibrate_intrinsics, views_from_images)
+from calibrate.targets import add_board_parser, detect, parse_board, render_board
 from sim.kinect import NOMINAL_COLOR
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"

@@ -25,7 +25,8 @@ from calibrate.camera import (
     transform_points,
     undistort_pixels,
 )
-from calibrate.compare import Thresholds, compare, compare_command
+from calibrate.cli import compare_command
+from calibrate.compare import Thresholds, compare
 from calibrate.depth_bias import (
     apply_depth_bias,
     depth_bias_from_rig,
@@ -477,7 +478,7 @@ def test_depth_bias_refuses_scale_from_one_distance():
 # ---------------------------------------------------------------------------------------------
 
 def test_analytic_jacobian_matches_finite_differences():
-    from calibrate import rig
+    from calibrate.rig import pipeline as rig
 
     _, _, obs, intr = _scenario(6, 40, (0.1, 0.1))
     built = []
@@ -511,7 +512,7 @@ def _render(texture: np.ndarray, margin_px: int, m_per_px: float, K: np.ndarray,
 
 
 def test_rig_command_on_rendered_images(tmp_path, capsys):
-    from calibrate.rig import rig_command
+    from calibrate.cli import rig_command
 
     spec = "charuco:7x5:0.04:0.03:DICT_5X5_100"
     px, margin = 40, 20
