@@ -29,7 +29,7 @@ from pathlib import Path
 from _common import truth_registered  # also puts the repository on sys.path
 
 from process.metrics._io import load_mesh
-from process.metrics.cli import jsonable
+from capture._io import jsonable
 from process.ptcl import PtclConfig, fuse
 from process.scene import open_scene
 from sim.truth import truth_calibration

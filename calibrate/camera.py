@@ -1,8 +1,12 @@
 """The camera model: pinhole + OpenCV (Brown–Conrady / rational) distortion.
 
-Conventions, stated once: poses are world→camera 4×4 in metres, OpenCV camera axes (x right,
-y down, z forward); pixel centres at integer coordinates; distortion in OpenCV order
-(k1, k2, p1, p2, k3, k4, k5, k6). Functions take and return numpy arrays.
+Conventions, stated once for the station: poses are world→camera 4×4 in metres, OpenCV camera
+axes (x right, y down, z forward); a transform is named by the frames it maps, source first
+(``world_to_camera``, ``depth_to_color``: depth-camera coordinates to colour-camera ones,
+``world_to_mesh``); pixel centres at integer coordinates; distortion in OpenCV order
+(k1, k2, p1, p2, k3, k4, k5, k6), shorter vectors meaning the missing terms are zero (:func:`dist8`).
+Functions take and return numpy arrays; :class:`Intrinsics` and :class:`FactoryCalibration` are
+the lens records every stage passes on (capture imports them from here).
 """
 from __future__ import annotations
 

@@ -38,9 +38,9 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from calibrate.camera import board_pose, invert_pose, project, rotation_angle_deg
+from calibrate.camera import (FactoryCalibration, Intrinsics, board_pose, dist8, invert_pose, project,
+                              rotation_angle_deg)
 from calibrate.depth_bias import DepthBias, board_outline
-from calibrate.camera import FactoryCalibration, Intrinsics
 
 __all__ = ["DepthCalibration", "FACTORY_STD", "RECOMMENDED_VIEWS", "ir_to_gray8", "detect_ir", "ir_guess", "color_pose",
            "estimate_depth_calibration",
@@ -346,8 +346,7 @@ def _pose(p: np.ndarray) -> np.ndarray:
 
 
 def _camera_params(cal: FactoryCalibration) -> np.ndarray:
-    K, d = cal.depth.K, np.zeros(8)
-    d[:min(8, cal.depth.dist.size)] = cal.depth.dist[:8]
+    K, d = cal.depth.K, dist8(cal.depth.dist)
     return np.r_[K[0, 0], K[1, 1], K[0, 2], K[1, 2], d, 0, 0, 0, cal.depth_to_color[:3, 3], 1.0, 0.0]
 
 
@@ -368,8 +367,7 @@ def _radial_modes(K: np.ndarray, dist: np.ndarray, r_max: float) -> tuple[np.nda
     radius): its derivative (3, 8) in px per unit of each distortion coefficient, and what a
     factory is good to there (3,) px (:data:`FACTORY_STD`)."""
     r = r_max * np.array(_RADII)
-    d = np.zeros(8)
-    d[:min(8, dist.size)] = np.ravel(dist)[:8]
+    d = dist8(dist)
     r2 = r ** 2
     pw = np.stack([r2, r2 ** 2, r2 ** 3], axis=1)
     num = 1 + pw @ d[[0, 1, 4]]

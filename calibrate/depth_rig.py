@@ -13,8 +13,10 @@ from dataclasses import replace
 
 import numpy as np
 
+from calibrate.camera import dist8
 from calibrate.depth_camera import (PARAM_NAMES, DepthCalibration, detect_ir, estimate_depth_calibration,
                                     format_depth_calibration, ir_guess)
+from capture._io import jsonable
 from capture.device import DepthGeometry
 
 __all__ = ["session_depth_calibration", "keep_factory", "calibration_entry", "format_session_depth"]
@@ -101,23 +103,8 @@ def calibration_entry(rec: DepthCalibration) -> dict:
     reads ``depth`` and ``depth_to_color``)."""
     d = rec.depth
     fac = rec.factory
-
-    def clean(x):
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return [clean(v) for v in x]
-        if isinstance(x, (float, np.floating)):
-            return float(x) if np.isfinite(x) else None
-        if isinstance(x, np.integer):
-            return int(x)
-        if isinstance(x, np.bool_):
-            return bool(x)
-        return x
-    dist = np.zeros(8)
-    dist[:min(8, d.dist.size)] = d.dist[:8]
-    return clean({
-        "depth": {"image_size": [int(d.width_px), int(d.height_px)], "K": d.K.tolist(), "dist": dist.tolist()},
+    return jsonable({
+        "depth": {"image_size": [int(d.width_px), int(d.height_px)], "K": d.K.tolist(), "dist": dist8(d.dist).tolist()},
         "depth_to_color": rec.depth_to_color.tolist(),
         "depth_source": rec.source,
         "depth_std": rec.std,

@@ -22,8 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibrate.calibration import (CALIBRATION_NAME, Calibration, CalibrationError, CameraCalibration,
-                                   read_calibration)
+from calibrate.calibration import Calibration, CalibrationError, CameraCalibration, read_calibration
 from calibrate.camera import FactoryCalibration, Intrinsics
 from capture._io import SessionError
 from capture.integrity import check_camera_matrix, check_finite, check_rigid, digest
@@ -136,13 +135,11 @@ def calibration_geometry(path: str | Path, session, rgbd_now: dict[str, CameraGe
     finalize's geometry, else :func:`factory_geometry`): a calibration made from those
     undistorted images keeps their colour as it is.
     """
-    path = Path(path)
-    if path.is_dir():
-        path = path / CALIBRATION_NAME
     try:
         cal = read_calibration(path)
     except CalibrationError as e:
         raise SessionError(str(e)) from None
+    path = Path(cal.where)          # the file, when given its folder
     entries = _entries(cal, path, session)
     out, notes = {}, []
     for cam, c in entries.items():

@@ -176,7 +176,6 @@ class MainWindow(QMainWindow):
     def start_preview(self, port: int | None = None):
         """The live 3D preview (:class:`capture.preview.LivePreview`, a child process) of the
         newest frameset, placed by the calibration in use; a port in use is said in the box."""
-        import numpy as np
         from capture.preview import LivePreview, PreviewError
         self.stop_preview()
         port = port or self.preview_port.value()

@@ -8,6 +8,7 @@ import sys
 
 from capture.cliutil import run
 
+from .cliargs import numbers, open_from_args
 from .compress.benchmark import PIPELINES as COMPRESS_PIPELINES, CompressConfig
 from .scene import ProcessError
 
@@ -98,14 +99,6 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--no-progress", action="store_true")
     _metrics_args(sub)
     return p
-
-
-def numbers(spec: str, what: str, kind=int) -> tuple:
-    """``"5,15,25"`` → (5, 15, 25); a one-line error naming the option otherwise."""
-    try:
-        return tuple(kind(s) for s in spec.split(",") if s.strip())
-    except ValueError:
-        raise ProcessError(f"{what} {spec!r}: comma-separated numbers expected") from None
 
 
 def _metrics_args(sub) -> None:
@@ -202,17 +195,6 @@ def _metrics(args):
     return handlers[args.metrics_command](args)
 
 
-def open_from_args(args):
-    """The session of a sub-command's arguments (the metrics ones have fewer options)."""
-    from .run import check_scene
-    from .scene import open_scene
-    scene = open_scene(args.session, calibration=getattr(args, "calibration", None),
-                       camera_pose=getattr(args, "camera_pose", None), scene=getattr(args, "scene", None),
-                       depth_bias=not getattr(args, "no_depth_bias", False))
-    check_scene(scene)
-    return scene
-
-
 def _run(args):
     from .run import preset, run as run_frames, with_overrides
     from .scene import parse_frames
@@ -252,7 +234,7 @@ def _views(args):
 def _compress(args):
     from .compress.report import table_markdown
     from .compress.resume import compress_into
-    from .metrics.cli import jsonable
+    from capture._io import jsonable
     from .scene import parse_frames
     scene = open_from_args(args)
     frames = parse_frames(args.frames, scene.frames)

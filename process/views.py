@@ -23,6 +23,7 @@ says ±10 cm, which is our default.
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 from collections.abc import Sequence
@@ -31,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from calibrate.camera import look_at
+from capture._io import _atomic_write_bytes
 
 from .ptcl import PtclConfig, fuse
 from .scene import ProcessError, Scene
@@ -165,10 +167,9 @@ def random_name(scene: str, seed: int, n: int) -> str:
 
 
 def _save_npy(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, array)
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    np.save(buf, array)
+    _atomic_write_bytes(path, buf.getvalue(), fsync=False)
 
 
 def write_views(camera_pose_dir: str | os.PathLike, scene: str, variants: dict[str, np.ndarray], seed: int, *,
@@ -216,9 +217,7 @@ def write_views(camera_pose_dir: str | os.PathLike, scene: str, variants: dict[s
             "centre_m": np.asarray(centre, float).tolist(), "up": world_up(variants["original"]).tolist(),
             "bounds_from": bounds_from}],
     }
-    tmp = json_path.with_name(f".{json_path.name}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    os.replace(tmp, json_path)
+    _atomic_write_bytes(json_path, (json.dumps(doc, indent=1) + "\n").encode("utf-8"), fsync=False)
     return doc
 
 

@@ -70,7 +70,7 @@ def write_report(doc: dict, out_dir, previous: dict | None = None) -> dict[str, 
     from capture._io import _atomic_write_bytes
     from capture.integrity import digest
     from ..digests import keep_or_remake
-    from ..metrics.cli import jsonable
+    from capture._io import jsonable
     from ..metrics.plots import write_png
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

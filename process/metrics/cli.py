@@ -11,31 +11,12 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
+from capture._io import jsonable
 
-from ..cli import numbers, open_from_args
+from ..cliargs import numbers, open_from_args
 
 __all__ = ["gcs_command", "siti_command", "ssim_command", "gcs_ssim_command", "compare_command", "vti_command",
-           "perturb_command", "describe_command", "jsonable"]
-
-
-def jsonable(x):
-    """JSON-safe: numpy scalars and arrays to Python, NaN and ±inf to None (strict JSON has neither)."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    if isinstance(x, Path):
-        return str(x)
-    return x
+           "perturb_command", "describe_command"]
 
 
 def _emit(args, doc: dict, lines: list[str]) -> int:
@@ -96,28 +77,22 @@ def gcs_command(args) -> int:
 
 
 def siti_command(args) -> int:
+    from .dataset import ClipSiTi, mean_over_cameras
     from .plots import line_plot, panel
-    from .siti import SiTiAccumulator
     scene = open_from_args(args)
     frames = _frames(args, scene)
     d, kept = _kept(args, _scene_inputs(scene, frames), {"domain": args.domain})
     if kept:
         return _emit(args, kept["doc"], kept["lines"])
-    colour = {c: SiTiAccumulator("colour", domain=args.domain) for c in scene.cameras}
-    depth = {c: SiTiAccumulator("depth") for c in scene.cameras}
+    clips = ClipSiTi(scene.cameras, domain=args.domain)
     for n in frames:
-        views, _ = scene.views(n)
-        for v in views:
-            colour[v.camera].add(v.color)
-            depth[v.camera].add(v.depth_mm)
-    per = {c: {"colour": colour[c].result().to_dict(), "depth": depth[c].result().to_dict()}
-           for c in scene.cameras if colour[c].si}
+        clips.add(scene.views(n)[0])
+    per = {c: {"colour": col.to_dict(), "depth": dep.to_dict()} for c, (col, dep) in clips.results().items()}
     if not per:
         raise ValueError(f"{scene.root}: no camera has a usable frame among {len(frames)}")
 
     def mean(kind, key):
-        v = [p[kind][key] for p in per.values() if p[kind][key] is not None and math.isfinite(p[kind][key])]
-        return float(np.mean(v)) if v else None
+        return mean_over_cameras(p[kind][key] for p in per.values())
     doc = {"session": str(scene.root), "frames": len(frames),
            "si": mean("colour", "si_max"), "ti": mean("colour", "ti_max"),
            "si_mean": mean("colour", "si_mean"), "ti_mean": mean("colour", "ti_mean"),

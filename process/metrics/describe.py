@@ -51,7 +51,7 @@ def describe_into(scenes: Sequence[tuple[Scene, list[int]]], params: dict, make_
     """The rows of ``scenes`` (each with its frames) and, under ``out_dir``, describe.json,
     table4.md and the scatter plots. ``params``: the settings every row is made with
     (``geometry_root`` among them); ``make_row(scene, frames)`` computes one row."""
-    from .cli import jsonable
+    from capture._io import jsonable
     from .dataset import scatter_plots
     from .plots import write_png
     out = Path(out_dir) if out_dir else None

@@ -49,7 +49,7 @@ def recorded(args, inputs: Callable[[], dict], params: dict) -> tuple[str | None
 def write_plot(args, d: str, doc: dict, lines: list[str], draw: Callable[[], object]) -> None:
     """Draw ``--plot`` (``draw()`` gives the image) and write its record."""
     from capture._io import _atomic_write_bytes
-    from .cli import jsonable
+    from capture._io import jsonable
     from .plots import write_png
     plot = Path(args.plot)
     record = {"format": "station-metrics-plot", "format_version": FORMAT_VERSION, "metric": args.metrics_command,
