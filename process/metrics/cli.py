@@ -11,6 +11,8 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from capture._io import jsonable
 
 from ..cliargs import numbers, open_from_args
@@ -77,22 +79,28 @@ def gcs_command(args) -> int:
 
 
 def siti_command(args) -> int:
-    from .dataset import ClipSiTi, mean_over_cameras
     from .plots import line_plot, panel
+    from .siti import SiTiAccumulator
     scene = open_from_args(args)
     frames = _frames(args, scene)
     d, kept = _kept(args, _scene_inputs(scene, frames), {"domain": args.domain})
     if kept:
         return _emit(args, kept["doc"], kept["lines"])
-    clips = ClipSiTi(scene.cameras, domain=args.domain)
+    colour = {c: SiTiAccumulator("colour", domain=args.domain) for c in scene.cameras}
+    depth = {c: SiTiAccumulator("depth") for c in scene.cameras}
     for n in frames:
-        clips.add(scene.views(n)[0])
-    per = {c: {"colour": col.to_dict(), "depth": dep.to_dict()} for c, (col, dep) in clips.results().items()}
+        views, _ = scene.views(n)
+        for v in views:
+            colour[v.camera].add(v.color)
+            depth[v.camera].add(v.depth_mm)
+    per = {c: {"colour": colour[c].result().to_dict(), "depth": depth[c].result().to_dict()}
+           for c in scene.cameras if colour[c].si}
     if not per:
         raise ValueError(f"{scene.root}: no camera has a usable frame among {len(frames)}")
 
     def mean(kind, key):
-        return mean_over_cameras(p[kind][key] for p in per.values())
+        v = [p[kind][key] for p in per.values() if p[kind][key] is not None and math.isfinite(p[kind][key])]
+        return float(np.mean(v)) if v else None
     doc = {"session": str(scene.root), "frames": len(frames),
            "si": mean("colour", "si_max"), "ti": mean("colour", "ti_max"),
            "si_mean": mean("colour", "si_mean"), "ti_mean": mean("colour", "ti_mean"),

@@ -36,7 +36,6 @@ from .siti import SiTiAccumulator
 from .vti import pair_motion
 
 __all__ = ["session_poses", "load_cam_views", "render_camera", "session_geometry_dir", "session_row",
-           "ClipSiTi", "mean_over_cameras",
            "scatter_plots", "deep_dive_plot", "UNITS"]
 
 UNITS = {"frames": "count", "triangle_density_per_cm2": "triangles / cm²", "gcs": "GCS (eq. 1, log10)",
@@ -102,32 +101,6 @@ def _cloud(scene: Scene, n: int, geometry_dir: Path):
     return fuse(views, PtclConfig(voxel_m=0.01))
 
 
-class ClipSiTi:
-    """SI/TI of a session's clips, each camera its own video: ``add`` each frame's views, then
-    :meth:`results` gives per camera the colour and depth :class:`~process.metrics.siti.SiTiResult`
-    (the P.910 figure is the max over time), :func:`mean_over_cameras` the session's figure."""
-
-    def __init__(self, cameras: Sequence[str], *, domain: str = "pq"):
-        self.colour = {c: SiTiAccumulator("colour", domain=domain) for c in cameras}
-        self.depth = {c: SiTiAccumulator("depth") for c in cameras}
-
-    def add(self, views) -> None:
-        for v in views:
-            self.colour[v.camera].add(v.color)
-            self.depth[v.camera].add(v.depth_mm)
-
-    def results(self) -> dict:
-        """camera → (colour result, depth result), for the cameras with a usable frame."""
-        return {c: (acc.result(), self.depth[c].result()) for c, acc in self.colour.items() if acc.si}
-
-
-def mean_over_cameras(values) -> float | None:
-    """The session's figure from the cameras' (their max would follow the one camera that happens
-    to see the most edges); None and non-finite values left out, None when none is left."""
-    vals = [v for v in values if v is not None and np.isfinite(v)]
-    return float(np.mean(vals)) if vals else None
-
-
 def session_row(scene: Scene, *, frames: Sequence[int] | None = None, geometry_root: str | Path | None = None,
                 tau: float = 0.98, ssim_frames: Sequence[int] | None = None, render_scale: float = 0.25,
                 search: str = "bisect", timeout_s: float | None = 300.0, with_gcs_ssim: bool = True,
@@ -137,11 +110,14 @@ def session_row(scene: Scene, *, frames: Sequence[int] | None = None, geometry_r
     t0 = time.perf_counter()
     frames = list(frames or scene.frames)
     gdir = session_geometry_dir(scene, geometry_root)
-    clips = ClipSiTi(scene.cameras)
+    colour = {c: SiTiAccumulator("colour") for c in scene.cameras}
+    depth = {c: SiTiAccumulator("depth") for c in scene.cameras}
     gcs_rows, pairs, prev = [], [], None
     for n in frames:
         views, _ = scene.views(n)
-        clips.add(views)
+        for v in views:
+            colour[v.camera].add(v.color)
+            depth[v.camera].add(v.depth_mm)
         mesh_path = gdir / "mesh" / f"{n}.obj"
         if mesh_path.exists():
             m = load_mesh(mesh_path)
@@ -152,11 +128,15 @@ def session_row(scene: Scene, *, frames: Sequence[int] | None = None, geometry_r
         prev = cloud
         if progress:
             progress(n)
-    per_cam = {c: {"si": col.si_max, "ti": col.ti_max, "depth_si": dep.si_max, "depth_ti_mm": dep.ti_max}
-               for c, (col, dep) in clips.results().items()}
+    per_cam = {}
+    for c in scene.cameras:
+        if colour[c].si:
+            col, dep = colour[c].result(), depth[c].result()
+            per_cam[c] = {"si": col.si_max, "ti": col.ti_max, "depth_si": dep.si_max, "depth_ti_mm": dep.ti_max}
 
     def mean_of(key):
-        return mean_over_cameras(v[key] for v in per_cam.values())
+        vals = [v[key] for v in per_cam.values() if v[key] is not None and np.isfinite(v[key])]
+        return float(np.mean(vals)) if vals else None
 
     vti_vals = [p.std_mm for p in pairs if np.isfinite(p.std_mm)]
     row = {"session": scene.name, "scene": scene.scene, "frames": len(frames),
