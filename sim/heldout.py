@@ -35,6 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from calibrate.calibration import read_calibration
 from calibrate.camera import invert_pose, look_at, project, undistort_pixels
 from calibrate.targets import Board, parse_board, render_board
 
@@ -377,24 +378,26 @@ def write_rig_scene(out, scene: RigScene, *, supersample: int = 3, noise_seed: i
     return truth
 
 
-def calibration_errors(truth: dict, calibration: dict) -> dict[str, dict]:
+def calibration_errors(truth: dict, calibration) -> dict[str, dict]:
     """Per camera, a calibration against ``truth.json``: fx, fy error (%), cx, cy error (px), and
     the pose relative to the first camera (the world is arbitrary): rotation error (deg) and
     the camera centre's error in the first camera's frame (mm).
 
-    ``calibration`` is a ``calibration.json`` document (``cameras``: name, K, world_to_camera).
+    ``calibration`` is a calibration (a ``calibration.json`` path, its document or a
+    :class:`~calibrate.calibration.Calibration`; its cameras need K and world_to_camera).
     """
-    cams = {c["name"]: c for c in calibration["cameras"]}
+    cal = read_calibration(calibration)
+    cams, poses = {c.name: c for c in cal.cameras}, cal.require_poses()
     names = list(truth["cameras"])
     ref = names[0]
-    T_ref = np.asarray(cams[ref]["world_to_camera"])
+    T_ref = poses[ref]
     G_ref = np.asarray(truth["cameras"][ref]["world_to_camera"])
     out = {}
     for n in names:
-        tc, ec = truth["cameras"][n], cams[n]
-        Kt, Ke = np.asarray(tc["K"]), np.asarray(ec["K"])
+        tc = truth["cameras"][n]
+        Kt, Ke = np.asarray(tc["K"]), cams[n].K
         # camera n in the first camera's frame: ref ← n
-        est = T_ref @ invert_pose(np.asarray(ec["world_to_camera"]))
+        est = T_ref @ invert_pose(poses[n])
         true = G_ref @ invert_pose(np.asarray(tc["world_to_camera"]))
         dR = est[:3, :3] @ true[:3, :3].T
         ang = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))

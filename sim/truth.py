@@ -7,8 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibrate.camera import invert_pose, project, rotation_angle_deg
-from calibrate.camera import Intrinsics
+from calibrate.calibration import read_calibration
+from calibrate.camera import Intrinsics, invert_pose, project, rotation_angle_deg
 
 __all__ = ["calibration_errors", "truth_calibration", "alignment_errors", "truth_mesh", "lens_errors",
            "registration_surface_error_mm", "lens_of", "transform_error"]
@@ -18,19 +18,21 @@ def calibration_errors(calibration_json: Path, sim_session: Path) -> dict[str, d
     """Per camera: error of its pose relative to the first camera (rotation deg, camera-centre
     mm — a rig calibration's world is its first camera, the simulator's is the room), and of
     fx, fy (%) and cx, cy (px) against the true colour lens."""
-    calib = json.loads(Path(calibration_json).read_text())["cameras"]
+    cal = read_calibration(calibration_json)
+    poses = cal.require_poses()
     truth = {c["name"]: c for c in json.loads((Path(sim_session) / "ground_truth" / "cameras.json").read_text())["cameras"]}
-    T_ref_est = np.array(calib[0]["world_to_camera"])
-    T_ref_true = np.array(truth[calib[0]["name"]]["world_to_color"])
+    ref = cal.names[0]
+    T_ref_est = poses[ref]
+    T_ref_true = np.array(truth[ref]["world_to_color"])
     out = {}
-    for c in calib:
-        t = truth[c["name"]]
-        rel_est = np.array(c["world_to_camera"]) @ invert_pose(T_ref_est)      # first camera → this one
+    for c in cal.cameras:
+        t = truth[c.name]
+        rel_est = poses[c.name] @ invert_pose(T_ref_est)      # first camera → this one
         rel_true = np.array(t["world_to_color"]) @ invert_pose(T_ref_true)
-        out[c["name"]] = {
+        out[c.name] = {
             "rotation_deg": rotation_angle_deg((rel_est @ invert_pose(rel_true))[:3, :3]),
             "translation_mm": float(np.linalg.norm(invert_pose(rel_est)[:3, 3] - invert_pose(rel_true)[:3, 3]) * 1e3),
-            **_lens_error(c, t["color"])}
+            **_lens_error(c.K, t["color"])}
     return out
 
 
@@ -58,20 +60,19 @@ def alignment_errors(align_json: Path, sim_session: Path, calibration: dict | Pa
     rotation (deg) and camera centre (mm, metres of the room); scale error (%)."""
     al = json.loads(Path(align_json).read_text())
     gt = json.loads((Path(sim_session) / "ground_truth" / "photogrammetry.json").read_text())
-    cal = calibration if isinstance(calibration, dict) else json.loads(Path(calibration).read_text())
+    poses = read_calibration(calibration).require_poses()
     truth = {c["name"]: np.array(c["world_to_color"]) for c in
              json.loads((Path(sim_session) / "ground_truth" / "cameras.json").read_text())["cameras"]}
     M_est = np.array(al["mesh_from_old_world"]["matrix"])
     M_gt = np.array(gt["mesh_from_world"])
     s_est, s_gt = al["mesh_from_old_world"]["scale"], gt["scale"]
     rot, centre = 0.0, 0.0
-    for c in cal["cameras"]:
-        T_est = np.array(c["world_to_camera"])
+    for name, T_est in poses.items():
         C_est = M_est[:3, :3] @ invert_pose(T_est)[:3, 3] + M_est[:3, 3]
-        C_gt = M_gt[:3, :3] @ invert_pose(truth[c["name"]])[:3, 3] + M_gt[:3, 3]
+        C_gt = M_gt[:3, :3] @ invert_pose(truth[name])[:3, 3] + M_gt[:3, 3]
         centre = max(centre, float(np.linalg.norm(C_est - C_gt) / s_gt * 1e3))
         R_est = T_est[:3, :3] @ (M_est[:3, :3] / s_est).T        # mesh → camera rotation
-        R_gt = truth[c["name"]][:3, :3] @ (M_gt[:3, :3] / s_gt).T
+        R_gt = truth[name][:3, :3] @ (M_gt[:3, :3] / s_gt).T
         rot = max(rot, rotation_angle_deg(R_est @ R_gt.T))
     return {"rotation_deg": rot, "translation_mm": centre, "scale_pct": float((s_est / s_gt - 1) * 100)}
 
@@ -92,8 +93,8 @@ def truth_mesh(sim_session: Path, n: int, *, frame: str = "room") -> tuple[np.nd
     return V, F
 
 
-def _lens_error(est: dict, true: dict) -> dict[str, float]:
-    K, Kt = np.asarray(est["K"]), np.asarray(true["K"])
+def _lens_error(K_est, true: dict) -> dict[str, float]:
+    K, Kt = np.asarray(K_est), np.asarray(true["K"])
     return {"fx_pct": float((K[0, 0] / Kt[0, 0] - 1) * 100), "fy_pct": float((K[1, 1] / Kt[1, 1] - 1) * 100),
             "cx_px": float(K[0, 2] - Kt[0, 2]), "cy_px": float(K[1, 2] - Kt[1, 2])}
 
@@ -111,19 +112,20 @@ def lens_errors(sim_session: Path, calibration_json: Path | None = None) -> dict
     truth = json.loads((Path(sim_session) / "ground_truth" / "cameras.json").read_text())["cameras"]
     cal = {}
     if calibration_json is not None:
-        cal = {c["name"]: c for c in json.loads(Path(calibration_json).read_text())["cameras"]}
+        cal = {c.name: c for c in read_calibration(calibration_json).cameras}
     out = {}
     for t in truth:
         f = t["factory"]
-        row = {"factory": {"color": _lens_error(f["color"], t["color"]), "depth": _lens_error(f["depth"], t["depth"]),
+        row = {"factory": {"color": _lens_error(f["color"]["K"], t["color"]),
+                           "depth": _lens_error(f["depth"]["K"], t["depth"]),
                            "depth_to_color": transform_error(f["depth_to_color"], t["depth_to_color"])}}
         c = cal.get(t["name"])
         if c is not None:
-            row["calibrated"] = {"color": _lens_error(c, t["color"])}
-            if "depth" in c:
-                row["calibrated"]["depth"] = _lens_error(c["depth"], t["depth"])
-            if "depth_to_color" in c:
-                row["calibrated"]["depth_to_color"] = transform_error(c["depth_to_color"], t["depth_to_color"])
+            row["calibrated"] = {"color": _lens_error(c.K, t["color"])}
+            if c.depth is not None:
+                row["calibrated"]["depth"] = _lens_error(c.depth.K, t["depth"])
+            if c.depth_to_color is not None:
+                row["calibrated"]["depth_to_color"] = transform_error(c.depth_to_color, t["depth_to_color"])
         out[t["name"]] = row
     return out
 
