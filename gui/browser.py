@@ -2,7 +2,6 @@
 read its journal (drops and sync problems, frameset by frameset) and its calibration."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -11,6 +10,7 @@ from PyQt6.QtWidgets import (QCheckBox, QFileDialog, QGridLayout, QGroupBox, QHB
                              QLineEdit, QListWidget, QPlainTextEdit, QPushButton, QRadioButton,
                              QSlider, QSplitter, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget)
 
+from calibrate.calibration import CALIBRATION_NAME, read_calibration
 from capture.session import Session, SessionError, open_session
 
 from .previews import bgr_to_pixmap, depth_to_bgr
@@ -321,12 +321,12 @@ class SessionBrowser(QWidget):
             K = c.optimal.K
             lines.append(f"{cam}: serial {c.serial or '–'}, from {c.source}; fx {c.intrinsics.K[0, 0]:.2f} px, "
                          f"undistorted fx {K[0, 0]:.2f} px; pose {'known' if c.world_to_camera is not None else 'unknown'}")
-        calib = s.root / "calibration.json"
+        calib = s.root / CALIBRATION_NAME
         if calib.exists():
             try:
-                doc = json.loads(calib.read_text())
-                lines.append(f"calibration.json: {doc.get('date', '')}, board {doc.get('board')}, "
-                             f"rig RMS {doc.get('rms_px', float('nan')):.3f} px, world {doc.get('world')}")
+                meta = read_calibration(calib).metadata
+                lines.append(f"calibration.json: {meta.get('date', '')}, board {meta.get('board')}, "
+                             f"rig RMS {meta.get('rms_px', float('nan')):.3f} px, world {meta.get('world')}")
             except (OSError, ValueError, TypeError) as e:
                 lines.append(f"calibration.json: unreadable ({e})")
         self.calibration_text.setPlainText("\n".join(lines))
