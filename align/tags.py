@@ -193,7 +193,8 @@ class DetectRun:
         """The lines ``station-align detect`` prints."""
         n = sum(len(v) for v in self.per_image.values())
         lines = [f"{n} tags in {self.n_images} images → {self.out}"]
-        lines += [f"  {Path(p).name}: {', '.join(str(d.id) for d in dets) or 'none'}" for p, dets in self.per_image.items()]
+        lines += [f"  {Path(p).name}: {', '.join(str(d.id) for d in dets) or 'none'}"
+                  for p, dets in self.per_image.items()]
         return "\n".join(lines)
 
 

@@ -16,7 +16,8 @@ import cv2
 import numpy as np
 
 __all__ = [
-    "Intrinsics", "FactoryCalibration", "dist8", "distort", "project", "undistort_pixels", "pixel_rays", "backproject_depth", "optimal_intrinsics", "look_at",
+    "Intrinsics", "FactoryCalibration", "dist8",
+    "distort", "project", "undistort_pixels", "pixel_rays", "backproject_depth", "optimal_intrinsics", "look_at",
     "invert_pose", "transform_points", "rotation_angle_deg", "board_pose",
 ]
 

@@ -123,7 +123,8 @@ def compare(old, new, *, thresholds: Thresholds | None = None) -> CompareReport:
         Ka, Kb = ca[n].K, cb[n].K
         sa, sb = ca[n].image_size_px, cb[n].image_size_px
         if sa is not None and sb is not None and list(sa) != list(sb):
-            raise ValueError(f"{n}: image size changed from {list(sa)} to {list(sb)}; compare calibrations of the same mode")
+            raise ValueError(f"{n}: image size changed from {list(sa)} to {list(sb)}; compare calibrations of "
+                             "the same mode")
         rot = rotation_angle_deg(Tb[:3, :3] @ Ta[:3, :3].T)
         tr = float(np.linalg.norm(_centre(Tb) - _centre(Ta)) * 1e3)
         fx = float((Kb[0, 0] / Ka[0, 0] - 1) * 100)
