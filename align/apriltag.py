@@ -13,17 +13,16 @@ camera: the mesh rendered from the camera blended over its colour frame.
 """
 from __future__ import annotations
 
-import copy
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from calibrate.camera import invert_pose, transform_points
-from calibrate.compare import load_calibration
+from calibrate.calibration import CALIBRATION_NAME, read_calibration, write_calibration
 from geometry.mesh import sample_surface
 from geometry.obj import read_obj, scale_obj
 from geometry.raycast import MeshRenderer
@@ -82,9 +81,9 @@ class AlignConfig:
 
 @dataclass
 class AlignResult:
-    """``mesh_from_world``: the final similarity (calibration world, metres → mesh units);
+    """``world_to_mesh``: the final similarity (calibration world, metres → mesh units);
     ``from_tags``: before ICP. Residuals per tag in mm (worst corner, metres of the world)."""
-    mesh_from_world: Similarity
+    world_to_mesh: Similarity
     from_tags: Similarity
     inliers: list[int]
     residuals_tags_mm: dict[int, float]
@@ -101,7 +100,7 @@ class AlignResult:
     their residuals check it."""
 
 
-def session_views(session, calibration: dict, *, frames: int, depth_bias: bool = True) -> list[CameraView]:
+def session_views(session, calibration, *, frames: int, depth_bias: bool = True) -> list[CameraView]:
     """``frames`` evenly spread camera-frames of every camera, as the tag stage reads them."""
     from calibrate.depth_bias import apply_depth_bias, calibration_depth_bias
     from capture.session import depth_relpath
@@ -184,11 +183,11 @@ def align_session(session_path, mesh_path, calibration, *, tags_file=None, confi
     timing: dict[str, float] = {}
     say = progress or (lambda *a: None)
     session = open_session(session_path)
-    cal = load_calibration(calibration)
-    poses = {c["name"]: np.asarray(c["world_to_camera"], np.float64) for c in cal["cameras"]}
+    cal = read_calibration(calibration)
+    poses = cal.require_poses()
     missing = [c for c in session.camera_names if c not in poses]
     if missing:
-        raise ValueError(f"{cal['_where']}: no pose for camera(s) {missing} of {session.root}")
+        raise ValueError(f"{cal.where}: no pose for camera(s) {missing} of {session.root}")
 
     t = time.perf_counter()
     mesh = read_obj(mesh_path)
@@ -261,7 +260,7 @@ def align_session(session_path, mesh_path, calibration, *, tags_file=None, confi
 # outputs
 # --------------------------------------------------------------------------------------------
 
-def world_from_old(sim: Similarity) -> np.ndarray:
+def old_world_to_world(sim: Similarity) -> np.ndarray:
     """Rigid 4×4 from the calibration's world to the aligned one (the mesh frame in metres)."""
     T = np.eye(4)
     T[:3, :3] = sim.R
@@ -320,17 +319,15 @@ def write_alignment(result: AlignResult, out_dir, *, session_path, mesh_path, ca
                     overlays: bool = True) -> dict[str, Path | list]:
     """Write align.json, calibration.json (world = mesh frame, metres), camera_pose/, the mesh
     in metres (``mesh/<name>.obj``) and ``overlay_<cam>.png``, ``residuals.png``."""
-    from capture.device import Intrinsics
     from capture.session import open_session, write_camera_pose
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    sim = result.mesh_from_world
-    cal = copy.deepcopy(load_calibration(calibration))        # its cameras are rewritten below
-    where = cal.pop("_where")
-    new_from_old = world_from_old(sim)
-    old_from_new = invert_pose(new_from_old)
-    for c in cal["cameras"]:
-        c["world_to_camera"] = (np.asarray(c["world_to_camera"]) @ old_from_new).tolist()
+    sim = result.world_to_mesh
+    cal = read_calibration(calibration)
+    where = cal.where
+    old_to_new = old_world_to_world(sim)
+    new_to_old = invert_pose(old_to_new)
+    cams = [c.with_pose(c.world_to_camera @ new_to_old) for c in cal.cameras]
     mesh_path = Path(mesh_path)
     metric = out / "mesh" / mesh_path.name
     scale_obj(mesh_path, metric, 1.0 / sim.scale)
@@ -339,7 +336,7 @@ def write_alignment(result: AlignResult, out_dir, *, session_path, mesh_path, ca
         "calibration_in": where, "mesh_metric": str(metric),
         "world": "the mesh's frame in metres: p_mesh = scale · p_world",
         "mesh_from_old_world": _json_sim(sim), "from_tags": _json_sim(result.from_tags),
-        "world_from_old_world": new_from_old.tolist(), "scale_mesh_units_per_m": sim.scale,
+        "world_from_old_world": old_to_new.tolist(), "scale_mesh_units_per_m": sim.scale,
         "tags": [{"id": i, "inlier": i in result.inliers, "check": i in result.checks,
                   "cameras": result.world_tags[i].cameras,
                   "reprojection_px": result.world_tags[i].reprojection_px,
@@ -360,24 +357,22 @@ def write_alignment(result: AlignResult, out_dir, *, session_path, mesh_path, ca
                    "detector": asdict(result.config.detector)},
     }
     _write_json(out / ALIGN_NAME, align_doc)
-    cal["world"] = f"mesh {mesh_path.name} (metres; p_mesh = {sim.scale:.9g} · p_world)"
-    cal["alignment"] = {"align": str(out / ALIGN_NAME), "mesh_metric": str(metric)}
-    _write_json(out / "calibration.json", cal)
-    written: dict = {"align": out / ALIGN_NAME, "calibration": out / "calibration.json", "mesh": metric,
-                     "overlays": []}
-    cams = cal["cameras"]
-    names = [c["name"] for c in cams]
+    cal = replace(cal, cameras=tuple(cams), metadata={
+        **cal.metadata, "world": f"mesh {mesh_path.name} (metres; p_mesh = {sim.scale:.9g} · p_world)",
+        "alignment": {"align": str(out / ALIGN_NAME), "mesh_metric": str(metric)}})
+    written: dict = {"align": out / ALIGN_NAME, "calibration": write_calibration(out / CALIBRATION_NAME, cal),
+                     "mesh": metric, "overlays": []}
+    names = cal.names
     if all(n.startswith("cam") and n[3:].isdigit() for n in names):
-        intr = [Intrinsics(*c["image_size"], np.asarray(c["K"]), np.asarray(c["dist"])) for c in cams]
-        opt = [Intrinsics(*c["image_size"], np.asarray(c["K_optimal"]), np.zeros(8)) for c in cams]
-        written["camera_pose"] = write_camera_pose(out, "aligned", names, [c.get("serial") or c["name"] for c in cams],
-                                                   intr, opt, np.array([c["world_to_camera"] for c in cams]))
+        written["camera_pose"] = write_camera_pose(out, "aligned", names, [c.serial or c.name for c in cams],
+                                                   [c.color for c in cams], [c.optimal for c in cams],
+                                                   np.array([c.world_to_camera for c in cams]))
     cv2.imwrite(str(out / "residuals.png"), _residual_plot(result))
     written["plot"] = out / "residuals.png"
     if overlays:
         session = open_session(session_path)
         renderer = MeshRenderer(read_obj(mesh_path))
-        old = {c["name"]: np.asarray(c["world_to_camera"]) @ new_from_old for c in cams}
+        old = {c.name: c.world_to_camera @ old_to_new for c in cams}
         Ks = session.rgbd_intrinsics()
         for cam in session.camera_names:
             frames = session.camera_frames(cam)
@@ -396,7 +391,7 @@ def _write_json(path: Path, doc) -> None:
 
 
 def format_result(result: AlignResult) -> str:
-    s = result.mesh_from_world
+    s = result.world_to_mesh
     lines = [f"scale {s.scale:.6f} mesh units per metre; {len(result.inliers)} tags used "
              f"({', '.join(map(str, result.inliers))})"]
     if result.unmatched_world or result.unmatched_mesh:
@@ -413,31 +408,3 @@ def format_result(result: AlignResult) -> str:
                      f"(fitness {result.icp.fitness:.2f}, inlier RMS {result.icp.inlier_rmse_mm:.1f} mm, "
                      f"{result.icp.time_s:.1f} s)")
     return "\n".join(lines)
-
-
-def apriltag_command(args, detector: DetectorConfig) -> int:
-    """``station-align apriltag``."""
-    from tqdm import tqdm
-    session = Path(args.session)
-    calibration = Path(args.calibration) if args.calibration else session / "calibration.json"
-    if not calibration.exists():
-        raise ValueError(f"{calibration}: no calibration (run station-calibrate rig, or pass --calibration)")
-    cfg = AlignConfig(corners=args.corners, tag_size_m=args.tag_size, with_scale=not args.no_scale,
-                      icp=not args.no_icp, frames=args.frames, detector=detector)
-    bars: dict[str, tqdm] = {}
-
-    def progress(stage, done, total):
-        bar = bars.get(stage)
-        if bar is None:
-            bar = bars[stage] = tqdm(total=total, desc=stage, unit="view", leave=False)
-        bar.update(done - bar.n)
-        if done == total:
-            bar.close()
-
-    result = align_session(session, args.mesh, calibration, tags_file=args.tags, config=cfg, progress=progress)
-    written = write_alignment(result, args.out, session_path=session, mesh_path=args.mesh,
-                              calibration=calibration, overlays=not args.no_overlays)
-    print(format_result(result))
-    print(f"wrote {written['align']}, {written['calibration']}, {written['mesh']}, "
-          f"{len(written['overlays'])} overlays, {written['plot']}")
-    return 0

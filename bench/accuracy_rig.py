@@ -10,7 +10,7 @@ import sys, time, json, os, itertools, statistics
 sys.path.insert(0, "tests/calibrate")
 import numpy as np
 from test_calib_rig import _scenario, BOARD_POINTS
-import calibrate.rig as rig
+import calibrate.rig.pipeline as rig
 from calibrate.camera import invert_pose, rotation_angle_deg
 from calibrate.rig import calibrate_rig, RigConfig
 
@@ -127,7 +127,7 @@ def _heldout_observations(root):
 def _zhang(truth, board, single):
     """``station-calibrate intrinsics`` on each camera's single views."""
     from calibrate.intrinsics import View, calibrate_intrinsics
-    from capture.device import Intrinsics
+    from calibrate.camera import Intrinsics
     intr, models = {}, {}
     for cam, c in truth["cameras"].items():
         size = tuple(c["image_size"])

@@ -1,8 +1,9 @@
 """Recalibration check: how far each camera moved between two ``calibration.json`` files.
 
-``station-calibrate compare OLD NEW`` prints per camera the rotation change (deg), the camera
-centre's displacement (mm) and the focal-length change (%), and exits 1 when any exceeds its
-threshold, so a station can check drift before each capture day.
+:func:`compare` gives per camera the rotation change (deg), the camera centre's displacement
+(mm) and the focal-length change (%) as a :class:`CompareReport`; ``station-calibrate compare
+OLD NEW`` prints it and exits 1 when any exceeds its threshold, so a station can check drift
+before each capture day.
 
 Both calibrations are compared in one frame: when they declare the same world (``"world"``:
 the camera whose frame is the world, as :func:`calibrate.rig.write_calibration` writes it) the
@@ -12,19 +13,14 @@ construction.
 """
 from __future__ import annotations
 
-import json
-import sys
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from capture._io import load_json
-
+from calibrate.calibration import read_calibration
 from calibrate.camera import invert_pose, rotation_angle_deg
 
-__all__ = ["CameraChange", "CompareReport", "Thresholds", "compare", "compare_command", "load_calibration"]
+__all__ = ["CameraChange", "CompareReport", "Thresholds", "compare"]
 
 
 @dataclass(frozen=True)
@@ -95,31 +91,6 @@ class CompareReport:
         return "\n".join(lines)
 
 
-def load_calibration(source) -> dict:
-    """A calibration.json as a dict (a dict passes through), checked for what compare needs."""
-    if isinstance(source, Mapping):
-        doc, where = dict(source), "calibration"
-    else:
-        path = Path(source)
-        if path.is_dir():
-            path = path / "calibration.json"
-        where = str(path)
-        doc = load_json(path)
-    cams = doc.get("cameras") if isinstance(doc, dict) else None
-    if not isinstance(cams, list) or not cams:
-        raise ValueError(f"{where}: no 'cameras' list")
-    for i, c in enumerate(cams):
-        for key in ("name", "K", "world_to_camera"):
-            if not isinstance(c, dict) or key not in c:
-                raise ValueError(f"{where}: cameras[{i}] lacks {key!r}")
-        T = np.asarray(c["world_to_camera"], float)
-        K = np.asarray(c["K"], float)
-        if T.shape != (4, 4) or K.shape != (3, 3):
-            raise ValueError(f"{where}: cameras[{i}] ({c['name']}) needs a 4×4 world_to_camera and 3×3 K")
-    doc["_where"] = where
-    return doc
-
-
 def _centre(T: np.ndarray) -> np.ndarray:
     return -T[:3, :3].T @ T[:3, 3]
 
@@ -128,30 +99,32 @@ def compare(old, new, *, thresholds: Thresholds | None = None) -> CompareReport:
     """Per-camera change from ``old`` to ``new`` (paths to calibration.json, their folders, or
     dicts), judged against ``thresholds``."""
     th = thresholds or Thresholds()
-    a, b = load_calibration(old), load_calibration(new)
-    ca = {c["name"]: c for c in a["cameras"]}
-    cb = {c["name"]: c for c in b["cameras"]}
+    a, b = read_calibration(old), read_calibration(new)
+    pa, pb = a.require_poses(), b.require_poses()
+    ca = {c.name: c for c in a.cameras}
+    cb = {c.name: c for c in b.cameras}
     common = [n for n in ca if n in cb]
     missing = [n for n in ca if n not in cb]
     added = [n for n in cb if n not in ca]
     if not common:
-        raise ValueError(f"{a['_where']} and {b['_where']} share no camera (old: {list(ca)}, new: {list(cb)})")
-    if a.get("world") is not None and a.get("world") == b.get("world"):
-        frame = f"in the world of both ({a['world']})"
+        raise ValueError(f"{a.where} and {b.where} share no camera (old: {list(ca)}, new: {list(cb)})")
+    if a.world is not None and a.world == b.world:
+        frame = f"in the world of both ({a.world})"
         ref_a = ref_b = np.eye(4)
     else:
         ref = common[0]
-        frame = f"relative to {ref} (the calibrations declare different worlds: {a.get('world')!r}, {b.get('world')!r})"
-        ref_a = invert_pose(np.asarray(ca[ref]["world_to_camera"], float))
-        ref_b = invert_pose(np.asarray(cb[ref]["world_to_camera"], float))
+        frame = f"relative to {ref} (the calibrations declare different worlds: {a.world!r}, {b.world!r})"
+        ref_a = invert_pose(pa[ref])
+        ref_b = invert_pose(pb[ref])
     changes = []
     for n in common:
-        Ta = np.asarray(ca[n]["world_to_camera"], float) @ ref_a
-        Tb = np.asarray(cb[n]["world_to_camera"], float) @ ref_b
-        Ka, Kb = np.asarray(ca[n]["K"], float), np.asarray(cb[n]["K"], float)
-        sa, sb = ca[n].get("image_size"), cb[n].get("image_size")
+        Ta = pa[n] @ ref_a
+        Tb = pb[n] @ ref_b
+        Ka, Kb = ca[n].K, cb[n].K
+        sa, sb = ca[n].image_size_px, cb[n].image_size_px
         if sa is not None and sb is not None and list(sa) != list(sb):
-            raise ValueError(f"{n}: image size changed from {sa} to {sb}; compare calibrations of the same mode")
+            raise ValueError(f"{n}: image size changed from {list(sa)} to {list(sb)}; compare calibrations of "
+                             "the same mode")
         rot = rotation_angle_deg(Tb[:3, :3] @ Ta[:3, :3].T)
         tr = float(np.linalg.norm(_centre(Tb) - _centre(Ta)) * 1e3)
         fx = float((Kb[0, 0] / Ka[0, 0] - 1) * 100)
@@ -166,32 +139,3 @@ def compare(old, new, *, thresholds: Thresholds | None = None) -> CompareReport:
             ch.exceeded.append(f"focal {ch.focal_pct:.3f}% > {th.focal_pct}%")
         changes.append(ch)
     return CompareReport(changes, missing, added, frame, th)
-
-
-def compare_command(args) -> int:
-    """``station-calibrate compare OLD NEW``: ``args.old``, ``args.new``; optional
-    ``args.max_rotation_deg``, ``args.max_translation_mm``, ``args.max_focal_pct`` and
-    ``args.json`` (print the report as JSON). Returns 0 when every camera is within the
-    thresholds, 1 otherwise."""
-    d = Thresholds()
-    th = Thresholds(
-        rotation_deg=_arg(args, "max_rotation_deg", d.rotation_deg),
-        translation_mm=_arg(args, "max_translation_mm", d.translation_mm),
-        focal_pct=_arg(args, "max_focal_pct", d.focal_pct))
-    report = compare(args.old, args.new, thresholds=th)
-    if getattr(args, "json", False):
-        print(json.dumps(report.to_dict(), indent=2))
-    else:
-        print(report.format_table())
-    sys.stdout.flush()
-    return 0 if report.ok else 1
-
-
-def _arg(args, name: str, default: float) -> float:
-    v = getattr(args, name, None)
-    if v is None:
-        return default
-    v = float(v)
-    if not v >= 0:
-        raise ValueError(f"--{name.replace('_', '-')} must be a non-negative number, got {v}")
-    return v

@@ -26,9 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
+from calibrate.camera import Intrinsics
+
 from ._io import SessionError, _atomic_write_bytes, load_json
 from .camera_pose import _config_paths, write_camera_pose
-from .device import Intrinsics
 from .session import _read_calibration, open_session
 
 __all__ = ["PublishResult", "publish"]

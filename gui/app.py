@@ -176,16 +176,15 @@ class MainWindow(QMainWindow):
     def start_preview(self, port: int | None = None):
         """The live 3D preview (:class:`capture.preview.LivePreview`, a child process) of the
         newest frameset, placed by the calibration in use; a port in use is said in the box."""
-        import numpy as np
         from capture.preview import LivePreview, PreviewError
         self.stop_preview()
         port = port or self.preview_port.value()
         poses = {}
         cal = self._calibration_in_use()
         if cal is not None:
-            from calibrate.compare import load_calibration
+            from calibrate.calibration import read_calibration
             try:
-                poses = {c["name"]: np.asarray(c["world_to_camera"], float) for c in load_calibration(cal)["cameras"]}
+                poses = read_calibration(cal).require_poses()
             except (OSError, ValueError) as e:
                 self.preview_label.setText(f"{cal}: {e}; cameras drawn in their own frames")
         try:

@@ -8,6 +8,7 @@ import sys
 
 from capture.cliutil import run
 
+from .cliargs import numbers, open_from_args
 from .compress.benchmark import PIPELINES as COMPRESS_PIPELINES, CompressConfig
 from .scene import ProcessError
 
@@ -125,14 +126,6 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def numbers(spec: str, what: str, kind=int) -> tuple:
-    """``"5,15,25"`` → (5, 15, 25); a one-line error naming the option otherwise."""
-    try:
-        return tuple(kind(s) for s in spec.split(",") if s.strip())
-    except ValueError:
-        raise ProcessError(f"{what} {spec!r}: comma-separated numbers expected") from None
-
-
 def _metrics_args(sub) -> None:
     """``metrics`` and its sub-commands (process/metrics/cli.py runs them)."""
     m = sub.add_parser("metrics", help="GCS, SI/TI, multi-view SSIM, geometry fidelity, V-TI, perturbation, Table 4",
@@ -227,17 +220,6 @@ def _metrics(args):
     return handlers[args.metrics_command](args)
 
 
-def open_from_args(args):
-    """The session of a sub-command's arguments (the metrics ones have fewer options)."""
-    from .run import check_scene
-    from .scene import open_scene
-    scene = open_scene(args.session, calibration=getattr(args, "calibration", None),
-                       camera_pose=getattr(args, "camera_pose", None), scene=getattr(args, "scene", None),
-                       depth_bias=not getattr(args, "no_depth_bias", False))
-    check_scene(scene)
-    return scene
-
-
 def _run(args):
     from .run import preset, run as run_frames, with_overrides
     from .scene import parse_frames
@@ -281,7 +263,7 @@ def _views(args):
 def _compress(args):
     from .compress.report import table_markdown
     from .compress.resume import compress_into
-    from .metrics.cli import jsonable
+    from capture._io import jsonable
     from .scene import parse_frames
     scene = open_from_args(args)
     frames = parse_frames(args.frames, scene.frames)

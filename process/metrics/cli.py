@@ -13,29 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cli import numbers, open_from_args
+from capture._io import jsonable
+
+from ..cliargs import numbers, open_from_args
 
 __all__ = ["gcs_command", "siti_command", "ssim_command", "gcs_ssim_command", "compare_command", "vti_command",
-           "perturb_command", "describe_command", "jsonable"]
-
-
-def jsonable(x):
-    """JSON-safe: numpy scalars and arrays to Python, NaN and ±inf to None (strict JSON has neither)."""
-    if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    if isinstance(x, Path):
-        return str(x)
-    return x
+           "perturb_command", "describe_command"]
 
 
 def _emit(args, doc: dict, lines: list[str]) -> int:

@@ -23,7 +23,7 @@ from calibrate.depth_camera import (
     ir_to_gray8,
 )
 from calibrate.targets import parse_board, render_board
-from capture.device import FactoryCalibration, Intrinsics
+from calibrate.camera import FactoryCalibration, Intrinsics
 
 BOARD = parse_board("charuco:8x6:0.09:0.07:DICT_5X5_100")        # 0.72 × 0.54 m, 35 inner corners
 TRUE_DEPTH = Intrinsics(640, 576, np.array([[503.1, 0, 327.4], [0, 503.6, 311.9], [0, 0, 1]]),
@@ -391,7 +391,7 @@ def rig_session(tmp_path_factory):
 def _run_rig(root, out, monkeypatch, capsys, ir=True):
     from types import SimpleNamespace
 
-    from calibrate.rig import rig_command
+    from calibrate.cli import rig_command
     from capture.session import Session
     if not ir:
         monkeypatch.setattr(Session, "read_spool_ir", lambda self, cam, n: None)      # a take without IR

@@ -11,9 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
+from calibrate.cli import board_command, intrinsics_command
 from calibrate.intrinsics import (IntrinsicsConfig, IntrinsicsResult, View, add_intrinsics_parser,
-                                  calibrate_intrinsics, intrinsics_command, views_from_images)
-from calibrate.targets import add_board_parser, board_command, detect, parse_board, render_board
+                                  calibrate_intrinsics, views_from_images)
+from calibrate.targets import add_board_parser, detect, parse_board, render_board
 from sim.board_observations import BOARD, KINECT, LENSES, PLAIN, independent_views, lens_views
 from sim.kinect import NOMINAL_COLOR
 
