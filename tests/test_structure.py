@@ -48,11 +48,7 @@ EXCEPTIONS = {
     ("calibrate.check", "process.scene"): "`station-calibrate check` reads a session's depth, lenses and poses "
                                           "as `station-process run` does (open_scene)",
 }
-KNOWN_CYCLES = [
-    # draco_encode (compress) and decimate (metrics) call each other; both move to geometry/
-    # with issue 18's neutral package, which removes the cycle: delete this entry then.
-    {"process.compress.mesh", "process.metrics.decimate"},
-]
+KNOWN_CYCLES: list[set[str]] = []
 
 
 def module_graph(root: Path = ROOT) -> dict[str, set[str]]:

@@ -80,24 +80,16 @@ def gcs_command(args) -> int:
 
 def siti_command(args) -> int:
     from .plots import line_plot, panel
-    from .siti import SiTiAccumulator
+    from .siti import CameraSiTi
     scene = open_from_args(args)
     frames = _frames(args, scene)
     d, kept = _kept(args, _scene_inputs(scene, frames), {"domain": args.domain})
     if kept:
         return _emit(args, kept["doc"], kept["lines"])
-    colour = {c: SiTiAccumulator("colour", domain=args.domain) for c in scene.cameras}
-    depth = {c: SiTiAccumulator("depth") for c in scene.cameras}
-    depth_holes = {c: SiTiAccumulator("depth", holes="counted") for c in scene.cameras}
+    siti = CameraSiTi(scene.cameras, domain=args.domain)
     for n in frames:
-        views, _ = scene.views(n)
-        for v in views:
-            colour[v.camera].add(v.color)
-            depth[v.camera].add(v.depth_mm)
-            depth_holes[v.camera].add(v.depth_mm)
-    per = {c: {"colour": colour[c].result().to_dict(), "depth": depth[c].result().to_dict(),
-               "depth_holes_counted": depth_holes[c].result().to_dict()}
-           for c in scene.cameras if colour[c].si}
+        siti.add(scene.views(n)[0])
+    per = {c: {kind: r.to_dict() for kind, r in res.items()} for c, res in siti.results().items()}
     if not per:
         raise ValueError(f"{scene.root}: no camera has a usable frame among {len(frames)}")
 

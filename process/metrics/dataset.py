@@ -34,7 +34,7 @@ from ..ptcl import PtclConfig, fuse
 from ..scene import Scene
 from .gcs import gcs
 from .render import scale_intrinsics
-from .siti import SiTiAccumulator
+from .siti import CameraSiTi
 from .vti import pair_motion
 
 __all__ = ["session_poses", "load_cam_views", "render_camera", "session_geometry_dir", "session_row",
@@ -113,16 +113,10 @@ def session_row(scene: Scene, *, frames: Sequence[int] | None = None, geometry_r
     t0 = time.perf_counter()
     frames = list(frames or scene.frames)
     gdir = session_geometry_dir(scene, geometry_root)
-    colour = {c: SiTiAccumulator("colour") for c in scene.cameras}
-    depth = {c: SiTiAccumulator("depth") for c in scene.cameras}
-    depth_holes = {c: SiTiAccumulator("depth", holes="counted") for c in scene.cameras}
+    siti = CameraSiTi(scene.cameras)
     gcs_rows, pairs, prev = [], [], None
     for n in frames:
-        views, _ = scene.views(n)
-        for v in views:
-            colour[v.camera].add(v.color)
-            depth[v.camera].add(v.depth_mm)
-            depth_holes[v.camera].add(v.depth_mm)
+        siti.add(scene.views(n)[0])
         mesh_path = gdir / "mesh" / f"{n}.obj"
         if mesh_path.exists():
             m = load_mesh(mesh_path)
@@ -133,12 +127,10 @@ def session_row(scene: Scene, *, frames: Sequence[int] | None = None, geometry_r
         prev = cloud
         if progress:
             progress(n)
-    per_cam = {}
-    for c in scene.cameras:
-        if colour[c].si:
-            col, dep, holes = colour[c].result(), depth[c].result(), depth_holes[c].result()
-            per_cam[c] = {"si": col.si_max, "ti": col.ti_max, "depth_si": dep.si_max, "depth_ti_mm": dep.ti_max,
-                          "depth_si_holes_counted": holes.si_max, "depth_ti_holes_counted_mm": holes.ti_max}
+    per_cam = {c: {"si": r["colour"].si_max, "ti": r["colour"].ti_max, "depth_si": r["depth"].si_max,
+                   "depth_ti_mm": r["depth"].ti_max, "depth_si_holes_counted": r["depth_holes_counted"].si_max,
+                   "depth_ti_holes_counted_mm": r["depth_holes_counted"].ti_max}
+               for c, r in siti.results().items()}
 
     def mean_of(key):
         vals = [v[key] for v in per_cam.values() if v[key] is not None and np.isfinite(v[key])]

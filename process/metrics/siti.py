@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["SiTi", "SiTiAccumulator", "luma", "to_pq", "si_frame", "ti_frame", "si_ti", "depth_si_ti",
+__all__ = ["SiTi", "SiTiAccumulator", "CameraSiTi", "luma", "to_pq", "si_frame", "ti_frame", "si_ti", "depth_si_ti",
            "DEPTH_HOLES", "L_MIN_CD_M2", "L_MAX_CD_M2", "GAMMA"]
 
 L_MIN_CD_M2 = 0.1
@@ -207,3 +207,25 @@ def depth_si_ti(frames_mm: Iterable[np.ndarray], *, holes: str = "ignored") -> S
     for frame in frames_mm:
         acc.add(frame)
     return acc.result()
+
+
+class CameraSiTi:
+    """Per camera over a take: colour SI/TI, and depth SI/TI with the holes ignored (ours)
+    and counted (the paper's Table 4). ``add`` takes a frameset's views (``color``,
+    ``depth_mm``, ``camera``); ``results`` gives each camera that had a usable frame its
+    three :class:`SiTi` under the keys ``colour``, ``depth``, ``depth_holes_counted``."""
+
+    def __init__(self, cameras, *, domain: str = "pq"):
+        self._acc = {c: {"colour": SiTiAccumulator("colour", domain=domain), "depth": SiTiAccumulator("depth"),
+                         "depth_holes_counted": SiTiAccumulator("depth", holes="counted")} for c in cameras}
+
+    def add(self, views) -> None:
+        for v in views:
+            acc = self._acc[v.camera]
+            acc["colour"].add(v.color)
+            acc["depth"].add(v.depth_mm)
+            acc["depth_holes_counted"].add(v.depth_mm)
+
+    def results(self) -> dict[str, dict[str, SiTi]]:
+        return {c: {kind: a.result() for kind, a in acc.items()} for c, acc in self._acc.items() if acc["colour"].si}
+
