@@ -2,7 +2,7 @@
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py length [SEEDS]
         take length (views per camera) against each error, IR + planes and planes alone, on
-        the independent generator of tests/calibrate/test_calib_depth.py (seeds the tests do not use)
+        the independent generator sim/depth_observations.py that the tests use (seeds the tests do not use)
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py rig|rig-planes SESSION CAL_DIR
         station-calibrate rig on a sim session (rig-planes: its IR frames hidden)
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. .venv/bin/python bench/accuracy_depth.py direct SESSION [truth|factory]
@@ -20,7 +20,6 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, "tests/calibrate")
 import _common  # noqa: F401  (puts the repository on sys.path)
 import numpy as np
 
@@ -33,9 +32,9 @@ def _d2c_err(T, T_true):
 
 
 def length(seeds=(101, 102)):
-    import test_calib_depth as t
+    import sim.depth_observations as t
     from calibrate.depth_camera import estimate_depth_calibration
-    fac = t._factory()
+    fac = t.factory()
     a0, m0 = _d2c_err(fac.depth_to_color, t.TRUE_D2C)
     fx0 = 100 * (fac.depth.K[0, 0] / t.TRUE_DEPTH.K[0, 0] - 1)
     print(f"factory: depth→colour {a0:.3f}° / {m0:.2f} mm, depth fx {fx0:+.3f} %, bias scale 1, offset 0 "

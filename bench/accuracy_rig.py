@@ -7,9 +7,9 @@ pairwise-only pose tree (figures for docs/accuracy.md); and the held-out rig of
         [--scale 1.0] [--supersample 2] [--render-only]
 """
 import sys, time, json, os, itertools, statistics
-sys.path.insert(0, "tests/calibrate")
 import numpy as np
-from test_calib_rig import _scenario, BOARD_POINTS
+import _common  # noqa: F401  (puts the repository on sys.path)
+from sim.rig_observations import BOARD_POINTS, scenario as _scenario
 import calibrate.rig.pipeline as rig
 from calibrate.camera import invert_pose, rotation_angle_deg
 from calibrate.rig import calibrate_rig, RigConfig

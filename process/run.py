@@ -521,8 +521,8 @@ def _write_record(path: Path, scene: Scene, cfg: ProcessConfig, outputs, records
            "configs": configs, "elapsed_s": elapsed_s, "workers": workers,
            "scheduler": None if scheduler is None else str(scheduler), "views": views,
            "frames_failed": errors, "records": records}
-    from capture._io import _atomic_write_bytes
-    _atomic_write_bytes(path, (json.dumps(doc, indent=1, default=_jsonable) + "\n").encode("utf-8"), fsync=False)
+    from capture._io import _atomic_write_bytes, jsonable
+    _atomic_write_bytes(path, (json.dumps(jsonable(doc), indent=1) + "\n").encode("utf-8"), fsync=False)
 
 
 def check_scene(scene: Scene) -> None:
@@ -550,17 +550,6 @@ def check_config(cfg: ProcessConfig) -> None:
         raise ProcessError(f"--eval-views {cfg.eval_views}: no eval_views.json there (python -m sim.novel writes one)")
     if cfg.lpips_weights is not None and not Path(cfg.lpips_weights).is_file():
         raise ProcessError(f"--lpips-weights {cfg.lpips_weights}: no such file")
-
-
-def _jsonable(x):
-    import numpy as np
-    if isinstance(x, (np.integer, np.floating)):
-        return x.item()
-    if isinstance(x, (np.ndarray,)):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"{type(x).__name__} is not JSON serialisable")
 
 
 def with_overrides(cfg: ProcessConfig, **kw) -> ProcessConfig:

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from capture._io import _atomic_write_bytes
 from geometry.ply import point_fields, write_ply
 from .ptcl import PointCloud, voxel_downsample
 from .scene import ProcessError, View
@@ -394,9 +395,7 @@ def write_transforms_json(path: str | os.PathLike, views: Sequence[View], file_p
         doc["ply_file_path"] = str(ply_file_path)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    _atomic_write_bytes(path, (json.dumps(doc, indent=1) + "\n").encode("utf-8"), fsync=False)
     return path
 
 

@@ -33,6 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from capture._io import _atomic_write_bytes
 from geometry.ply import point_fields, write_ply
 
 from .objtext import write_face_rows, write_fixed_rows
@@ -420,9 +421,7 @@ def write_textured_obj(path_obj: str | os.PathLike, vertices: np.ndarray, triang
         raise OSError(f"{path.with_suffix('.png')}: PNG encoding failed")
     for suffix, data in ((".png", png.tobytes()),
                          (".mtl", f"newmtl {name}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd {name}.png\n".encode())):
-        tmp = path.with_name(f".{name}{suffix}.tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, path.with_suffix(suffix))
+        _atomic_write_bytes(path.with_suffix(suffix), data, fsync=False)
     if uv_index is None:
         corner = np.ascontiguousarray(uvs.reshape(-1, 2).astype(np.float32)).view(np.uint64).ravel()
         unique_uv, uv_index = np.unique(corner, return_inverse=True)

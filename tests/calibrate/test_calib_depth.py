@@ -8,8 +8,6 @@ with distance-dependent noise and a scale/offset bias.
 """
 from __future__ import annotations
 
-from functools import lru_cache
-
 import cv2
 import numpy as np
 import pytest
@@ -22,115 +20,11 @@ from calibrate.depth_camera import (
     estimate_depth_calibration,
     ir_to_gray8,
 )
-from calibrate.targets import parse_board, render_board
+from calibrate.targets import render_board
 from calibrate.camera import FactoryCalibration, Intrinsics
 
-BOARD = parse_board("charuco:8x6:0.09:0.07:DICT_5X5_100")        # 0.72 × 0.54 m, 35 inner corners
-TRUE_DEPTH = Intrinsics(640, 576, np.array([[503.1, 0, 327.4], [0, 503.6, 311.9], [0, 0, 1]]),
-                        np.array([-0.27, 0.085, 1.2e-4, -2.1e-4, -0.011, 0, 0, 0]))
-COLOR = Intrinsics(1920, 1080, np.array([[915.0, 0, 957.3], [0, 915.4, 548.1], [0, 0, 1]]),
-                   np.array([0.08, -0.11, 2e-4, -1e-4, 0.04, 0, 0, 0]))
-TRUE_D2C = np.eye(4)
-TRUE_D2C[:3, :3] = Rotation.from_euler("xyz", [-5.9, 0.05, -0.07], degrees=True).as_matrix()
-TRUE_D2C[:3, 3] = [-0.0321, -0.0021, 0.0039]
-TRUE_BIAS = (1.0031, 2.7e-3)                                          # scale, offset (m)
-
-
-def _factory() -> FactoryCalibration:
-    """The unit's claim: the truth with errors of a bad-but-real factory calibration."""
-    K = TRUE_DEPTH.K.copy()
-    K[0, 0] *= 1.004
-    K[1, 1] *= 1.0035
-    K[0, 2] += 2.0
-    K[1, 2] -= 1.5
-    d = TRUE_DEPTH.dist.copy()
-    d[0] *= 1.03
-    d[1] *= 0.97
-    T = TRUE_D2C.copy()
-    T[:3, :3] = Rotation.from_rotvec(np.deg2rad(0.4) * np.array([0.6, -0.64, 0.48])).as_matrix() @ T[:3, :3]
-    T[:3, 3] += [0.006, -0.005, 0.004]
-    return FactoryCalibration(COLOR, Intrinsics(640, 576, K, d), T)
-
-
-def _board_poses(rng, n: int, *, tilt_deg: float = 35.0, z_m=(1.2, 3.6)) -> list[np.ndarray]:
-    """Colour←board poses: the board's centre inside the depth camera's view, tilted."""
-    centre_b = np.array([BOARD.extent_m[0] / 2, BOARD.extent_m[1] / 2, 0.0])
-    out = []
-    while len(out) < n:
-        z = rng.uniform(*z_m)
-        x, y = rng.uniform(-0.35, 0.35) * z, rng.uniform(-0.3, 0.3) * z
-        R = Rotation.from_euler("xyz", [rng.uniform(-tilt_deg, tilt_deg), rng.uniform(-tilt_deg, tilt_deg),
-                                        rng.uniform(-20, 20)], degrees=True).as_matrix()
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = np.array([x, y, z]) - R @ centre_b
-        out.append(T)
-    return out
-
-
-def _project(T, X, intr):
-    rvec, _ = cv2.Rodrigues(T[:3, :3])
-    uv, _ = cv2.projectPoints(X, rvec, T[:3, 3], intr.K, intr.dist)
-    return uv.reshape(-1, 2)
-
-
-def _corners(T, intr, rng, noise_px):
-    X = BOARD.object_points()
-    P = X @ T[:3, :3].T + T[:3, 3]
-    uv = _project(T, X, intr)
-    ok = (P[:, 2] > 0) & (uv[:, 0] > 5) & (uv[:, 1] > 5) & (uv[:, 0] < intr.width_px - 6) & \
-         (uv[:, 1] < intr.height_px - 6)
-    ids = np.nonzero(ok)[0]
-    return ids, uv[ok] + rng.normal(0, noise_px, (ok.sum(), 2))
-
-
-@lru_cache(maxsize=1)
-def _true_rays():
-    w, h = TRUE_DEPTH.size
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    pix = np.stack([u, v], -1).reshape(-1, 1, 2)
-    xy = cv2.undistortPoints(pix, TRUE_DEPTH.K, TRUE_DEPTH.dist, None, None,
-                             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)).reshape(-1, 2)
-    return np.c_[xy, np.ones(len(xy))]
-
-
-def _raw_depth(T_db, rng, bias=TRUE_BIAS):
-    """Ray-cast the board plane in the depth camera; the wall behind is out of range (0)."""
-    w, h = TRUE_DEPTH.size
-    rays = _true_rays()
-    n, c = T_db[:3, 2], T_db[:3, 3]
-    z = (n @ c) / (rays @ n)
-    P_b = (rays * z[:, None] - c) @ T_db[:3, :3]                 # into board coordinates
-    ew, eh = BOARD.extent_m
-    on = (z > 0) & (P_b[:, 0] > -0.02) & (P_b[:, 0] < ew + 0.02) & (P_b[:, 1] > -0.02) & (P_b[:, 1] < eh + 0.02)
-    sigma_m = (1.0 + 0.8 * z ** 2) * 1e-3
-    meas = bias[0] * z + bias[1] + rng.normal(0, 1, z.size) * sigma_m
-    meas = np.where(on & (rng.random(z.size) > 0.05), meas, 0.0)
-    return np.clip(np.round(meas * 1e3), 0, 65535).astype(np.uint16).reshape(h, w)
-
-
-def make_take(seed: int, n_views: int = 16, *, ir: bool = True, depth: bool = True, **pose_kw):
-    """Everything one camera's take gives the estimator, and the truth beside it."""
-    rng = np.random.default_rng(seed)
-    poses, ir_c, col_c, dep = {}, {}, {}, {}
-    T_dc = np.linalg.inv(TRUE_D2C)
-    for f, T_cb in enumerate(_board_poses(rng, n_views, **pose_kw)):
-        ids_c, uv_c = _corners(T_cb, COLOR, rng, 0.05)
-        ok, rvec, tvec = cv2.solvePnP(BOARD.object_points(ids_c), uv_c, COLOR.K, COLOR.dist)
-        assert ok
-        est = np.eye(4)
-        est[:3, :3] = cv2.Rodrigues(rvec)[0]
-        est[:3, 3] = tvec.ravel()
-        poses[f] = est
-        col_c[f] = (ids_c, uv_c)
-        T_db = T_dc @ T_cb
-        if ir:
-            ids_d, uv_d = _corners(T_db, TRUE_DEPTH, rng, 0.1)
-            if len(ids_d) >= 6:
-                ir_c[f] = (ids_d, uv_d)
-        if depth:
-            dep[f] = _raw_depth(T_db, rng)
-    return {"color_from_board": poses, "ir_corners": ir_c, "color_corners": col_c, "depth": dep}
+from sim.depth_observations import (BOARD, TRUE_BIAS, TRUE_D2C, TRUE_DEPTH, board_poses, factory, make_take,
+                                    project_corners, raw_depth, true_rays)
 
 
 def _d2c_error(T):
@@ -146,7 +40,7 @@ def full_take():
 
 @pytest.fixture(scope="module")
 def full_estimate(full_take):
-    return estimate_depth_calibration("cam0", _factory(), BOARD, **full_take)
+    return estimate_depth_calibration("cam0", factory(), BOARD, **full_take)
 
 
 def test_ir_to_gray8_stretches_a_dim_far_board_and_detect_ir_finds_its_corners():
@@ -164,7 +58,7 @@ def test_ir_to_gray8_stretches_a_dim_far_board_and_detect_ir_finds_its_corners()
     # texture pixel centres at integers: board x ↔ margin + x / square · sq_px − 0.5
     src = corners_b[:, :2] / BOARD.square_m * sq_px + margin - 0.5
     ss = 4                                                           # supersampled, then averaged down
-    dst = (_project(T_db, corners_b, pin) + 0.5) * ss - 0.5
+    dst = (project_corners(T_db, corners_b, pin) + 0.5) * ss - 0.5
     H = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
     big = cv2.warpPerspective(tex.astype(np.float32) / 255, H, (640 * ss, 576 * ss), flags=cv2.INTER_LINEAR)
     albedo = cv2.resize(big, (640, 576), interpolation=cv2.INTER_AREA)
@@ -179,7 +73,7 @@ def test_ir_to_gray8_stretches_a_dim_far_board_and_detect_ir_finds_its_corners()
     assert (ir >> 8).astype(np.uint8)[on].max() <= 2                                     # what a plain shift would give
     ids, uv = detect_ir(BOARD, ir)
     assert len(ids) >= 25
-    truth = _project(T_db, BOARD.object_points(ids), pin)
+    truth = project_corners(T_db, BOARD.object_points(ids), pin)
     err = np.linalg.norm(uv - truth, axis=1)
     assert np.median(err) < 0.15 and err.max() < 0.6, (np.median(err), err.max())
 
@@ -198,11 +92,11 @@ def test_a_board_too_far_for_its_markers_is_found_in_ir_where_the_factory_guess_
     ir = np.clip(ir + rng.normal(0, 0.04 * ir.max(), ir.shape), 0, 65535).astype(np.uint16)
     plain = detect_ir(BOARD, ir)
     assert plain is None or len(plain[0]) < 6
-    fac = _factory()
+    fac = factory()
     guess = (fac.depth.K, fac.depth.dist, invert_pose(fac.depth_to_color) @ T_cb)
     ids, uv = detect_ir(BOARD, ir, guess=guess)
-    truth = _project(T_db, BOARD.object_points(ids), TRUE_DEPTH)
-    off = np.linalg.norm(_project(guess[2], BOARD.object_points(ids), fac.depth) - truth, axis=1)
+    truth = project_corners(T_db, BOARD.object_points(ids), TRUE_DEPTH)
+    off = np.linalg.norm(project_corners(guess[2], BOARD.object_points(ids), fac.depth) - truth, axis=1)
     err = np.linalg.norm(uv - truth, axis=1)
     assert len(ids) >= 30 and np.median(off) > 2.5, (len(ids), np.median(off))
     assert np.median(err) < 0.3 and err.max() < 1.0, (np.median(err), err.max())
@@ -215,7 +109,7 @@ def test_a_board_too_far_for_its_markers_is_found_in_ir_where_the_factory_guess_
 
 
 def test_ir_and_planes_recover_lens_depth_to_color_and_bias(full_estimate):
-    rec, fac = full_estimate, _factory()
+    rec, fac = full_estimate, factory()
     assert rec.source == "ir" and not rec.worse_than_factory, rec.warnings
     ang, mm = _d2c_error(rec.depth_to_color)
     ang0, mm0 = _d2c_error(fac.depth_to_color)
@@ -241,13 +135,13 @@ def test_ir_and_planes_recover_lens_depth_to_color_and_bias(full_estimate):
 
 def test_without_ir_the_planes_give_depth_to_color_and_bias_with_their_sigma():
     take = make_take(4, 20, ir=False)
-    rec = estimate_depth_calibration("cam1", _factory(), BOARD, **take)
+    rec = estimate_depth_calibration("cam1", factory(), BOARD, **take)
     assert rec.source == "planes"
     assert {"fx", "fy", "cx", "cy", "k1"} <= set(rec.kept_factory)
-    assert np.array_equal(rec.depth.K, _factory().depth.K)
+    assert np.array_equal(rec.depth.K, factory().depth.K)
     assert any("no IR frames" in w for w in rec.warnings)
     ang, mm = _d2c_error(rec.depth_to_color)
-    ang0, mm0 = _d2c_error(_factory().depth_to_color)
+    ang0, mm0 = _d2c_error(factory().depth_to_color)
     assert ang <= 4 * max(rec.std["rotation_deg"], 1e-3) and ang < ang0 / 2, (ang, ang0, rec.std)
     # through a factory lens that is itself off, planes pin the translation no better than the
     # factory did: it is kept, and the record says why
@@ -256,7 +150,7 @@ def test_without_ir_the_planes_give_depth_to_color_and_bias_with_their_sigma():
     assert kept_t, rec.kept_factory
     for i, n in enumerate(("tx", "ty", "tz")):
         if n in rec.kept_factory:
-            assert rec.depth_to_color[i, 3] == _factory().depth_to_color[i, 3]
+            assert rec.depth_to_color[i, 3] == factory().depth_to_color[i, 3]
             assert "factory" in rec.kept_factory[n] and "σ" in rec.kept_factory[n]
         else:
             assert abs(err_t[i]) <= 4 * rec.std["translation_xyz_mm"][i], (n, err_t, rec.std)
@@ -265,7 +159,7 @@ def test_without_ir_the_planes_give_depth_to_color_and_bias_with_their_sigma():
 
 def test_few_parallel_views_warn_and_keep_what_they_cannot_observe():
     take = make_take(5, 3, tilt_deg=4.0, z_m=(2.4, 2.6))
-    rec = estimate_depth_calibration("cam2", _factory(), BOARD, **take)
+    rec = estimate_depth_calibration("cam2", factory(), BOARD, **take)
     assert rec.source == "ir"
     text = " ".join(rec.warnings)
     assert "only 3 IR views" in text and "nearly parallel" in text
@@ -273,7 +167,7 @@ def test_few_parallel_views_warn_and_keep_what_they_cannot_observe():
     assert "scale" in rec.kept_factory and rec.scale == 1.0 and not rec.scale_fitted
     # the factory registration's bias, what keep_factory would write, keeps scale 1 as well
     assert rec.check["factory"]["bias"][0] == 1.0
-    fac = _factory()
+    fac = factory()
     kept = set(rec.kept_factory)
     assert kept & {"k1", "k2", "p1", "p2", "k3"}
     for j, n in enumerate(("fx", "fy")):
@@ -283,17 +177,17 @@ def test_few_parallel_views_warn_and_keep_what_they_cannot_observe():
 
 def test_no_usable_view_keeps_the_factory_values_and_says_why():
     take = make_take(6, 2, ir=False)
-    rec = estimate_depth_calibration("cam3", _factory(), BOARD, **take)
-    assert rec.source == "factory" and np.array_equal(rec.depth_to_color, _factory().depth_to_color)
+    rec = estimate_depth_calibration("cam3", factory(), BOARD, **take)
+    assert rec.source == "factory" and np.array_equal(rec.depth_to_color, factory().depth_to_color)
     assert "singular" in rec.warnings[-1]
-    none = estimate_depth_calibration("cam3", _factory(), BOARD, {0: np.eye(4)})
+    none = estimate_depth_calibration("cam3", factory(), BOARD, {0: np.eye(4)})
     assert none.source == "factory" and "no view" in none.warnings[-1]
 
 
 def test_a_calibration_worse_than_factory_is_flagged(full_take, full_estimate):
     from dataclasses import replace
     bad = full_estimate.depth_to_color.copy()
-    fac = _factory()
+    fac = factory()
     # twice the factory's own error, in the same direction
     bad[:3, :3] = fac.depth_to_color[:3, :3] @ TRUE_D2C[:3, :3].T @ fac.depth_to_color[:3, :3]
     bad[:3, 3] = 2 * fac.depth_to_color[:3, 3] - TRUE_D2C[:3, 3]
@@ -308,7 +202,7 @@ def test_raw_depth_of_the_wrong_geometry_is_refused():
     take = make_take(7, 3)
     take["depth"][0] = np.zeros((540, 960), np.uint16)
     with pytest.raises(ValueError, match="cam0 frame 0: raw depth must be uint16 640×576"):
-        estimate_depth_calibration("cam0", _factory(), BOARD, **take)
+        estimate_depth_calibration("cam0", factory(), BOARD, **take)
 
 
 # --------------------------------------------------------------------------------------------
@@ -327,7 +221,7 @@ def _render_color(tex, to_tex, T_cb, K, size):
     """A pinhole colour image of the board (grey surround), BGR."""
     corners_b = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64) * BOARD.extent_m
     src = to_tex(corners_b)
-    dst = _project(T_cb, np.c_[corners_b, np.zeros(4)], Intrinsics(*size, K))
+    dst = project_corners(T_cb, np.c_[corners_b, np.zeros(4)], Intrinsics(*size, K))
     H = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
     img = cv2.warpPerspective(tex, H, size, flags=cv2.INTER_LINEAR, borderValue=150)
     return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
@@ -337,7 +231,7 @@ def _render_ir(tex, to_tex, T_db):
     """The 16-bit IR image: the board's albedo ray-cast through the true (distorted) depth lens,
     falling off with the square of distance."""
     w, h = TRUE_DEPTH.size
-    rays = _true_rays()
+    rays = true_rays()
     n, c = T_db[:3, 2], T_db[:3, 3]
     z = (n @ c) / (rays @ n)
     P_b = (rays * z[:, None] - c) @ T_db[:3, :3]
@@ -362,7 +256,7 @@ def rig_session(tmp_path_factory):
     size = (1920, 1080)
     Kc = SESSION_KC
     color = Intrinsics(*size, Kc, np.zeros(8))
-    fac = _factory()
+    fac = factory()
     fac = FactoryCalibration(color, fac.depth, fac.depth_to_color)
     cam1_from_cam0 = np.eye(4)
     cam1_from_cam0[:3, :3] = Rotation.from_euler("y", -10, degrees=True).as_matrix()
@@ -376,12 +270,12 @@ def rig_session(tmp_path_factory):
     rng = np.random.default_rng(21)
     T_dc = np.linalg.inv(TRUE_D2C)
     with SessionWriter(root, rig, name="take", scene="calibration", capture_settings={}, fsync=False) as w:
-        for n, T0 in enumerate(_board_poses(rng, N_SESSION_VIEWS, z_m=(1.3, 3.0)), start=1):
+        for n, T0 in enumerate(board_poses(rng, N_SESSION_VIEWS, z_m=(1.3, 3.0)), start=1):
             frames = {}
             for cam, Tc in (("cam0", np.eye(4)), ("cam1", cam1_from_cam0)):
                 T_cb = Tc @ T0
                 T_db = T_dc @ T_cb
-                frames[cam] = CameraFrame(cam, _render_color(tex, to_tex, T_cb, Kc, size), _raw_depth(T_db, rng),
+                frames[cam] = CameraFrame(cam, _render_color(tex, to_tex, T_cb, Kc, size), raw_depth(T_db, rng),
                                           DepthGeometry.DEPTH_CAMERA, 33_333 * n, 33_333 * n, 10 ** 9 * n,
                                           ir=_render_ir(tex_ir, to_tex_ir, T_db))
             w.append(FrameSet(n, frames))
@@ -410,7 +304,7 @@ def _run_rig(root, out, monkeypatch, capsys, ir=True):
 def test_rig_command_calibrates_each_cameras_depth_side_from_the_spool(rig_session, tmp_path, monkeypatch, capsys):
     root = rig_session
     doc, printed = _run_rig(root, tmp_path / "ir", monkeypatch, capsys)
-    fac = _factory()
+    fac = factory()
     for c in doc["cameras"]:
         assert c["depth_source"] == "ir", printed
         assert c["depth"]["image_size"] == [640, 576] and len(c["depth"]["dist"]) == 8
@@ -432,10 +326,10 @@ def test_rig_command_without_ir_falls_back_to_planes_and_says_so(rig_session, tm
     doc, printed = _run_rig(root, tmp_path / "planes", monkeypatch, capsys, ir=False)
     for c in doc["cameras"]:
         assert c["depth_source"] == "planes"
-        np.testing.assert_allclose(c["depth"]["K"], _factory().depth.K)          # the lens stays factory
+        np.testing.assert_allclose(c["depth"]["K"], factory().depth.K)          # the lens stays factory
         assert "fx" in c["depth_calibration"]["kept_factory"]
         ang, _ = _d2c_error(np.asarray(c["depth_to_color"]))
-        assert ang < _d2c_error(_factory().depth_to_color)[0] and c["depth_std"]["rotation_deg"] > 0
+        assert ang < _d2c_error(factory().depth_to_color)[0] and c["depth_std"]["rotation_deg"] > 0
     assert "no IR frames: depth→colour from board planes alone (σ" in printed
 
 
@@ -445,15 +339,15 @@ def test_calibration_json_entry_and_keeping_factory(full_take, full_estimate):
     assert e["depth_source"] == "ir" and e["depth"]["image_size"] == [640, 576]
     np.testing.assert_allclose(e["depth"]["K"], full_estimate.depth.K)
     np.testing.assert_allclose(e["depth_to_color"], full_estimate.depth_to_color)
-    np.testing.assert_allclose(e["factory"]["depth_to_color"], _factory().depth_to_color)
+    np.testing.assert_allclose(e["factory"]["depth_to_color"], factory().depth_to_color)
     assert e["depth_std"]["rotation_deg"] == full_estimate.std["rotation_deg"]
     import json
     json.dumps(e, allow_nan=False)                                  # NaN σ become null
     kept = keep_factory(full_estimate, "worse than factory")
     k = calibration_entry(kept)
     assert k["depth_source"] == "factory"
-    np.testing.assert_allclose(k["depth_to_color"], _factory().depth_to_color)
-    np.testing.assert_allclose(k["depth"]["K"], _factory().depth.K)
+    np.testing.assert_allclose(k["depth_to_color"], factory().depth_to_color)
+    np.testing.assert_allclose(k["depth"]["K"], factory().depth.K)
     assert k["depth_calibration"]["kept_factory"]["rx"] == "worse than factory"
     # the bias it keeps is the one fitted for the factory registration, not the calibrated one
     assert kept.scale == pytest.approx(full_estimate.check["factory"]["bias"][0])

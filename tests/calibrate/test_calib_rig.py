@@ -16,15 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calibrate.camera import (
-    invert_pose,
-    look_at,
-    optimal_intrinsics,
-    project,
-    rotation_angle_deg,
-    transform_points,
-    undistort_pixels,
-)
+from calibrate.camera import invert_pose, look_at, optimal_intrinsics, rotation_angle_deg
 from calibrate.cli import compare_command
 from calibrate.compare import Thresholds, compare
 from calibrate.depth_bias import (
@@ -33,7 +25,6 @@ from calibrate.depth_bias import (
     estimate_depth_bias,
 )
 from calibrate.rig import RigConfig, calibrate_rig, write_calibration
-from calibrate.camera import Intrinsics
 from capture.session import read_camera_pose
 from sim.kinect import SimCamera, make_rig
 from sim.scene import CAPTURE_CENTER_M, CHARUCO_SPEC
@@ -43,64 +34,7 @@ from sim.world import board_poses
 # synthetic observations
 # ---------------------------------------------------------------------------------------------
 
-_, _SQ, _SQUARE, _MARKER, _DICT = CHARUCO_SPEC.split(":")
-_SX, _SY = (int(v) for v in _SQ.split("x"))
-BOARD = cv2.aruco.CharucoBoard((_SX, _SY), float(_SQUARE), float(_MARKER),
-                               cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, _DICT)))
-BOARD_POINTS = np.asarray(BOARD.getChessboardCorners(), np.float64)      # (24, 3) by corner id
-BOARD_SIZE_M = (_SX * float(_SQUARE), _SY * float(_SQUARE))
-
-
-def _valid_radius(intr: Intrinsics) -> float:
-    """Largest normalised radius the lens maps into the image (beyond it the rational model
-    folds back: a point far outside the field must not land inside the image)."""
-    w, h = intr.size
-    corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], float)
-    norm, _ = undistort_pixels(corners, intr.K, intr.dist)
-    return float(np.linalg.norm(norm, axis=1).max())
-
-
-def observe(cams: list[SimCamera], world_from_board: list[np.ndarray], rng, *, noise_px=(0.1, 0.1),
-            outlier_rate=0.003, outlier_px=(3.0, 8.0), min_cos=0.2, margin_px=5.0, min_corners=6):
-    """camera → frame → (ids, corners px). ``noise_px`` is the range of each view's 2-D RMS
-    corner noise (σ per axis = that / √2); outliers are drawn from their own generator so the
-    noise is the same with and without them."""
-    out_rng = np.random.default_rng(12345)
-    obs = {c.info.name: {} for c in cams}
-    for f, Twb in enumerate(world_from_board):
-        for c in cams:
-            intr = c.truth.color
-            Tcb = c.world_to_color @ Twb
-            # the camera sees the printed side: board z points away from the viewer
-            if Tcb[:3, 2] @ Tcb[:3, 3] / np.linalg.norm(Tcb[:3, 3]) < min_cos:
-                continue
-            P = transform_points(Tcb, BOARD_POINTS)
-            r = np.linalg.norm(P[:, :2] / np.maximum(P[:, 2:3], 1e-9), axis=1)
-            uv = project(P, intr.K, intr.dist)
-            w, h = intr.size
-            ok = ((P[:, 2] > 0.2) & (r < _valid_radius(intr)) & (uv[:, 0] >= margin_px) & (uv[:, 1] >= margin_px)
-                  & (uv[:, 0] <= w - 1 - margin_px) & (uv[:, 1] <= h - 1 - margin_px))
-            if ok.sum() < min_corners:
-                continue
-            ids = np.flatnonzero(ok)
-            sigma = rng.uniform(*noise_px) / np.sqrt(2)
-            pix = uv[ids] + rng.normal(0, sigma, (len(ids), 2))
-            bad = out_rng.random(len(ids)) < outlier_rate
-            ang = out_rng.uniform(0, 2 * np.pi, bad.sum())
-            pix[bad] += np.c_[np.cos(ang), np.sin(ang)] * out_rng.uniform(*outlier_px, bad.sum())[:, None]
-            obs[c.info.name][f] = (ids, pix)
-    return obs
-
-
-def zhang_like(intr: Intrinsics, rng) -> Intrinsics:
-    """The true lens with the errors of a per-camera calibration: fx, fy ±0.5 %, cx, cy ±3 px, k1 ±0.01."""
-    K = intr.K.copy()
-    K[0, 0] *= 1 + rng.normal(0, 0.005)
-    K[1, 1] *= 1 + rng.normal(0, 0.005)
-    K[:2, 2] += rng.normal(0, 3.0, 2)
-    d = intr.dist.copy()
-    d[0] += rng.normal(0, 0.01)
-    return Intrinsics(intr.width_px, intr.height_px, K, d)
+from sim.rig_observations import BOARD_POINTS, BOARD_SIZE_M, scenario
 
 
 def pose_errors(cams: list[SimCamera], result) -> dict[tuple[str, str], tuple[float, float]]:
@@ -124,23 +58,11 @@ def centre_error_mm(cam: SimCamera, cam0: SimCamera, est_world_to_camera: np.nda
     return float(np.linalg.norm(c_est - c_true) * 1e3)
 
 
-def _scenario(seed: int, n_frames: int, noise_px, *, intrinsics="zhang", cams=None, outlier_rate=0.003):
-    cams = cams or make_rig(seed)
-    rng = np.random.default_rng([seed, 4])
-    poses = board_poses(cams, BOARD_SIZE_M, n_frames, rng)
-    obs = observe(cams, poses, rng, noise_px=noise_px, outlier_rate=outlier_rate)
-    if intrinsics == "zhang":
-        intr = {c.info.name: zhang_like(c.truth.color, rng) for c in cams}
-    else:
-        intr = {c.info.name: c.truth.color for c in cams}
-    return cams, poses, obs, intr
-
-
 @pytest.fixture(scope="module")
 def rig_low_noise():
     """480 board instants (the far pair views limit the baseline: 240 give σ ≈ 1.2 mm, 480 give
     0.8 mm), 0.1 px corner noise, Zhang-like starting lenses, intrinsics refined."""
-    cams, poses, obs, intr = _scenario(0, 480, (0.1, 0.1))
+    cams, poses, obs, intr = scenario(0, 480, (0.1, 0.1))
     return cams, poses, obs, calibrate_rig(obs, intr, BOARD_POINTS)
 
 
@@ -203,7 +125,7 @@ def test_outlier_corners_do_not_pull_the_solution(rig_low_noise):
 
 def test_wide_noise_stays_within_its_reported_uncertainty():
     """0.1–0.5 px per view, 240 instants: errors of a few mm (σ ≈ 3 mm), and the calibration says so."""
-    cams, _, obs, intr = _scenario(1, 240, (0.1, 0.5))
+    cams, _, obs, intr = scenario(1, 240, (0.1, 0.5))
     res = calibrate_rig(obs, intr, BOARD_POINTS)
     errs = pose_errors(cams, res)
     assert max(e[0] for e in errs.values()) < 0.15, errs
@@ -221,7 +143,7 @@ def test_wide_noise_stays_within_its_reported_uncertainty():
 # ---------------------------------------------------------------------------------------------
 
 def test_noise_free_corners_give_the_truth():
-    cams, _, obs, intr = _scenario(7, 60, (0.0, 0.0), outlier_rate=0.0)
+    cams, _, obs, intr = scenario(7, 60, (0.0, 0.0), outlier_rate=0.0)
     res = calibrate_rig(obs, intr, BOARD_POINTS)
     errs = pose_errors(cams, res)
     assert max(e[0] for e in errs.values()) < 1e-5 and max(e[1] for e in errs.values()) < 1e-4, errs
@@ -231,7 +153,7 @@ def test_noise_free_corners_give_the_truth():
 
 
 def test_two_pixel_noise_is_reported_not_hidden():
-    cams, _, obs, intr = _scenario(8, 80, (2.0, 2.0))
+    cams, _, obs, intr = scenario(8, 80, (2.0, 2.0))
     res = calibrate_rig(obs, intr, BOARD_POINTS)
     assert 1.6 < res.rms_px < 2.3                     # the noise (less the fitted dof): nothing hides it
     assert res.solver["sigma_px"] == pytest.approx(2.0 / np.sqrt(2), rel=0.1)
@@ -250,7 +172,7 @@ def test_nearly_collinear_cameras():
     for i, c in enumerate(base):
         eye = np.array([-1.5 + i, -3.0 + rng.normal(0, 0.01), 1.7 + rng.normal(0, 0.01)])
         cams.append(SimCamera(c.info, look_at(eye, CAPTURE_CENTER_M + rng.normal(0, 0.2, 3)), c.depth_model))
-    cams, _, obs, intr = _scenario(2, 80, (0.1, 0.1), intrinsics="true", cams=cams)
+    cams, _, obs, intr = scenario(2, 80, (0.1, 0.1), intrinsics="true", cams=cams)
     res = calibrate_rig(obs, intr, BOARD_POINTS, config=RigConfig(refine_intrinsics=False))
     errs = pose_errors(cams, res)
     assert max(e[0] for e in errs.values()) < 0.05, errs
@@ -261,7 +183,7 @@ def test_nearly_collinear_cameras():
 
 
 def test_camera_that_never_sees_the_board_is_named():
-    _, _, obs, intr = _scenario(3, 24, (0.1, 0.1), intrinsics="true")
+    _, _, obs, intr = scenario(3, 24, (0.1, 0.1), intrinsics="true")
     obs["cam4"] = {}
     intr["cam4"] = intr["cam0"]
     with pytest.raises(ValueError, match=r"cam4.*never see the board"):
@@ -273,7 +195,7 @@ def test_camera_that_never_sees_the_board_is_named():
 
 
 def test_disconnected_pair_graph_names_the_cameras_that_cannot_be_linked():
-    _, _, obs, intr = _scenario(4, 48, (0.1, 0.1), intrinsics="true")
+    _, _, obs, intr = scenario(4, 48, (0.1, 0.1), intrinsics="true")
     # remove every instant that links {cam0, cam1} with {cam2, cam3}
     for f in {f for f in obs["cam2"]} | {f for f in obs["cam3"]}:
         if f in obs["cam0"] or f in obs["cam1"]:
@@ -480,7 +402,7 @@ def test_depth_bias_refuses_scale_from_one_distance():
 def test_analytic_jacobian_matches_finite_differences():
     from calibrate.rig import pipeline as rig
 
-    _, _, obs, intr = _scenario(6, 40, (0.1, 0.1))
+    _, _, obs, intr = scenario(6, 40, (0.1, 0.1))
     built = []
 
     class Spy(rig._Bundle):
