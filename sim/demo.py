@@ -130,6 +130,7 @@ def calibrate_rig(out: Path, frames: int, seed: int) -> Path:
 def reregister(capture: Path, calibration: Path) -> None:
     """Finalize the capture again with the calibrated depth lenses and depth→colour, and show
     how far each registration puts depth from the true surface."""
+    from calibrate.calibration import read_calibration
     from capture.finalize import finalize
     from .truth import lens_of, registration_surface_error_mm
 
@@ -137,17 +138,18 @@ def reregister(capture: Path, calibration: Path) -> None:
     fin = finalize(capture, calibration=cal_path, progress=False)
     print(f"[register] {capture} finalized again with {cal_path}: {fin.written} camera-frames re-made")
     truth = {c["name"]: c for c in json.loads((capture / "ground_truth" / "cameras.json").read_text())["cameras"]}
-    cal = {c["name"]: c for c in json.loads(cal_path.read_text())["cameras"]}
+    cal = read_calibration(cal_path)
     print("[register] registered depth against the true surface (median mm; the frame's noise-free depth "
           "through each registration — a perfect one gives 0):")
     for cam, t in truth.items():
-        c = cal[cam]
+        c = cal.camera(cam)
         # each registration with the colour lens it registers into (calibration.json's is the
         # camera entry itself)
-        err = {what: registration_surface_error_mm(capture, cam, lens_of(src["depth"]), src["depth_to_color"],
-                                                   color=lens_of(col))
-               for what, src, col in (("factory", t["factory"], t["factory"]["color"]), ("calibrated", c, c),
-                                      ("perfect", t, t["color"])) if "depth" in src}
+        regs = [("factory", lens_of(t["factory"]["depth"]), t["factory"]["depth_to_color"], lens_of(t["factory"]["color"]))]
+        if c.depth is not None:
+            regs.append(("calibrated", c.depth, c.depth_to_color, c.color))
+        regs.append(("perfect", lens_of(t["depth"]), t["depth_to_color"], lens_of(t["color"])))
+        err = {what: registration_surface_error_mm(capture, cam, depth, d2c, color=col) for what, depth, d2c, col in regs}
         print(f"  {cam}: " + ", ".join(f"{k} {v:.2f} mm" for k, v in err.items()))
 
 
