@@ -4,7 +4,7 @@ frameset on this machine, the wall time of a 1800-frameset take here (measured t
 and 32 workers (docs/benchmarks.md, "A take's budget").
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_take.py SESSION [--frames 1,2]
-        [--presets fast,default,best] [--outputs ptcl,mesh,splat] [--no-cluster] [--only finalize]
+        [--presets fast,default,best] [--outputs ptcl,mesh,splat-init] [--no-cluster] [--only finalize]
         [--take-framesets 1800] [--json FILE]
 
 SESSION: a finalized 4-camera station session (the demo's ``demo_out/lab_capture``), only read;
@@ -85,7 +85,7 @@ def main() -> None:
     ap.add_argument("--frames", default="1,2", help="consecutive frames measured (default 1,2)")
     ap.add_argument("--serial-frames", type=int, default=1, help="of --frames, how many are timed serially (default 1)")
     ap.add_argument("--presets", default="fast,default,best")
-    ap.add_argument("--outputs", default="ptcl,mesh,splat")
+    ap.add_argument("--outputs", default="ptcl,mesh,splat-init")
     ap.add_argument("--no-cluster", action="store_true", help="serial core-seconds only (no LocalCluster)")
     ap.add_argument("--skip", default="", help="output:preset pairs not measured at all (e.g. mesh:best, which "
                                                 "bench/bench_mesh.py measures)")
