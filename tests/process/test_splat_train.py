@@ -154,7 +154,7 @@ def test_run_writes_what_stock_tools_open_and_warm_starts_frame_2(tiny_lab, tmp_
     centred principal point, transforms.json with its split; frame 2 starts from frame 1."""
     import cv2
     from process.cli import main
-    from process.ply import read_ply
+    from geometry.ply import read_ply
     from sim.novel import write_eval_views
     ev = write_eval_views(tiny_lab, tmp_path / "eval", [1, 2], n_random=1)
     out = tmp_path / "out"
