@@ -119,7 +119,7 @@ def _tree_digest(root: Path) -> dict[str, str]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-@pytest.mark.slow      # three sessions rendered (~35 s); determinism, which every seeded figure re-checks
+@pytest.mark.slow      # three sessions rendered (~35 s)
 def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
     a = make_session(tmp_path / "a", frames=1, seed=5, n_actors=1, workers=1, progress=False, ir=True).root
     b = make_session(tmp_path / "b", frames=1, seed=5, n_actors=1, workers=1, progress=False, ir=True).root
