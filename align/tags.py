@@ -65,13 +65,13 @@ class DetectorConfig:
 @dataclass
 class TagDetection:
     """One tag in one image. ``corners_px`` (4, 2) in the detector's order and convention;
-    with a pose, ``camera_from_tag`` (4×4, metres) and ``pose_rms_px``."""
+    with a pose, ``tag_to_camera`` (4×4, metres) and ``pose_rms_px``."""
     id: int
     corners_px: np.ndarray
     center_px: np.ndarray
     decision_margin: float
     hamming: int
-    camera_from_tag: np.ndarray | None = None
+    tag_to_camera: np.ndarray | None = None
     pose_rms_px: float | None = None
     extra: dict = field(default_factory=dict)
 
@@ -79,8 +79,8 @@ class TagDetection:
         d = {"id": self.id, "corners_px": np.round(self.corners_px, 4).tolist(),
              "center_px": np.round(self.center_px, 4).tolist(),
              "decision_margin": round(float(self.decision_margin), 3), "hamming": int(self.hamming)}
-        if self.camera_from_tag is not None:
-            d["camera_from_tag"] = self.camera_from_tag.tolist()
+        if self.tag_to_camera is not None:
+            d["camera_from_tag"] = self.tag_to_camera.tolist()
             d["pose_rms_px"] = self.pose_rms_px
         return d
 
@@ -104,7 +104,7 @@ def tag_object_points(size_m: float) -> np.ndarray:
 
 
 def tag_pose(corners_px: np.ndarray, K: np.ndarray, size_m: float, dist=None) -> tuple[np.ndarray, float]:
-    """camera_from_tag (4×4) from OpenCV-convention corners by IPPE (the planar-square solver),
+    """tag_to_camera (4×4) from OpenCV-convention corners by IPPE (the planar-square solver),
     and its RMS reprojection error (px)."""
     obj = tag_object_points(size_m)
     img = np.asarray(corners_px, np.float64).reshape(4, 1, 2)
@@ -132,7 +132,7 @@ def detect_tags(gray: np.ndarray, config: DetectorConfig | None = None, *, detec
         t = TagDetection(int(d.tag_id), np.asarray(d.corners, np.float64), np.asarray(d.center, np.float64),
                          float(d.decision_margin), int(d.hamming))
         if K is not None and tag_size_m is not None:
-            t.camera_from_tag, t.pose_rms_px = tag_pose(opencv_corners(t), K, tag_size_m)
+            t.tag_to_camera, t.pose_rms_px = tag_pose(opencv_corners(t), K, tag_size_m)
         out.append(t)
     out.sort(key=lambda t: (t.id, float(t.center_px[1]), float(t.center_px[0])))
     return out

@@ -110,13 +110,13 @@ def board_outline(board_points: np.ndarray) -> np.ndarray:
     return hull
 
 
-def board_plane_depth(camera_from_board: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
+def board_plane_depth(board_to_camera: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
                       outline_m: np.ndarray, *, erode_px: int = 2) -> np.ndarray:
     """z (H, W) float64 metres of the board plane at each pixel inside the outline, NaN elsewhere.
 
     Parameters
     ----------
-    camera_from_board : ndarray of shape (4, 4)
+    board_to_camera : ndarray of shape (4, 4)
         Board → camera, metres.
     K : ndarray of shape (3, 3)
         The undistorted image's camera (zero distortion).
@@ -127,7 +127,7 @@ def board_plane_depth(camera_from_board: np.ndarray, K: np.ndarray, image_size: 
         Pixels trimmed off the polygon's edge.
     """
     w, h = (int(v) for v in image_size)
-    T = np.asarray(camera_from_board, np.float64)
+    T = np.asarray(board_to_camera, np.float64)
     poly = np.c_[outline_m, np.zeros(len(outline_m))] @ T[:3, :3].T + T[:3, 3]
     z = np.full((h, w), np.nan)
     if np.any(poly[:, 2] <= 1e-3):
@@ -165,8 +165,8 @@ def estimate_depth_bias(views, K_optimal: np.ndarray, board_points: np.ndarray, 
 
     Parameters
     ----------
-    views : mapping frame → (camera_from_board, depth_mm), or a sequence of such pairs
-        ``camera_from_board`` (4, 4) in metres from the colour calibration; ``depth_mm`` (H, W)
+    views : mapping frame → (board_to_camera, depth_mm), or a sequence of such pairs
+        ``board_to_camera`` (4, 4) in metres from the colour calibration; ``depth_mm`` (H, W)
         uint16 registered to the undistorted colour image.
     K_optimal : ndarray of shape (3, 3)
         The undistorted colour camera.
@@ -272,8 +272,8 @@ def depth_bias_from_rig(result, camera: str, depth_by_frame: Mapping[Hashable, n
     sim's rendered sessions: 6–7 corners at 4 m moved the scale by 0.2 %).
     """
     seen = {v.frame: v.n_corners for v in result.view_errors if v.camera == camera}
-    views = {f: (result.camera_from_board(camera, f), d) for f, d in depth_by_frame.items()
-             if f in result.world_from_board and seen.get(f, 0) >= min_corners}
+    views = {f: (result.board_to_camera(camera, f), d) for f, d in depth_by_frame.items()
+             if f in result.board_to_world and seen.get(f, 0) >= min_corners}
     return estimate_depth_bias(views, K_optimal, board_points, camera=camera, **kw)
 
 
@@ -292,7 +292,7 @@ def session_depth_bias(session, result, board_points: np.ndarray, *, max_views: 
         if cam not in session.cameras:
             continue
         have = set(session.camera_frames(cam))
-        frames = [f for f in result.world_from_board if f in have]
+        frames = [f for f in result.board_to_world if f in have]
         if len(frames) > max_views:
             frames = [frames[i] for i in np.linspace(0, len(frames) - 1, max_views).round().astype(int)]
         depth = {}

@@ -25,7 +25,7 @@ A calibrated registration that fits the take's own views worse than the factory 
 (:attr:`DepthCalibration.worse_than_factory`), so a caller can keep the factory values.
 
 Conventions: the depth image is the raw sensor geometry (640×576 NFOV unbinned), uint16 mm,
-0 = no measurement; IR images are uint16; poses 4×4 metres, OpenCV axes; ``colour_from_board``
+0 = no measurement; IR images are uint16; poses 4×4 metres, OpenCV axes; ``board_to_colour``
 maps board to colour camera; distortion in OpenCV order (k1, k2, p1, p2, k3, k4, k5, k6).
 """
 from __future__ import annotations
@@ -180,7 +180,7 @@ def detect_ir(board, ir: np.ndarray, *, upscale: int = 2, guess: tuple | None = 
     detection runs on an upscaled copy and the corners are mapped back (pixel centres at
     integers: x = (x_up + 0.5) / s − 0.5).
 
-    ``guess``: ``(K, dist, depth_from_board)``, where the unit's factory calibration and the
+    ``guess``: ``(K, dist, board_to_depth)``, where the unit's factory calibration and the
     board's colour pose put the board. Beyond about 2.5 m the markers cannot be decoded in IR
     (2 px a bit) while the chessboard corners stay sharp, so the corners not decoded are sought
     where the guess puts them (:func:`_guided_corners`).
@@ -200,9 +200,9 @@ def detect_ir(board, ir: np.ndarray, *, upscale: int = 2, guess: tuple | None = 
     return found if len(found[0]) else None
 
 
-def ir_guess(factory: FactoryCalibration, color_from_board: np.ndarray) -> tuple:
-    """The ``guess`` of :func:`detect_ir` for a board at ``color_from_board`` (4×4, metres)."""
-    return factory.depth.K, factory.depth.dist, invert_pose(factory.depth_to_color) @ color_from_board
+def ir_guess(factory: FactoryCalibration, board_to_color: np.ndarray) -> tuple:
+    """The ``guess`` of :func:`detect_ir` for a board at ``board_to_color`` (4×4, metres)."""
+    return factory.depth.K, factory.depth.dist, invert_pose(factory.depth_to_color) @ board_to_color
 
 
 def color_pose(board, color: Intrinsics, ids: np.ndarray, corners_px: np.ndarray) -> np.ndarray | None:
@@ -559,7 +559,7 @@ def _tilt_spread_deg(normals: list[np.ndarray]) -> float:
 
 
 def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
-                               color_from_board: Mapping[Hashable, np.ndarray], *,
+                               board_to_color: Mapping[Hashable, np.ndarray], *,
                                ir_corners: Mapping[Hashable, tuple] | None = None,
                                color_corners: Mapping[Hashable, tuple] | None = None,
                                depth: Mapping[Hashable, np.ndarray] | None = None,
@@ -576,8 +576,8 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
         The unit's own calibration: the start, and the value of whatever the take cannot observe.
     board : calibrate.targets.Board
         The board (its ``object_points(ids)`` and the hull of its corners for the plane region).
-    color_from_board : mapping frame → (4, 4)
-        Board → colour camera per view, metres (``RigCalibration.camera_from_board``).
+    board_to_color : mapping frame → (4, 4)
+        Board → colour camera per view, metres (``RigCalibration.board_to_camera``).
     ir_corners : mapping frame → (ids (N,), corners_px (N, 2)), optional
         Board corners found in the IR image (raw depth geometry, :func:`detect_ir`).
     color_corners : mapping frame → (ids, corners_px), optional
@@ -609,12 +609,12 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
                              f"geometry), got {d.dtype} {d.shape[::-1]}")
     X_of = board.object_points
     outline = board_outline(board.object_points())
-    frames_pose = [f for f in color_from_board]
+    frames_pose = [f for f in board_to_color]
     ir = {f: (np.asarray(i, np.int64).ravel(), np.asarray(c, np.float64).reshape(-1, 2))
-          for f, (i, c) in ir_corners.items() if f in color_from_board and len(np.ravel(i)) >= min_corners}
+          for f, (i, c) in ir_corners.items() if f in board_to_color and len(np.ravel(i)) >= min_corners}
     col = {f: (np.asarray(i, np.int64).ravel(), np.asarray(c, np.float64).reshape(-1, 2))
-           for f, (i, c) in color_corners.items() if f in color_from_board and len(np.ravel(i)) >= 4}
-    T_cb0 = {f: np.asarray(color_from_board[f], np.float64) for f in frames_pose}
+           for f, (i, c) in color_corners.items() if f in board_to_color and len(np.ravel(i)) >= 4}
+    T_cb0 = {f: np.asarray(board_to_color[f], np.float64) for f in frames_pose}
     p0 = _camera_params(factory)
     K0, d0 = factory.depth.K, p0[4:12]
     T_dc0 = invert_pose(factory.depth_to_color)
@@ -937,7 +937,7 @@ def estimate_depth_calibration(camera: str, factory: FactoryCalibration, board,
                            z_range_m=(float(z_all.min()), float(z_all.max())) if z_all.size else (np.nan, np.nan),
                            scale_fitted=bool(free[_S]))
     if source != "factory":                         # with the factory geometry there is nothing to compare
-        rec.check = compare_registration(rec, board, color_from_board, ir_corners=ir, depth=depth,
+        rec.check = compare_registration(rec, board, board_to_color, ir_corners=ir, depth=depth,
                                          max_pixels_per_view=max_pixels_per_view, erode_px=erode_px)
     if rec.worse_than_factory:
         warnings.append("the calibrated registration fits this take worse than the factory one "
@@ -996,7 +996,7 @@ def _std_record(p: np.ndarray, s: np.ndarray, cov: np.ndarray, free_idx: np.ndar
 # the check: is the calibrated registration better than the factory one?
 # --------------------------------------------------------------------------------------------
 
-def registration_metrics(cal: FactoryCalibration, board, color_from_board: Mapping[Hashable, np.ndarray], *,
+def registration_metrics(cal: FactoryCalibration, board, board_to_color: Mapping[Hashable, np.ndarray], *,
                          ir_corners: Mapping | None = None, depth: Mapping | None = None,
                          bias: tuple[float, float] | None = None, fit_scale: bool = True,
                          max_pixels_per_view: int = 300, erode_px: int = 4, seed: int = 1) -> dict:
@@ -1017,9 +1017,9 @@ def registration_metrics(cal: FactoryCalibration, board, color_from_board: Mappi
     out = {"plane_mm": float("nan"), "ir_px": float("nan")}
     e = []
     for f, (ids, uv) in (ir_corners or {}).items():
-        if f not in color_from_board:
+        if f not in board_to_color:
             continue
-        T_db = T_dc @ np.asarray(color_from_board[f])
+        T_db = T_dc @ np.asarray(board_to_color[f])
         X = board.object_points(ids)
         e.append(project(X @ T_db[:3, :3].T + T_db[:3, 3], K, dist) - np.asarray(uv).reshape(-1, 2))
     if e:
@@ -1027,9 +1027,9 @@ def registration_metrics(cal: FactoryCalibration, board, color_from_board: Mappi
         out["ir_px"] = float(np.median(np.linalg.norm(np.concatenate(e), axis=1)))
     samples = []
     for f, d in (depth or {}).items():
-        if f not in color_from_board:
+        if f not in board_to_color:
             continue
-        T_cb = np.asarray(color_from_board[f])
+        T_cb = np.asarray(board_to_color[f])
         pix, zm = _select_pixels(T_dc @ T_cb, K, dist, np.asarray(d), outline, max_pixels_per_view, erode_px, rng)
         if len(zm) < 30:
             continue
@@ -1065,14 +1065,14 @@ def registration_metrics(cal: FactoryCalibration, board, color_from_board: Mappi
     return out
 
 
-def compare_registration(rec: DepthCalibration, board, color_from_board, *, ir_corners=None, depth=None,
+def compare_registration(rec: DepthCalibration, board, board_to_color, *, ir_corners=None, depth=None,
                          tolerance: float = 0.02, **kw) -> dict:
     """Factory against calibrated :func:`registration_metrics` on the same views; flags the
     calibration when it is worse on any metric by more than ``tolerance`` (relative) plus the
     metric's resolution (0.05 mm, 0.01 px)."""
-    fac = registration_metrics(rec.factory, board, color_from_board, ir_corners=ir_corners, depth=depth,
+    fac = registration_metrics(rec.factory, board, board_to_color, ir_corners=ir_corners, depth=depth,
                                fit_scale=rec.scale_fitted, **kw)
-    cal = registration_metrics(rec.calibration(), board, color_from_board, ir_corners=ir_corners, depth=depth,
+    cal = registration_metrics(rec.calibration(), board, board_to_color, ir_corners=ir_corners, depth=depth,
                                bias=(rec.scale, rec.offset_mm) if rec.n_plane_views else None, **kw)
     worse = []
     for key, eps in (("plane_mm", 0.05), ("ir_px", 0.01)):

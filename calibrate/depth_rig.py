@@ -65,14 +65,14 @@ def session_depth_calibration(ses, result, board, color_obs: Mapping, *, max_vie
             continue
         seen = {v.frame: v.n_corners for v in result.view_errors if v.camera == cam}
         # spool frames only: single views (``--views``) have no depth or IR
-        frames = [f for f in result.world_from_board if isinstance(f, (int, np.integer)) and seen.get(f, 0) >= min_corners]
+        frames = [f for f in result.board_to_world if isinstance(f, (int, np.integer)) and seen.get(f, 0) >= min_corners]
         if len(frames) > max_views:
             frames = [frames[i] for i in np.linspace(0, len(frames) - 1, max_views).round().astype(int)]
         raw = _depth_is_raw(ses, cam)
         cal = infos[cam].factory
         poses, ir, depth, col = {}, {}, {}, {}
         for f in frames:
-            poses[f] = result.camera_from_board(cam, f)
+            poses[f] = result.board_to_camera(cam, f)
             if f in color_obs.get(cam, {}):
                 col[f] = color_obs[cam][f]
             try:

@@ -27,7 +27,7 @@ Pipeline of :func:`calibrate_intrinsics`, each step reported in the result:
    absorbs the missing distortion).
 
 Conventions are :mod:`calibrate.camera`'s: pixel centres at integers, distortion in OpenCV order
-(k1, k2, p1, p2, k3[, k4, k5, k6]), board poses camera_from_board 4×4 in metres. RMS figures are
+(k1, k2, p1, p2, k3[, k4, k5, k6]), board poses board_to_camera 4×4 in metres. RMS figures are
 the root mean square of the per-corner reprojection distance (OpenCV's definition).
 """
 from __future__ import annotations
@@ -149,7 +149,7 @@ class IntrinsicsResult:
     ``k_model`` fixes (a fixed principal point reports its assumed σ); ``std_kfold`` the jackknife standard deviation of fx, fy, cx, cy over the k-fold
     fits, which stays honest where the linearisation does not (weak, nearly degenerate views).
     Warnings and refusals use the larger of the two; :meth:`sigma` gives it.
-    ``camera_from_board`` holds the fitted board pose (4, 4) per accepted view.
+    ``board_to_camera`` holds the fitted board pose (4, 4) per accepted view.
     """
     image_size: tuple[int, int]
     K: np.ndarray
@@ -167,7 +167,7 @@ class IntrinsicsResult:
     warnings: list[str] = field(default_factory=list)
     board: str | None = None
     config: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
-    camera_from_board: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    board_to_camera: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
     k_model: str = "free"
     k_models: dict[str, dict] = field(default_factory=dict)
 
@@ -189,7 +189,7 @@ class IntrinsicsResult:
             "rejected_views": self.rejected_views, "selection": self.selection,
             "coverage": self.coverage, "warnings": list(self.warnings), "board": self.board,
             "config": asdict(self.config), "k_model": self.k_model, "k_models": self.k_models,
-            "camera_from_board": {k: np.asarray(v).tolist() for k, v in self.camera_from_board.items()},
+            "camera_from_board": {k: np.asarray(v).tolist() for k, v in self.board_to_camera.items()},
             "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
 
@@ -216,7 +216,7 @@ class IntrinsicsResult:
                 coverage=float(d.get("coverage", float("nan"))), warnings=list(d.get("warnings", [])),
                 board=d.get("board"), config=cfg, k_model=d.get("k_model", "free"),
                 k_models=dict(d.get("k_models", {})),
-                camera_from_board={k: np.array(v) for k, v in d.get("camera_from_board", {}).items()})
+                board_to_camera={k: np.array(v) for k, v in d.get("camera_from_board", {}).items()})
         except (KeyError, TypeError) as e:
             raise ValueError(f"not an intrinsics result (missing or bad field {e})") from None
 
@@ -438,7 +438,7 @@ def _view_rms(view: View, K, dist, rvec, tvec) -> float:
 
 
 def _pose_view(view: View, K: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """camera_from_board of a view under given intrinsics (IPPE for the planar board, then LM)."""
+    """board_to_camera of a view under given intrinsics (IPPE for the planar board, then LM)."""
     obj, img = view.object_points, view.image_points.reshape(-1, 1, 2)
     planar = np.ptp(obj[:, 2]) < 1e-9 and abs(obj[0, 2]) < 1e-9
     try:
@@ -690,7 +690,7 @@ def calibrate_intrinsics(views: Sequence[View], image_size: tuple[int, int], *,
         per_view_rms_px={v.name: float(e) for v, e in zip(usable, final.per_view_rms_px)},
         std=std, std_kfold=dict(kfold), n_views=len(usable), candidates=candidates, rejected_views=rejected_views,
         selection=selection, coverage=coverage, warnings=warnings, board=board, config=cfg,
-        camera_from_board={v.name: final.pose(i) for i, v in enumerate(usable)}, k_model=kmodel, k_models=levels)
+        board_to_camera={v.name: final.pose(i) for i, v in enumerate(usable)}, k_model=kmodel, k_models=levels)
 
 
 def _select(candidates: list[Candidate], cfg: IntrinsicsConfig, n_views: int) -> tuple[Candidate, str]:

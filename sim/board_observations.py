@@ -2,7 +2,7 @@
 
 :func:`board_poses` places a board in front of a camera (spread over the image, tilted) and
 :func:`synthetic_views` projects its corners through the lens (``calibrate.camera.project``)
-and adds Gaussian pixel noise. Poses are camera_from_board 4×4 in metres; the board frame is
+and adds Gaussian pixel noise. Poses are board_to_camera 4×4 in metres; the board frame is
 ``calibrate.targets``'. :data:`LENSES` and :func:`lens_views` are the intrinsics tests' and
 benches' standard lenses and views; :func:`independent_views` makes views with OpenCV's own
 projection, to check ours against something that shares none of its code.
@@ -49,7 +49,7 @@ def board_poses(K: np.ndarray, dist, image_size: tuple[int, int], board: Board, 
                 rng: np.random.Generator, tilt_deg: tuple[float, float] = (15.0, 45.0),
                 roll_deg: float = 40.0, fill: float = 0.45, where: str = "all",
                 margin_px: float = 5.0, max_tries: int = 5000) -> list[np.ndarray]:
-    """``n_views`` camera_from_board poses whose corners all project inside the image.
+    """``n_views`` board_to_camera poses whose corners all project inside the image.
 
     The board's centre is aimed at pixels spread over the image (``where="all"``: stratified
     over a grid; ``"edges"``: only the outer fifth of the image; ``"center"``: the middle third),

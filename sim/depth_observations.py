@@ -121,4 +121,4 @@ def make_take(seed: int, n_views: int = 16, *, ir: bool = True, depth: bool = Tr
                 ir_c[f] = (ids_d, uv_d)
         if depth:
             dep[f] = raw_depth(T_db, rng)
-    return {"color_from_board": poses, "ir_corners": ir_c, "color_corners": col_c, "depth": dep}
+    return {"board_to_color": poses, "ir_corners": ir_c, "color_corners": col_c, "depth": dep}

@@ -117,9 +117,9 @@ def _board_pose(centre, facing, up, board: Board, rng, tilt_deg: float, roll_deg
     return T
 
 
-def _corners_in_view(cam: HeldoutCamera, world_from_board: np.ndarray, board: Board, *, min_cos: float) -> int:
+def _corners_in_view(cam: HeldoutCamera, board_to_world: np.ndarray, board: Board, *, min_cos: float) -> int:
     """How many corners the camera sees on the printed side (0 when it faces the back)."""
-    T = cam.world_to_camera @ world_from_board
+    T = cam.world_to_camera @ board_to_world
     centre = T[:3, :3] @ np.r_[np.array(board.extent_m) / 2, 0] + T[:3, 3]
     if (T[:3, 2] @ centre) / np.linalg.norm(centre) < min_cos:      # board z points away from the viewer
         return 0
@@ -272,11 +272,11 @@ def _background(cam: HeldoutCamera, rng) -> np.ndarray:
     return cv2.resize(low, (cam.width_px, cam.height_px), interpolation=cv2.INTER_CUBIC)
 
 
-def render_view(cam: HeldoutCamera, camera_from_board: np.ndarray, texture: _Texture, rays: _Rays, rng, *,
+def render_view(cam: HeldoutCamera, board_to_camera: np.ndarray, texture: _Texture, rays: _Rays, rng, *,
                 blur_px: float = 0.7, gain: float = 0.85, black: float = 0.06, vignette: float = 0.35,
                 electrons_at_white: float = 2500.0, read_noise_dn: float = 1.5) -> np.ndarray:
-    """One grey uint8 image of the board at ``camera_from_board`` (4, 4), metres."""
-    R, t = camera_from_board[:3, :3], camera_from_board[:3, 3]
+    """One grey uint8 image of the board at ``board_to_camera`` (4, 4), metres."""
+    R, t = board_to_camera[:3, :3], board_to_camera[:3, 3]
     n = R[:, 2]
     r = R.tolist()       # Python floats keep the per-sample arithmetic in float32
     # the hit point λ·ray of the plane n·P = n·t, in board coordinates Rᵀ(λ·ray − t): every

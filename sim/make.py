@@ -240,15 +240,15 @@ def _write_static_truth(out: Path, world: SimWorld, scene: str) -> None:
     # The photogrammetry mesh: the static room in an arbitrary frame with arbitrary scale.
     rng = np.random.default_rng([world.seed, 99])
     scale = float(rng.uniform(0.3, 3.0))
-    mesh_from_world = np.eye(4)
-    mesh_from_world[:3, :3] = scale * Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
-    mesh_from_world[:3, 3] = rng.uniform(-10, 10, 3)
-    write_obj(out / "photogrammetry" / scene / f"{scene}.obj", world.scene.static.transformed(mesh_from_world))
-    _dump(gt / "photogrammetry.json", {"mesh_from_world": mesh_from_world.tolist(), "scale": scale,
+    world_to_mesh = np.eye(4)
+    world_to_mesh[:3, :3] = scale * Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
+    world_to_mesh[:3, 3] = rng.uniform(-10, 10, 3)
+    write_obj(out / "photogrammetry" / scene / f"{scene}.obj", world.scene.static.transformed(world_to_mesh))
+    _dump(gt / "photogrammetry.json", {"mesh_from_world": world_to_mesh.tolist(), "scale": scale,
                                        "mesh": f"photogrammetry/{scene}/{scene}.obj"})
     _dump(gt / "tags.json", {"family": "tag36h11", "tags": [{
         "id": t.id, "size_m": t.size_m, "corners_world": t.corners_world.tolist(),
-        "corners_mesh": transform_points(mesh_from_world, t.corners_world).tolist()} for t in world.scene.tags],
+        "corners_mesh": transform_points(world_to_mesh, t.corners_world).tolist()} for t in world.scene.tags],
         "corner_order": "as pupil-apriltags reports them"})
     if world.sequence != "capture":
         board = world.scene.boards[world.sequence]

@@ -32,14 +32,14 @@ def _valid_radius(intr: Intrinsics) -> float:
     return float(np.linalg.norm(norm, axis=1).max())
 
 
-def observe(cams: list[SimCamera], world_from_board: list[np.ndarray], rng, *, noise_px=(0.1, 0.1),
+def observe(cams: list[SimCamera], board_to_world: list[np.ndarray], rng, *, noise_px=(0.1, 0.1),
             outlier_rate=0.003, outlier_px=(3.0, 8.0), min_cos=0.2, margin_px=5.0, min_corners=6):
     """camera → frame → (ids, corners px). ``noise_px`` is the range of each view's 2-D RMS
     corner noise (σ per axis = that / √2); outliers are drawn from their own generator so the
     noise is the same with and without them."""
     out_rng = np.random.default_rng(12345)
     obs = {c.info.name: {} for c in cams}
-    for f, Twb in enumerate(world_from_board):
+    for f, Twb in enumerate(board_to_world):
         for c in cams:
             intr = c.truth.color
             Tcb = c.world_to_color @ Twb

@@ -69,12 +69,12 @@ class Board:
     margin_m: float
     pattern_size_m: tuple[float, float]
 
-    def mesh_at(self, world_from_board: np.ndarray) -> Mesh:
+    def mesh_at(self, board_to_world: np.ndarray) -> Mesh:
         w, h = self.pattern_size_m
         m = self.margin_m
         front = quad([-m, -m, 0], [w + 2 * m, 0, 0], [0, h + 2 * m, 0], self.texture)
         back = quad([-m, -m, 0.012], [0, h + 2 * m, 0], [w + 2 * m, 0, 0], tx.plain((90, 90, 95)))
-        return concatenate([front, back]).transformed(world_from_board)
+        return concatenate([front, back]).transformed(board_to_world)
 
 
 @dataclass
@@ -87,12 +87,12 @@ class LabScene:
     boards: dict[str, Board] = field(default_factory=dict)
 
     def mesh_at(self, t_s: float, *, actors: bool = True, board: str | None = None,
-                world_from_board: np.ndarray | None = None) -> Mesh:
+                board_to_world: np.ndarray | None = None) -> Mesh:
         parts = [self.static]
         if actors:
             parts += [a.mesh_at(t_s) for a in self.actors]
         if board is not None:
-            parts.append(self.boards[board].mesh_at(world_from_board))
+            parts.append(self.boards[board].mesh_at(board_to_world))
         return concatenate(parts)
 
 

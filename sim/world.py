@@ -64,7 +64,7 @@ class SimWorld:
         if self.sequence == "capture":
             return self.scene.mesh_at(self.time_s(n))
         return self.scene.mesh_at(0.0, actors=False, board=self.sequence,
-                                  world_from_board=self.board_world_from[n - 1])
+                                  board_to_world=self.board_world_from[n - 1])
 
     def rays(self, cam: SimCamera, which: str):
         key = (cam.info.name, which)

@@ -581,7 +581,7 @@ def test_hole_7_a_broken_depth_png_is_not_taken_for_no_depth(tmp_path):
     with pytest.raises(SessionError, match="1_depth.png: image is 5×5 px"):
         session_views(s, {"cameras": []}, frames=3, depth_bias=False)
     with pytest.raises(SessionError, match="1_depth.png: image is 5×5 px"):
-        session_depth_bias(s, SimpleNamespace(names=["cam0"], world_from_board={1: None}), np.zeros((4, 3)))
+        session_depth_bias(s, SimpleNamespace(names=["cam0"], board_to_world={1: None}), np.zeros((4, 3)))
     (made.path / "rgbd" / "cam0" / "trans_depth" / "1_depth.png").unlink()     # absent: a colour-only view
     views = session_views(open_session(made.path), {"cameras": []}, frames=3, depth_bias=False)
     assert [v.depth_mm is None for v in views if v.camera == "cam0"] == [True, False, False]

@@ -11,7 +11,7 @@ The package, one concept a module: :mod:`.records` (the configuration and the re
 :class:`RigRun`; :mod:`calibrate.cli` prints it).
 
 Conventions (those of :mod:`calibrate.camera`): poses are world→camera 4×4 in metres, OpenCV
-axes; ``a_from_b`` maps camera b's coordinates into camera a's; the world is the first camera
+axes; ``b_to_a`` maps camera b's coordinates into camera a's; the world is the first camera
 (or ``RigConfig.reference``); pixel centres at integer coordinates; distortion in OpenCV order.
 
 Pipeline (:func:`calibrate_rig`):

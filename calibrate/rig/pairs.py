@@ -47,8 +47,8 @@ class _Data:
 
 
 def _pair_estimate(data: _Data, a: int, b: int, common: list, cfg: RigConfig) -> tuple[np.ndarray, float]:
-    rel = [data.views[a, f].camera_from_board @ invert_pose(data.views[b, f].camera_from_board) for f in common]
-    a_from_b, keep = _average_pose(rel)
+    rel = [data.views[a, f].board_to_camera @ invert_pose(data.views[b, f].board_to_camera) for f in common]
+    b_to_a, keep = _average_pose(rel)
     frames = [f for f, k in zip(common, keep) if k] if keep.sum() >= cfg.min_covisible_frames else common
     cam, frm, X, uv = [], [], [], []
     for j, f in enumerate(frames):
@@ -58,8 +58,8 @@ def _pair_estimate(data: _Data, a: int, b: int, common: list, cfg: RigConfig) ->
             frm.append(np.full(len(v.X), j))
             X.append(v.X)
             uv.append(v.uv)
-    cam_poses = np.array([np.zeros(6), _rvec_tvec(invert_pose(a_from_b))])
-    frame_poses = np.array([_rvec_tvec(data.views[a, f].camera_from_board) for f in frames])
+    cam_poses = np.array([np.zeros(6), _rvec_tvec(invert_pose(b_to_a))])
+    frame_poses = np.array([_rvec_tvec(data.views[a, f].board_to_camera) for f in frames])
     bundle = _Bundle(np.concatenate(cam), np.concatenate(frm), np.concatenate(X), np.concatenate(uv),
                      cam_poses, frame_poses, data.intr[[a, b]], fixed_camera=0, refine=[False, False],
                      free_dist=[[], []])
@@ -81,8 +81,8 @@ def _estimate_pairs(data: _Data, cfg: RigConfig) -> tuple[list[RigPair], list[di
             if len(common) < cfg.min_covisible_frames:
                 unlinked.append({"a": data.names[a], "b": data.names[b], "n_frames": len(common)})
                 continue
-            a_from_b, rms = _pair_estimate(data, a, b, common, cfg)
-            pairs.append(RigPair(data.names[a], data.names[b], a_from_b, rms, len(common)))
+            b_to_a, rms = _pair_estimate(data, a, b, common, cfg)
+            pairs.append(RigPair(data.names[a], data.names[b], b_to_a, rms, len(common)))
     return pairs, unlinked
 
 
@@ -113,8 +113,8 @@ def _loop_closures(names: list[str], pairs: list[RigPair]) -> list[LoopClosure]:
     adj: dict[int, list[int]] = {i: [] for i in range(len(names))}
     for p in pairs:
         a, b = index[p.a], index[p.b]
-        rel[a, b] = p.a_from_b
-        rel[b, a] = invert_pose(p.a_from_b)
+        rel[a, b] = p.b_to_a
+        rel[b, a] = invert_pose(p.b_to_a)
         adj[a].append(b)
         adj[b].append(a)
     parent: dict[int, int | None] = {}

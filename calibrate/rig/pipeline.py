@@ -195,8 +195,8 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
     rel = {}
     for p in pairs:
         a, b = names.index(p.a), names.index(p.b)
-        rel[a, b] = p.a_from_b
-        rel[b, a] = invert_pose(p.a_from_b)
+        rel[a, b] = p.b_to_a
+        rel[b, a] = invert_pose(p.b_to_a)
     world_to_cam = {ref: np.eye(4)}
 
     def pose_of(k):
@@ -215,7 +215,7 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
     frame_poses = np.zeros((len(frames), 6))
     for f in frames:
         best = min((views[k, f] for k in range(C) if (k, f) in views), key=lambda v: v.rms_px)
-        frame_poses[frame_index[f]] = _rvec_tvec(invert_pose(world_to_cam[best.camera]) @ best.camera_from_board)
+        frame_poses[frame_index[f]] = _rvec_tvec(invert_pose(world_to_cam[best.camera]) @ best.board_to_camera)
     cam_arr, frm_arr, X, uv = [], [], [], []
     keys = sorted(views, key=lambda kf: (kf[0], frame_index[kf[1]]))
     for k, f in keys:
@@ -320,14 +320,14 @@ def calibrate_rig(observations: Observations, intrinsics, board, *, config: RigC
         for p in pairs:
             a, b = names.index(p.a), names.index(p.b)
             common = [f for f in frames if (a, f) in views and (b, f) in views]
-            a_from_b, rms = _pair_estimate(data_ref, a, b, common, cfg)
-            pairs_ref.append(RigPair(p.a, p.b, a_from_b, rms, p.n_frames, p.in_tree))
+            b_to_a, rms = _pair_estimate(data_ref, a, b, common, cfg)
+            pairs_ref.append(RigPair(p.a, p.b, b_to_a, rms, p.n_frames, p.in_tree))
         pairs = pairs_ref
     loops = _loop_closures(names, pairs)
-    world_from_board = {f: pose_from_rvec_tvec(frame_poses[j, :3], frame_poses[j, 3:]) for f, j in frame_index.items()}
+    board_to_world = {f: pose_from_rvec_tvec(frame_poses[j, :3], frame_poses[j, 3:]) for f, j in frame_index.items()}
     solver_info["sigma_px"] = sigma
     return RigCalibration(names[ref], cameras, pairs, unlinked, float(np.sqrt(np.mean(err ** 2))), loops,
-                          view_errors, world_from_board, solver_info, cfg,
+                          view_errors, board_to_world, solver_info, cfg,
                           {names[k]: world_to_cam[k] for k in range(C)},
                           {names[k]: uv[cam_arr == k] for k in range(C)})
 

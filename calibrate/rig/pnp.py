@@ -61,7 +61,7 @@ class _View:
     frame: Hashable
     X: np.ndarray          # (N, 3) board points kept
     uv: np.ndarray         # (N, 2) pixels kept
-    camera_from_board: np.ndarray
+    board_to_camera: np.ndarray
     rms_px: float
     dropped: int
 

@@ -133,7 +133,7 @@ class RigPair:
     """The independently estimated relative pose of a pair (intrinsics fixed)."""
     a: str
     b: str
-    a_from_b: np.ndarray
+    b_to_a: np.ndarray
     """(4, 4) camera b → camera a, metres."""
     rms_px: float
     n_frames: int
@@ -160,7 +160,7 @@ class RigCalibration:
     """RMS corner reprojection error over every corner used (px)."""
     loop_closures: list[LoopClosure]
     view_errors: list[ViewError]
-    world_from_board: dict
+    board_to_world: dict
     """frame → (4, 4) world←board pose."""
     solver: dict
     config: RigConfig
@@ -183,15 +183,15 @@ class RigCalibration:
     def world_to_camera(self) -> dict[str, np.ndarray]:
         return {c.name: c.world_to_camera for c in self.cameras}
 
-    def a_from_b(self, a: str, b: str) -> np.ndarray:
+    def b_to_a(self, a: str, b: str) -> np.ndarray:
         """(4, 4) camera b → camera a from the refined poses."""
         return self.camera(a).world_to_camera @ invert_pose(self.camera(b).world_to_camera)
 
-    def camera_from_board(self, name: str, frame: Hashable) -> np.ndarray:
+    def board_to_camera(self, name: str, frame: Hashable) -> np.ndarray:
         """(4, 4) board → camera ``name`` at board instant ``frame`` (refined)."""
-        if frame not in self.world_from_board:
+        if frame not in self.board_to_world:
             raise KeyError(f"no board pose for frame {frame!r}")
-        return self.camera(name).world_to_camera @ self.world_from_board[frame]
+        return self.camera(name).world_to_camera @ self.board_to_world[frame]
 
     @property
     def loop_closure_rotation_deg(self) -> float | None:

@@ -72,7 +72,7 @@ def calibration_dict(result: RigCalibration, *, serials=None, board_spec: str | 
         "board": board_spec, "world": result.world, "source": source,
         "cameras": cams,
         "pairs": [{"a": p.a, "b": p.b, "rms_px": p.rms_px, "n_frames": p.n_frames, "in_tree": p.in_tree,
-                   "a_from_b": p.a_from_b.tolist()} for p in result.pairs],
+                   "a_from_b": p.b_to_a.tolist()} for p in result.pairs],
         "unlinked_pairs": result.unlinked_pairs,
         "rms_px": result.rms_px,
         "loop_closure": {"rotation_deg": _finite(result.loop_closure_rotation_deg),

@@ -267,7 +267,7 @@ def test_tag_pose_recovers_a_rendered_pose():
     H = K @ np.c_[R_true[:, :2], t_true] @ M
     (tag,) = detect_tags(_render(marker, H, (960, 720)), K=K, tag_size_m=size_m)
     assert tag.id == 42
-    T = tag.camera_from_tag
+    T = tag.tag_to_camera
     # Measured 0.03 deg and 0.2 mm (tag 113-147 px, tilted 37 deg); the bounds leave room for the
     # library's corner noise, while a wrong corner order or tag frame is off by 90 or 180 deg.
     rot_err_deg = np.degrees(np.linalg.norm(cv2.Rodrigues(T[:3, :3] @ R_true.T)[0]))

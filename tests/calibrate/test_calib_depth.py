@@ -192,7 +192,7 @@ def test_a_calibration_worse_than_factory_is_flagged(full_take, full_estimate):
     bad[:3, :3] = fac.depth_to_color[:3, :3] @ TRUE_D2C[:3, :3].T @ fac.depth_to_color[:3, :3]
     bad[:3, 3] = 2 * fac.depth_to_color[:3, 3] - TRUE_D2C[:3, 3]
     worse = replace(full_estimate, depth_to_color=bad, depth=fac.depth)
-    check = compare_registration(worse, BOARD, full_take["color_from_board"], ir_corners=full_take["ir_corners"],
+    check = compare_registration(worse, BOARD, full_take["board_to_color"], ir_corners=full_take["ir_corners"],
                                  depth=full_take["depth"])
     assert check["worse_than_factory"] and "plane_mm" in check["worse"] and "ir_px" in check["worse"]
     assert not full_estimate.check["worse_than_factory"]

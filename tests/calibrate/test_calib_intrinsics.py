@@ -179,7 +179,7 @@ def test_real_chessboard_through_the_command_line(tmp_path, capsys):
     r = IntrinsicsResult.load(out)
     assert r.model == d["model"] and np.allclose(r.K, d["K"])
     # ids follow the physical corners: every board is seen from its printed side
-    assert all(T[2, 2] > 0 for T in r.camera_from_board.values())
+    assert all(T[2, 2] > 0 for T in r.board_to_camera.values())
 
 
 @needs_charuco

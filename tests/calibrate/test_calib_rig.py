@@ -44,7 +44,7 @@ def pose_errors(cams: list[SimCamera], result) -> dict[tuple[str, str], tuple[fl
     names = result.names
     for i, a in enumerate(names):
         for b in names[i + 1:]:
-            est = result.a_from_b(a, b)
+            est = result.b_to_a(a, b)
             true = truth[a] @ invert_pose(truth[b])
             out[a, b] = (rotation_angle_deg(est[:3, :3] @ true[:3, :3].T),
                          float(np.linalg.norm(est[:3, 3] - true[:3, 3]) * 1e3))
@@ -312,17 +312,17 @@ def test_compare_across_different_worlds_uses_the_first_camera():
 # depth bias
 # ---------------------------------------------------------------------------------------------
 
-def _registered_depth(cam: SimCamera, camera_from_board: np.ndarray, rng, K: np.ndarray,
+def _registered_depth(cam: SimCamera, board_to_camera: np.ndarray, rng, K: np.ndarray,
                       size=(960, 540)) -> np.ndarray:
     """Registered depth (uint16 mm, undistorted colour geometry at K) of the board on a far
     wall: z_meas = scale·z + offset + N(0, σ(z)), σ = 1 mm + 0.8 mm·z², 2 % holes, 0.5 % flying pixels."""
     w, h = size
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
-    n, t = camera_from_board[:3, 2], camera_from_board[:3, 3]
+    n, t = board_to_camera[:3, 2], board_to_camera[:3, 3]
     s = (n @ t) / (rays @ n)
     X = rays * s[..., None]
-    B = (X - t) @ camera_from_board[:3, :3]                 # board coordinates
+    B = (X - t) @ board_to_camera[:3, :3]                 # board coordinates
     margin = 0.05
     on = (s > 0) & (B[..., 0] > -margin) & (B[..., 0] < BOARD_SIZE_M[0] + margin) \
         & (B[..., 1] > -margin) & (B[..., 1] < BOARD_SIZE_M[1] + margin)
@@ -371,7 +371,7 @@ def test_depth_bias_with_the_rigs_own_board_poses(rig_low_noise):
         rc = res.camera(name)
         K_est = optimal_intrinsics(rc.K, rc.dist, 1920, 1080)
         K_est[:2] *= 0.5
-        frames = [f for f in obs[name] if f in res.world_from_board][:20]
+        frames = [f for f in obs[name] if f in res.board_to_world][:20]
         depth = {f: _registered_depth(c, c.world_to_color @ poses[f], rng, K_true) for f in frames}
         est = depth_bias_from_rig(res, name, depth, K_est, BOARD_POINTS)
         assert abs(est.scale - c.depth_model.scale) < 1e-3 and abs(est.offset_mm - c.depth_model.offset_mm) < 1.0, \
@@ -423,10 +423,10 @@ def test_analytic_jacobian_matches_finite_differences():
     np.testing.assert_allclose(analytic, numeric, rtol=1e-4, atol=1e-5 * np.abs(numeric).max())
 
 
-def _render(texture: np.ndarray, margin_px: int, m_per_px: float, K: np.ndarray, camera_from_board: np.ndarray,
+def _render(texture: np.ndarray, margin_px: int, m_per_px: float, K: np.ndarray, board_to_camera: np.ndarray,
             size: tuple[int, int]) -> np.ndarray:
     """A pinhole image of a flat board texture (texture pixel i is at board x = (i − margin + ½)·m_per_px)."""
-    T = camera_from_board
+    T = board_to_camera
     to_board = np.array([[m_per_px, 0, (0.5 - margin_px) * m_per_px], [0, m_per_px, (0.5 - margin_px) * m_per_px],
                          [0, 0, 1.0]])
     H = K @ np.c_[T[:3, 0], T[:3, 1], T[:3, 3]] @ to_board

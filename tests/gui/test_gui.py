@@ -273,10 +273,10 @@ def _observations(n_instants: int, seed: int):
     cams = make_rig(0)
     rng = np.random.default_rng(seed)
     obs = {c.info.name: {} for c in cams}
-    for f, world_from_board in enumerate(board_poses(cams, board.extent_m, n_instants, rng)):
+    for f, board_to_world in enumerate(board_poses(cams, board.extent_m, n_instants, rng)):
         for c in cams:
             intr = c.truth.color
-            cam_from_board = c.world_to_color @ world_from_board
+            cam_from_board = c.world_to_color @ board_to_world
             if cam_from_board[:3, 2] @ cam_from_board[:3, 3] / np.linalg.norm(cam_from_board[:3, 3]) < 0.2:
                 continue                  # the camera sees the board's back
             X = transform_points(cam_from_board, board.object_points())
