@@ -17,7 +17,6 @@ import numpy as np
 
 from geometry.raycast import MeshRenderer
 
-from .render import shade
 from .world import SimWorld
 
 __all__ = ["world_of", "render_truth", "truth_references", "write_eval_views", "main"]
@@ -43,18 +42,7 @@ def render_truth(world: SimWorld, n: int, K: np.ndarray, world_to_camera: np.nda
     u, v = np.meshgrid(np.arange(width_px, dtype=np.float32), np.arange(height_px, dtype=np.float32))
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1).reshape(-1, 3)
     rays = rays.astype(np.float32)
-    T = np.asarray(world_to_camera, np.float64)
-    hits = renderer.cast_camera(T, rays)
-    R = T[:3, :3].astype(np.float32)
-    ray_len = np.sqrt(np.einsum("ij,ij->i", rays, rays))
-    dirs = (rays @ R) / ray_len[:, None]
-    cos = np.abs(np.einsum("ij,ij->i", dirs, hits.normal_world))
-    z = np.where(hits.hit, hits.depth_z, np.float32(0))
-    footprint = z * ray_len / float(K[0, 0]) / np.sqrt(np.maximum(cos, 0.05))
-    albedo = renderer.albedo(hits, footprint)
-    centre = (-T[:3, :3].T @ T[:3, 3]).astype(np.float32)
-    points = centre + dirs * (z * ray_len)[:, None]
-    linear = shade(np.power(albedo, 2.2), points, hits.normal_world, world.scene.lights_world)
+    linear, hits = world.radiance(renderer, np.asarray(world_to_camera, np.float64), rays, float(K[0, 0]))
     linear[~hits.hit] = 0
     srgb = np.power(np.clip(linear, 0, 1), 1 / 2.2) * 255.0
     rgb = np.clip(np.round(srgb), 0, 255).astype(np.uint8).reshape(height_px, width_px, 3)

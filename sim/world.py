@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from geometry.raycast import MeshRenderer
+from geometry.raycast import Hits, MeshRenderer
 
 from .kinect import SimCamera, camera_rays, color_sensor, depth_sensor, ir_sensor, make_rig
 from .render import shade
@@ -87,6 +87,33 @@ class SimWorld:
                 out[cam.info.name] = self._render_camera(renderer, cam, rng, ir=ir)
         return out
 
+    def radiance(self, renderer: MeshRenderer, world_to_camera: np.ndarray, rays: np.ndarray, fx_px, *,
+                 valid: np.ndarray | None = None, lap=None) -> tuple[np.ndarray, Hits]:
+        """Linear RGB radiance (N, 3) along camera-frame ``rays`` (N, 3) from ``world_to_camera``,
+        and the hits: mip-filtered albedo over each pixel's footprint (``fx_px``: the lens's
+        focal length), shaded by the room's lights. ``valid``: the rays inside the lens's field
+        (the others hit nothing); ``lap(stage_name)`` as in :meth:`_render_camera`."""
+        lap = lap or (lambda name: None)
+        hits = renderer.cast_camera(world_to_camera, rays)
+        lap("colour: cast rays")
+        if valid is not None:
+            hits.triangle[~valid] = -1
+            hits.depth_z[~valid] = np.inf
+        R = world_to_camera[:3, :3].astype(np.float32)
+        ray_len = np.sqrt(np.einsum("ij,ij->i", rays, rays))
+        dirs_world = (rays @ R) / ray_len[:, None]
+        cos = np.abs(np.einsum("ij,ij->i", dirs_world, hits.normal_world))
+        z = np.where(hits.hit, hits.depth_z, np.float32(0))
+        footprint = z * ray_len / fx_px / np.sqrt(np.maximum(cos, 0.05))
+        lap("colour: directions, footprint")
+        albedo = renderer.albedo(hits, footprint)
+        lap("colour: texture lookup (mip, trilinear)")
+        centre = (-world_to_camera[:3, :3].T @ world_to_camera[:3, 3]).astype(np.float32)
+        points = centre + dirs_world * (z * ray_len)[:, None]
+        linear = shade(np.power(albedo, 2.2), points, hits.normal_world, self.scene.lights_world)
+        lap("colour: shading")
+        return linear, hits
+
     def _render_camera(self, renderer: MeshRenderer, cam: SimCamera, rng, lap=None, *,
                        ir: bool = True) -> RenderedCamera:
         """One camera's images; ``lap(stage_name)``, if given, is called after each stage
@@ -95,23 +122,7 @@ class SimWorld:
         fc = cam.truth              # the lenses the light really goes through
         # colour
         rays, valid = self.rays(cam, "color")
-        hits = renderer.cast_camera(cam.world_to_color, rays)
-        lap("colour: cast rays")
-        hits.triangle[~valid] = -1
-        hits.depth_z[~valid] = np.inf
-        R = cam.world_to_color[:3, :3].astype(np.float32)
-        ray_len = np.sqrt(np.einsum("ij,ij->i", rays, rays))
-        dirs_world = (rays @ R) / ray_len[:, None]
-        cos = np.abs(np.einsum("ij,ij->i", dirs_world, hits.normal_world))
-        z = np.where(hits.hit, hits.depth_z, np.float32(0))
-        footprint = z * ray_len / fc.color.K[0, 0] / np.sqrt(np.maximum(cos, 0.05))
-        lap("colour: directions, footprint")
-        albedo = renderer.albedo(hits, footprint)
-        lap("colour: texture lookup (mip, trilinear)")
-        centre = (-cam.world_to_color[:3, :3].T @ cam.world_to_color[:3, 3]).astype(np.float32)
-        points = centre + dirs_world * (z * ray_len)[:, None]
-        linear = shade(np.power(albedo, 2.2), points, hits.normal_world, self.scene.lights_world)
-        lap("colour: shading")
+        linear, hits = self.radiance(renderer, cam.world_to_color, rays, fc.color.K[0, 0], valid=valid, lap=lap)
         h, w = fc.color.height_px, fc.color.width_px
         jpeg = color_sensor(linear.reshape(h, w, 3), rng)
         lap("colour: sensor noise + JPEG")
