@@ -334,10 +334,6 @@ def _guided_corners(board, ir: np.ndarray, found: tuple, K: np.ndarray, dist: np
 # the model
 # --------------------------------------------------------------------------------------------
 
-def _pose_params(T: np.ndarray) -> np.ndarray:
-    return np.r_[Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]]
-
-
 def _pose(p: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = Rotation.from_rotvec(p[:3]).as_matrix()

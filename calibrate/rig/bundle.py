@@ -215,9 +215,6 @@ class _Bundle:
         J[self.rows, self.cols] = self.jac_values(x)
         return J
 
-    def sparsity(self) -> csr_matrix:
-        return csr_matrix((np.ones(len(self.rows)), (self.rows, self.cols)), shape=(self.n_residuals, self.n_params))
-
 
 def _param_blocks(bundle: _Bundle) -> list[np.ndarray]:
     blocks = [row for row in bundle.cam_idx if row[0] >= 0]
