@@ -209,10 +209,13 @@ def disk_status(root: Path, info: RigInfo | None) -> tuple[int, float]:
 
 class JournalTail:
     """Follows a session's ``frames.jsonl`` as the recorder appends to it, reading only what
-    is new on each :meth:`poll` (a partial last line waits for the next poll)."""
+    is new on each :meth:`poll` (a partial last line waits for the next poll). The panel's
+    timer and the recording thread both poll it, so a poll holds ``_lock``: two unguarded
+    polls read the same new lines and count them twice."""
 
     def __init__(self, path: Path):
         self.path = Path(path)
+        self._lock = threading.Lock()
         self._offset = 0
         self._rest = b""
         self.framesets = 0
@@ -223,6 +226,10 @@ class JournalTail:
         self.last_problem = ""
 
     def poll(self) -> None:
+        with self._lock:
+            self._poll()
+
+    def _poll(self) -> None:
         try:
             with open(self.path, "rb") as f:
                 f.seek(self._offset)

@@ -210,6 +210,37 @@ def test_recording_from_the_gui_is_a_complete_finalized_session(window, sim_capt
     assert window.recording is rec and "exists already" in panel.message_label.text()
 
 
+def test_the_journal_tail_counts_each_line_once_when_two_threads_poll(tmp_path):
+    # the panel's timer and the recording thread poll the same tail; the finalize bar's total
+    # is its camera-frame count, so a line read by both must still count once
+    from gui.workers import JournalTail
+    path = tmp_path / "frames.jsonl"
+    lines = [json.dumps({"index": i, "status": "complete",
+                         "cameras": {f"cam{c}": {} for c in range(4)}}) for i in range(1, 3001)]
+    tail = JournalTail(path)
+    start = threading.Barrier(4)
+
+    def poll_often():
+        start.wait()
+        for _ in range(200):
+            tail.poll()
+
+    with open(path, "w") as f:
+        threads = [threading.Thread(target=poll_often) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for i, line in enumerate(lines):
+            f.write(line + "\n")
+            if i % 50 == 0:
+                f.flush()
+        f.flush()
+        for t in threads:
+            t.join()
+    tail.poll()
+    assert tail.framesets == 3000 and tail.complete == 3000
+    assert tail.camera_frames == 4 * 3000
+
+
 def test_stop_button_ends_the_recording_early_and_cleanly(window):
     panel = window.record_panel
     panel.name_edit.setText("take_stopped")
