@@ -55,7 +55,7 @@ def _sizes(spec: str) -> list[tuple[float, float]]:
 
 def run_bumps(args, root: Path) -> dict:
     rows = []
-    cfg = CheckConfig(window=args.window)
+    cfg = CheckConfig(window=args.window, use_color=not args.depth_only)
     for k, (deg, mm) in enumerate(_sizes(args.sizes)):
         specs = [f"{c}:{deg:g}deg:{mm:g}mm@{args.at}" for c in CAMERAS]
         t0 = time.perf_counter()
@@ -85,7 +85,7 @@ def run_bumps(args, root: Path) -> dict:
 def run_still(args, root: Path) -> dict:
     lo, hi = (int(x) for x in args.seeds.split("-"))
     rows = []
-    cfg = CheckConfig(window=args.window)
+    cfg = CheckConfig(window=args.window, use_color=not args.depth_only)
     for seed in range(lo, hi + 1):
         session, cal = _session(root, f"still{seed}", seed=seed, frames=args.frames)
         res, _ = check_session(session, calibration=cal, config=cfg)
@@ -111,7 +111,7 @@ def run_plot(args, root: Path) -> dict:
     deg, mm = _sizes(args.size)[0]
     session, cal = _session(root, "plot", seed=args.seed, frames=args.frames,
                             bumps=[f"cam1:{deg:g}deg:{mm:g}mm@{args.at}"])
-    res, _ = check_session(session, calibration=cal, config=CheckConfig(window=args.window))
+    res, _ = check_session(session, calibration=cal, config=CheckConfig(window=args.window, use_color=not args.depth_only))
     cfg = CheckConfig()
     charts = []
     for key, thr, what in (("rotation_deg", cfg.rotation_deg, "turn against the background (deg)"),
@@ -144,6 +144,7 @@ def main() -> None:
         q.add_argument("--window", type=int, default=3)
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--json", default=None)
+        q.add_argument("--depth-only", action="store_true", help="register by depth alone (no colour term)")
     args = p.parse_args()
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:

@@ -33,8 +33,9 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, replace
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -42,7 +43,7 @@ from .calibration import FORMAT, Calibration, CameraCalibration
 from .camera import invert_pose
 
 __all__ = ["CheckConfig", "DepthImage", "Moved", "CameraHealth", "CheckResult", "Background", "HealthMonitor",
-           "self_register", "run_check", "check_session", "change_vector", "apply_change", "repaired_calibration",
+           "self_register", "color_register", "Grid", "run_check", "check_session", "change_vector", "apply_change", "repaired_calibration",
            "calibration_of_scene"]
 
 
@@ -58,7 +59,10 @@ class CheckConfig:
     view (mm, or that share of the step), for the step to count as a knock
     (:meth:`HealthMonitor._settle`);
     ``min_samples``: fewest background
-    samples a camera's registration may rest on."""
+    samples a camera's registration may rest on; ``use_color``: refine each registration with
+    the colour images too, where there are some (:func:`color_register`), ``color_blur_px``
+    the blur of each of its stages (sample-grid pixels) and ``color_iterations`` its steps
+    per stage."""
     window: int = 5
     step: int = 1
     grid_px: int = 4
@@ -73,13 +77,18 @@ class CheckConfig:
     settle_mm: float = 3.0
     settle_share: float = 0.6
     min_samples: int = 500
+    use_color: bool = True
+    color_blur_px: tuple[float, ...] = (2.0, 1.0)
+    color_iterations: int = 10
 
 
 @dataclass
 class DepthImage:
-    """A depth image registered to an undistorted camera ``K`` (uint16 mm, 0 = none)."""
+    """A depth image registered to an undistorted camera ``K`` (uint16 mm, 0 = none), with
+    that camera's colour image (BGR, the same size) when there is one."""
     depth_mm: np.ndarray
     K: np.ndarray
+    color: np.ndarray | None = None
 
 
 @dataclass
@@ -162,15 +171,29 @@ def _size(change: np.ndarray) -> tuple[float, float]:
 
 # ---- samples and backgrounds ----------------------------------------------------------------
 
-def _grid(img: DepthImage, cfg: CheckConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The depth on the sample grid (z metres, NaN = none) and the grid's intrinsics."""
+class Grid(NamedTuple):
+    """One camera-frame on the sample grid: depth ``z`` (metres, NaN = none), the grid's
+    intrinsics ``K``, and the grey level of the colour image at the same samples (None
+    without colour)."""
+    z: np.ndarray
+    K: np.ndarray
+    gray: np.ndarray | None = None
+
+
+def _grid(img: DepthImage, cfg: CheckConfig) -> Grid:
     h, w = img.depth_mm.shape
     s = max(1, round(cfg.grid_px * w / 1920))
     z = img.depth_mm[::s, ::s].astype(np.float64) * 1e-3
     z[(z <= 0) | (z > cfg.max_range_m)] = np.nan
     K = np.asarray(img.K, np.float64).copy()
     K[:2] /= s
-    return z, K
+    gray = None
+    if img.color is not None:
+        g = cv2.cvtColor(img.color, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        if s > 1:                # thinned like the depth, so blurred first against aliasing
+            g = cv2.GaussianBlur(g, (0, 0), 0.5 * s)
+        gray = np.ascontiguousarray(g[::s, ::s])
+    return Grid(z, K, gray)
 
 
 def _points(z: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -200,13 +223,16 @@ def _grid_normals(P: np.ndarray, k: int = 1) -> np.ndarray:
 @dataclass
 class Background:
     """A camera's static background: the per-pixel median depth of framesets taken at one
-    pose, as points and normals on the sample grid."""
+    pose, as points and normals on the sample grid, and their median grey level where every
+    frameset had colour."""
     points: np.ndarray
     normals: np.ndarray
     K: np.ndarray
+    gray: np.ndarray | None = None
 
     @classmethod
-    def of(cls, grids: Sequence[np.ndarray], K: np.ndarray) -> "Background":
+    def of(cls, grids: Sequence[np.ndarray], K: np.ndarray,
+           grays: Sequence[np.ndarray | None] = ()) -> "Background":
         stack = np.stack(grids)
         seen = np.isfinite(stack).sum(0)
         with np.errstate(all="ignore"), warnings.catch_warnings():
@@ -215,7 +241,14 @@ class Background:
         # a pixel someone stood in front of for most of the window is no background
         z[seen * 2 <= len(grids)] = np.nan
         P = _points(z, K)
-        return cls(P, _grid_normals(P), K)
+        gray = None
+        if grays and all(g is not None for g in grays):
+            gray = np.median(np.stack(grays), axis=0).astype(np.float32)
+        return cls(P, _grid_normals(P), K, gray)
+
+    @classmethod
+    def of_grids(cls, grids: Sequence[Grid]) -> "Background":
+        return cls.of([g.z for g in grids], grids[0].K, [g.gray for g in grids])
 
 
 @dataclass
@@ -301,6 +334,84 @@ def self_register(samples: Sequence[np.ndarray], bg: Background, cfg: CheckConfi
     return SelfRegistration(change, np.sqrt(np.diag(cov)) * units, per_frame, point_shift_mm(change, P0[::7]))
 
 
+def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``img`` at continuous pixels (u, v), each at least one pixel inside the border."""
+    u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    a, b = u - u0, v - v0
+    return ((1 - a) * (1 - b) * img[v0, u0] + a * (1 - b) * img[v0, u0 + 1]
+            + (1 - a) * b * img[v0 + 1, u0] + a * b * img[v0 + 1, u0 + 1])
+
+
+def _tukey(r: np.ndarray, scale: float) -> np.ndarray:
+    return (1 - np.minimum((r / (4.685 * scale)) ** 2, 1)) ** 2 / scale ** 2
+
+
+def color_register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
+                   start: np.ndarray) -> SelfRegistration:
+    """Refine the pose change ``start`` of camera-frames ``grids`` (all taken at one pose)
+    against ``bg`` with their colour and depth together: point-to-plane as in
+    :func:`self_register` plus the grey-level difference of each sample against the
+    background's at its reprojection, each term weighted by its own robust scale (Tukey).
+
+    The depth alone leaves a camera's pan and its sideways shift nearly free where the
+    scene is walls seen head-on: sliding along a wall changes no point-to-plane distance,
+    and the noisy normals then pull the estimate towards no change (docs/accuracy.md,
+    "Calibration health"). The texture slides visibly, which pins them. A sample is
+    compared by colour only where its depth agrees with the background's (5 cm), so
+    someone passing in front is left out. Coarse to fine over ``cfg.color_blur_px``."""
+    K = bg.K
+    H_img, W_img = bg.points.shape[:2]
+    z_bg = np.nan_to_num(bg.points[..., 2], nan=-1.0).astype(np.float32)
+    G = invert_pose(_matrix(start))
+    P0 = np.concatenate([_flat(g) for g in grids])
+    H = np.zeros((6, 6))
+    n_used = 0
+    for blur in cfg.color_blur_px:
+        I_bg = cv2.GaussianBlur(bg.gray, (0, 0), blur)
+        gx = cv2.Sobel(I_bg, cv2.CV_32F, 1, 0, ksize=3) / 8
+        gy = cv2.Sobel(I_bg, cv2.CV_32F, 0, 1, ksize=3) / 8
+        I0 = np.concatenate([cv2.GaussianBlur(g.gray, (0, 0), blur)[np.isfinite(g.z)] for g in grids])
+        for _ in range(cfg.color_iterations):
+            p = P0 @ G[:3, :3].T + G[:3, 3]
+            with np.errstate(all="ignore"):
+                u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+                v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+            idx = np.flatnonzero((p[:, 2] > 0) & (u >= 0) & (u < W_img - 1) & (v >= 0) & (v < H_img - 1))
+            p, u, v = p[idx], u[idx], v[idx]
+            ui, vi = np.round(u).astype(int), np.round(v).astype(int)
+            q, n = bg.points[vi, ui], bg.normals[vi, ui]
+            r_g = np.einsum("ij,ij->i", p - q, n)
+            geo = np.isfinite(r_g) & (np.abs(r_g) < cfg.fine_distance_m)
+            r_i = _bilinear(I_bg, u, v) - I0[idx]
+            photo = np.abs(_bilinear(z_bg, u, v) - p[:, 2]) < 0.05
+            if geo.sum() < 6 or photo.sum() < 6:
+                return SelfRegistration(np.full(6, np.nan), np.full(6, np.inf), 0)
+            pg, ng, r1 = p[geo], n[geo], r_g[geo]
+            J1 = np.hstack([np.cross(pg, ng), ng])
+            w1 = _tukey(r1, 1.4826 * float(np.median(np.abs(r1))))
+            pp, r2 = p[photo], r_i[photo]
+            x, y, zz = pp.T
+            du = _bilinear(gx, u[photo], v[photo]) * K[0, 0] / zz
+            dv = _bilinear(gy, u[photo], v[photo]) * K[1, 1] / zz
+            grad = np.stack([du, dv, -(du * x + dv * y) / zz], axis=1)      # ∂(grey)/∂(point)
+            J2 = np.hstack([np.cross(pp, grad), grad])
+            w2 = _tukey(r2, max(1.4826 * float(np.median(np.abs(r2))), 1e-3))
+            H = (J1 * w1[:, None]).T @ J1 + (J2 * w2[:, None]).T @ J2
+            g = (J1 * w1[:, None]).T @ r1 + (J2 * w2[:, None]).T @ r2
+            if np.linalg.cond(H) > 1e12:
+                return SelfRegistration(np.full(6, np.nan), np.full(6, np.inf), 0)
+            step = -np.linalg.solve(H, g)
+            G = _exp(step) @ G
+            n_used = len(r1)
+            if np.linalg.norm(step[:3]) < 2e-7 and np.linalg.norm(step[3:]) < 2e-6:
+                break
+    units = np.r_[np.full(3, np.rad2deg(1.0)), np.full(3, 1e3)]
+    change = change_vector(invert_pose(G))
+    # each term is already divided by its variance, so H⁻¹ is the covariance
+    return SelfRegistration(change, np.sqrt(np.diag(np.linalg.inv(H))) * units, n_used // max(len(grids), 1),
+                            point_shift_mm(change, P0[::7]))
+
+
 # ---- cross-camera agreement -----------------------------------------------------------------
 
 def agreement_mm(grids: dict[str, tuple[np.ndarray, np.ndarray]], poses: dict[str, np.ndarray],
@@ -309,8 +420,8 @@ def agreement_mm(grids: dict[str, tuple[np.ndarray, np.ndarray]], poses: dict[st
     camera's within ``reach_m``, in the calibration's world."""
     from scipy.spatial import cKDTree
     world, normals = {}, {}
-    for c, (z, K) in grids.items():
-        P = _points(z, K)
+    for c, g in grids.items():
+        P = _points(g.z, g.K)
         N = _grid_normals(P)
         ok = np.isfinite(P[..., 2]) & np.isfinite(N[..., 0])
         Ti = invert_pose(poses[c])
@@ -402,7 +513,7 @@ class HealthMonitor:
                 if confirmed is not None:
                     found.append(confirmed)
                 continue
-            reg = self_register([_flat(g) for _, g in grids], self._bg[cam], cfg)
+            reg = self._register(grids, self._bg[cam])
             rot, trans = _size(reg.change)
             sig_r, sig_t = _size(reg.sigma)
             h.windows.append({"first": frames[0], "last": frames[-1], "rotation_deg": round(rot, 4),
@@ -419,11 +530,21 @@ class HealthMonitor:
             self._grids.pop(n, None)
         return found
 
+    def _register(self, grids, bg: Background, start: np.ndarray | None = None) -> SelfRegistration:
+        """``grids`` ((frame, Grid) pairs, one pose) onto ``bg``: by depth, then refined with
+        the colour where the background and every frame have it."""
+        reg = self_register([_flat(g) for _, g in grids], bg, self.cfg, start=start)
+        if (self.cfg.use_color and bg.gray is not None and all(g.gray is not None for _, g in grids)
+                and np.all(np.isfinite(reg.change))):
+            refined = color_register([g for _, g in grids], bg, self.cfg, reg.change)
+            if np.all(np.isfinite(refined.change)):
+                return refined
+        return reg
+
     def _learn_background(self, cam: str, grids, agree: float) -> None:
         cfg = self.cfg
         h = self.health[cam]
-        K = grids[0][1][1]
-        bg = Background.of([g[0] for _, g in grids], K)
+        bg = Background.of_grids([g for _, g in grids])
         reg = self_register([_flat(g) for _, g in grids], bg, cfg)
         sig_r, sig_t = _size(reg.sigma)
         n_bg = int(np.isfinite(bg.normals[..., 0]).sum())
@@ -455,13 +576,13 @@ class HealthMonitor:
         first = grids[0][0]
         for n, g in cand:
             # the step is where the frameset stops fitting the old pose better than the new one
-            c_old = _fit(_flat(g), bg, np.eye(4), cfg)
-            c_new = _fit(_flat(g), bg, after, cfg)
+            c_old = _fit(g, bg, np.eye(4), cfg)
+            c_new = _fit(g, bg, after, cfg)
             if c_new < c_old:
                 first = n
                 break
         post = [(n, g) for n, g in cand if n >= first]
-        reg2 = self_register([_flat(g) for _, g in post], bg, cfg)
+        reg2 = self._register(post, bg)
         change = reg2.change if np.all(np.isfinite(reg2.change)) else reg.change
         old_pose = self.poses[cam]
         rot, trans = _size(change)
@@ -479,13 +600,12 @@ class HealthMonitor:
         cfg = self.cfg
         m, post, first_change = self._pending.pop(cam)
         bg = self._bg[cam]
-        pts = [_flat(g) for _, g in grids]
         # from no change and from the step: a big knock can trap the first in a wrong
         # minimum, a drifting scene can hold the second near the step; the better fit wins
-        alone = min((self_register(pts, bg, cfg), self_register(pts, bg, cfg, start=first_change)),
-                    key=lambda r: sum(_fit(p, bg, _matrix(r.change), cfg) for p in pts)
+        alone = min((self._register(grids, bg), self._register(grids, bg, start=first_change)),
+                    key=lambda r: sum(_fit(g, bg, _matrix(r.change), cfg) for _, g in grids)
                     if np.all(np.isfinite(r.change)) else np.inf)
-        reg = self_register([_flat(g) for _, g in post + grids], bg, cfg, start=first_change)
+        reg = self._register(post + grids, bg, start=first_change)
         rot, trans = _size(reg.change)
         sig_r, sig_t = _size(reg.sigma)
         diff = alone.change - first_change
@@ -511,7 +631,7 @@ class HealthMonitor:
         self.poses[cam] = m.world_to_camera
         self.moved.append(m)
         self.health[cam].status = "moved"
-        self._bg[cam] = Background.of([g[0] for _, g in grids], grids[0][1][1])
+        self._bg[cam] = Background.of_grids([g for _, g in grids])
         self._recent[cam] = grids
         return m
 
@@ -520,26 +640,35 @@ def _round(x, nd: int = 3):
     return None if x is None or not np.isfinite(x) else round(float(x), nd)
 
 
-def _flat(grid: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    z, K = grid
-    P = _points(z, K).reshape(-1, 3)
+def _flat(grid: Grid) -> np.ndarray:
+    P = _points(grid.z, grid.K).reshape(-1, 3)
     return P[np.isfinite(P[:, 2])]
 
 
-def _fit(points: np.ndarray, bg: Background, D: np.ndarray, cfg: CheckConfig) -> float:
-    """Mean truncated point-to-plane cost of camera-frame ``points`` taken at pose change ``D``
-    against ``bg`` (lower: the pose fits better)."""
+def _fit(grid: Grid, bg: Background, D: np.ndarray, cfg: CheckConfig) -> float:
+    """How badly camera-frame ``grid``, taken at pose change ``D``, fits ``bg`` (lower: the
+    pose fits better): with colour, the median grey-level difference of the samples whose
+    depth agrees with the background's (the finer measure: a 5 mm shift moves the image
+    by a fraction of a pixel); without, the mean truncated point-to-plane cost."""
     G = invert_pose(D)
+    points = _flat(grid)
     p = points @ G[:3, :3].T + G[:3, 3]
     K = bg.K
     H, W = bg.points.shape[:2]
     with np.errstate(all="ignore"):
-        u = np.round(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2])
-        v = np.round(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2])
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    q = bg.points[v[inside].astype(int), u[inside].astype(int)]
-    n = bg.normals[v[inside].astype(int), u[inside].astype(int)]
-    r = np.einsum("ij,ij->i", p[inside] - q, n)
+        u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+        v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+    inside = (p[:, 2] > 0) & (u >= 0) & (u < W - 1) & (v >= 0) & (v < H - 1)
+    p, u, v = p[inside], u[inside], v[inside]
+    if cfg.use_color and grid.gray is not None and bg.gray is not None:
+        blur = cfg.color_blur_px[-1]
+        z_bg = np.nan_to_num(bg.points[..., 2], nan=-1.0).astype(np.float32)
+        gray = cv2.GaussianBlur(grid.gray, (0, 0), blur)[np.isfinite(grid.z)][inside]
+        r = _bilinear(cv2.GaussianBlur(bg.gray, (0, 0), blur), u, v) - gray
+        r = r[np.abs(_bilinear(z_bg, u, v) - p[:, 2]) < 0.05]
+        return float(np.median(np.abs(r))) if len(r) else float("inf")
+    ui, vi = np.round(u).astype(int), np.round(v).astype(int)
+    r = np.einsum("ij,ij->i", p - bg.points[vi, ui], bg.normals[vi, ui])
     r = r[np.isfinite(r)]
     return float(np.mean(np.minimum((r / cfg.tukey_m) ** 2, 1))) if len(r) else float("inf")
 
@@ -573,7 +702,7 @@ def check_session(path, *, calibration=None, camera_pose=None, scene=None, frame
 
     def images_at(n):
         views, _ = sc.views(n)
-        return {v.camera: DepthImage(v.depth_mm, v.K) for v in views}
+        return {v.camera: DepthImage(v.depth_mm, v.K, v.color) for v in views}
     return run_check(images_at, todo, dict(sc.world_to_camera), config), sc
 
 

@@ -5,15 +5,18 @@ The recorder only *offers* framesets (:meth:`LiveCheck.offer` never blocks): whi
 thread is busy, offered framesets are skipped, so the check takes whatever CPU is left and
 never slows the capture. It sees raw frames (MJPEG colour, depth in the depth camera's
 geometry) and registers their depth into a small undistorted camera through the unit's
-calibration, as finalize would at full size.
+calibration, as finalize would at full size, and resamples the colour image into the same
+camera.
 """
 from __future__ import annotations
 
 import queue
 import threading
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from .check import CheckConfig, DepthImage, HealthMonitor, Moved
@@ -36,8 +39,28 @@ def warning_text(m: Moved, at_s: float) -> str:
     return f"{m.camera} moved at {mins:02d}:{secs:02d}, about {m.rotation_deg:.1f}° / {m.translation_mm:.0f} mm"
 
 
-def registered_small(depth_mm: np.ndarray, factory, width_px: int = 480) -> DepthImage:
-    """Raw depth registered into an undistorted copy of the colour camera ``width_px`` wide."""
+@lru_cache(maxsize=8)
+def _small_maps(K_key: tuple, dist_key: tuple, K_small_key: tuple, size: tuple[int, int]):
+    return cv2.initUndistortRectifyMap(np.array(K_key).reshape(3, 3), np.array(dist_key), None,
+                                       np.array(K_small_key).reshape(3, 3), size, cv2.CV_32FC1)
+
+
+def _small_color(color, c, K: np.ndarray, size: tuple[int, int]) -> np.ndarray | None:
+    """The frame's colour (MJPEG bytes or BGR(A)) resampled into the undistorted camera ``K``
+    of ``size``; None when it does not decode."""
+    img = cv2.imdecode(np.frombuffer(color, np.uint8), cv2.IMREAD_COLOR) if isinstance(color, (bytes, bytearray)) \
+        else (np.asarray(color)[:, :, :3] if color is not None else None)
+    if img is None or img.shape[:2] != (c.height_px, c.width_px):
+        return None
+    # blurred to the small camera's pixel pitch first, so that the resampling does not alias
+    img = cv2.GaussianBlur(img, (0, 0), 0.5 * c.width_px / size[0])
+    m1, m2 = _small_maps(tuple(c.K.ravel()), tuple(np.asarray(c.dist).ravel()), tuple(K.ravel()), size)
+    return cv2.remap(img, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def registered_small(depth_mm: np.ndarray, factory, width_px: int = 480, color=None) -> DepthImage:
+    """Raw depth registered into an undistorted copy of the colour camera ``width_px`` wide,
+    with the frame's colour (``color``, as the device gave it) resampled into it."""
     from capture.register import register_depth
     from .camera import optimal_intrinsics
     c = factory.color
@@ -45,7 +68,7 @@ def registered_small(depth_mm: np.ndarray, factory, width_px: int = 480) -> Dept
     K = optimal_intrinsics(c.K, c.dist, c.width_px, c.height_px).copy()
     K[:2] *= s
     size = (width_px, int(round(c.height_px * s)))
-    return DepthImage(register_depth(depth_mm, factory, K, size), K)
+    return DepthImage(register_depth(depth_mm, factory, K, size), K, _small_color(color, c, K, size))
 
 
 class LiveCheck:
@@ -104,7 +127,7 @@ class LiveCheck:
                 self._q.task_done()
                 return
             try:
-                images = {c: registered_small(f.depth, self.info.camera(c).factory)
+                images = {c: registered_small(f.depth, self.info.camera(c).factory, color=f.color)
                           for c, f in fs.frames.items() if c in self.monitor.poses}
                 for m in self.monitor.add(fs.index, images):
                     at_s = (m.frameset - self._first) / self.info.fps

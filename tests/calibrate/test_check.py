@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from calibrate.camera import invert_pose, rotation_angle_deg
 from calibrate.check import (Background, CheckConfig, DepthImage, HealthMonitor, change_vector, self_register,
@@ -31,6 +34,14 @@ def _pose_error(est, true) -> tuple[float, float]:
     est, true = np.asarray(est), np.asarray(true)
     return (rotation_angle_deg(est[:3, :3] @ true[:3, :3].T),
             float(np.linalg.norm(_centre(est) - _centre(true)) * 1e3))
+
+
+def _change_matrix(change) -> np.ndarray:
+    """The 4×4 of a check's 6-vector pose change (rotation vector deg, translation mm)."""
+    E = np.eye(4)
+    E[:3, :3] = Rotation.from_rotvec(np.deg2rad(change[:3])).as_matrix()
+    E[:3, 3] = np.asarray(change[3:]) * 1e-3
+    return E
 
 
 def _start_pose(session, cam):
@@ -116,9 +127,8 @@ def test_check_finds_the_knocked_camera_where_and_how_far(bumped, bumped_check):
     m = doc["moved"][0]
     assert set(m) == {"camera", "frameset", "rotation_deg", "translation_mm"}
     assert (m["camera"], m["frameset"]) == (truth["camera"], truth["frameset"])
-    assert m["rotation_deg"] == pytest.approx(truth["rotation_deg"], abs=0.05)
-    # the camera-centre shift is the weak part (docs/accuracy.md, "Calibration health")
-    assert m["translation_mm"] == pytest.approx(truth["translation_mm"], abs=8.0)
+    assert m["rotation_deg"] == pytest.approx(truth["rotation_deg"], abs=0.02)
+    assert m["translation_mm"] == pytest.approx(truth["translation_mm"], abs=2.0)
     assert {c: h["status"] for c, h in doc["cameras"].items()} == {"cam0": "ok", "cam1": "moved", "cam2": "ok",
                                                                    "cam3": "ok"}
     assert all(len(h["windows"]) == FRAMES // WINDOW - 1 for h in doc["cameras"].values())
@@ -133,9 +143,7 @@ def test_repair_is_the_moved_pose_and_process_takes_it_from_that_frame(bumped, b
     assert (entry["camera"], entry["frameset"]) == ("cam1", 7)
     rot, centre_mm = _pose_error(entry["world_to_camera"], truth["world_to_color_after"])
     before, _ = _pose_error(_start_pose(session, "cam1"), truth["world_to_color_after"])
-    # the repair undoes most of the turn; what is left, and the centre's error, are far above
-    # the issue's 0.05° / 2 mm (docs/accuracy.md, "Calibration health", says how far)
-    assert rot < 0.5 * before and centre_mm < 15.0, (rot, before, centre_mm)
+    assert rot < 0.05 and centre_mm < 2.0, (rot, before, centre_mm)      # the issue's target
     assert poses_valid_at(repaired, 6) == {}
     assert np.allclose(poses_valid_at(repaired, 7)["cam1"], entry["world_to_camera"])
     assert np.allclose(poses_valid_at(repaired, FRAMES)["cam1"], entry["world_to_camera"])
@@ -200,11 +208,7 @@ def test_self_registration_recovers_a_known_knock():
     before = _grid(DepthImage(_render_planes(T, _ROOM), _K), cfg)
     after = _grid(DepthImage(_render_planes(D @ T, _ROOM), _K), cfg)
     reg = self_register([_flat(after)], Background.of([before[0]], before[1]), cfg)
-    E = np.eye(4)
-    E[:3, :3] = __import__("scipy.spatial.transform", fromlist=["Rotation"]).Rotation.from_rotvec(
-        np.deg2rad(reg.change[:3])).as_matrix()
-    E[:3, 3] = reg.change[3:] * 1e-3
-    rot, centre_mm = _pose_error(E @ T, D @ T)
+    rot, centre_mm = _pose_error(_change_matrix(reg.change) @ T, D @ T)
     assert rot < 0.01 and centre_mm < 0.5, (rot, centre_mm, change_vector(D), reg.change)
 
 
@@ -223,6 +227,72 @@ def test_monitor_locates_the_step_and_refuses_a_bare_floor():
     assert rot < 0.01 and centre_mm < 0.5
     assert mon.health["floor"].status == "cannot judge"
     assert "structure" in mon.health["floor"].reason or "static depth" in mon.health["floor"].reason
+
+
+# ---- the colour term, on the real Azure Kinect capture --------------------------------------
+
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "azure_kinect"
+
+
+def _moved_view(color: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, D: np.ndarray):
+    """The RGB-D frame a camera with intrinsics ``K`` sees after the pose change ``D``
+    (camera coordinates after = D · before) of a static scene seen as ``color``/``depth_mm``:
+    the depth splatted forward (nearest surface wins, one-pixel cracks closed), each new
+    pixel's colour sampled where its point was before."""
+    h, w = depth_mm.shape
+    v, u = np.mgrid[:h, :w]
+    z = depth_mm.astype(np.float64) * 1e-3
+    X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)[z > 0]
+    Y = X @ D[:3, :3].T + D[:3, 3]
+    uu = np.round(K[0, 0] * Y[:, 0] / Y[:, 2] + K[0, 2]).astype(int)
+    vv = np.round(K[1, 1] * Y[:, 1] / Y[:, 2] + K[1, 2]).astype(int)
+    inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+    zb = np.full(h * w, np.inf)
+    np.minimum.at(zb, vv[inside] * w + uu[inside], Y[inside, 2])
+    zb = zb.reshape(h, w)
+    near = cv2.dilate(np.where(np.isfinite(zb), -zb, -np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
+    zb = np.where(np.isfinite(zb), zb, -near.astype(np.float64))
+    zb[~np.isfinite(zb)] = 0
+    Di = invert_pose(D)
+    Xs = np.stack([(u - K[0, 2]) / K[0, 0] * zb, (v - K[1, 2]) / K[1, 1] * zb, zb], -1) @ Di[:3, :3].T + Di[:3, 3]
+    with np.errstate(all="ignore"):
+        mu = (K[0, 0] * Xs[..., 0] / Xs[..., 2] + K[0, 2]).astype(np.float32)
+        mv = (K[1, 1] * Xs[..., 1] / Xs[..., 2] + K[1, 2]).astype(np.float32)
+    col = cv2.remap(color, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return col, np.round(np.minimum(zb, 65.535) * 1e3).astype(np.uint16)
+
+
+def _kinect_noise(depth_mm: np.ndarray, rng) -> np.ndarray:
+    """Fresh depth noise of the Azure Kinect's size (σ = 1 mm + 0.8 mm/m² · z²) on each call."""
+    z = depth_mm.astype(np.float64)
+    noisy = z + rng.normal(0.0, 1.0, z.shape) * (1.0 + 0.8 * (z * 1e-3) ** 2)
+    return np.where(depth_mm > 0, np.round(noisy), 0).clip(0, 65535).astype(np.uint16)
+
+
+@pytest.mark.skipif(not (REAL / "depth_0000.png").is_file(), reason="../shared/data/real/azure_kinect is absent")
+def test_colour_and_depth_recover_a_knock_of_the_real_kinect_capture():
+    """A real room (a textured wall, a mug, a table) as the real camera saw it, knocked by a
+    known pose change: the registration with colour finds the change within the issue's
+    0.05° / 2 mm, each frame carrying its own depth noise."""
+    from calibrate.check import color_register
+    from capture.mkv import kinect_calibration
+    from capture.register import register_depth, undistort_color
+    from calibrate.camera import optimal_intrinsics
+    f = kinect_calibration(json.loads((REAL / "calibration.json").read_text()), "720P", "NFOV_UNBINNED")
+    K = optimal_intrinsics(f.color.K, f.color.dist, *f.color.size)
+    depth = register_depth(cv2.imread(str(REAL / "depth_0000.png"), cv2.IMREAD_UNCHANGED), f, K, f.color.size)
+    color = undistort_color(cv2.imread(str(REAL / "color_0000.jpg")), f.color, K)
+    cfg = CheckConfig()
+    rng = np.random.default_rng(0)
+    bg = Background.of_grids([_grid(DepthImage(_kinect_noise(depth, rng), K, color), cfg) for _ in range(3)])
+    for seed in (1, 3):
+        D = bump_delta(Bump("c", 0.3, 6.0, 1), seed=seed, index=0)
+        color_after, depth_after = _moved_view(color, depth, K, D)
+        grids = [_grid(DepthImage(_kinect_noise(depth_after, rng), K, color_after), cfg) for _ in range(3)]
+        by_depth = self_register([_flat(g) for g in grids], bg, cfg)
+        reg = color_register(grids, bg, cfg, by_depth.change)
+        rot, centre_mm = _pose_error(_change_matrix(reg.change), D)
+        assert rot < 0.05 and centre_mm < 2.0, (seed, rot, centre_mm, change_vector(D), reg.change)
 
 
 # ---- the replay fault and the live check ----------------------------------------------------
