@@ -335,9 +335,12 @@ def self_register(samples: Sequence[np.ndarray], bg: Background, cfg: CheckConfi
 
 
 def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``img`` at continuous pixels (u, v), each at least one pixel inside the border."""
+    """``img`` (H, W) or (H, W, C) at continuous pixels (u, v), each at least one pixel inside
+    the border."""
     u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
     a, b = u - u0, v - v0
+    if img.ndim == 3:
+        a, b = a[:, None], b[:, None]
     return ((1 - a) * (1 - b) * img[v0, u0] + a * (1 - b) * img[v0, u0 + 1]
             + (1 - a) * b * img[v0 + 1, u0] + a * b * img[v0 + 1, u0 + 1])
 
@@ -368,8 +371,9 @@ def color_register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
     n_used = 0
     for blur in cfg.color_blur_px:
         I_bg = cv2.GaussianBlur(bg.gray, (0, 0), blur)
-        gx = cv2.Sobel(I_bg, cv2.CV_32F, 1, 0, ksize=3) / 8
-        gy = cv2.Sobel(I_bg, cv2.CV_32F, 0, 1, ksize=3) / 8
+        # grey level, depth and the grey level's gradient, sampled together
+        maps = np.dstack([I_bg, z_bg, cv2.Sobel(I_bg, cv2.CV_32F, 1, 0, ksize=3) / 8,
+                          cv2.Sobel(I_bg, cv2.CV_32F, 0, 1, ksize=3) / 8])
         I0 = np.concatenate([cv2.GaussianBlur(g.gray, (0, 0), blur)[np.isfinite(g.z)] for g in grids])
         for _ in range(cfg.color_iterations):
             p = P0 @ G[:3, :3].T + G[:3, 3]
@@ -382,8 +386,9 @@ def color_register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
             q, n = bg.points[vi, ui], bg.normals[vi, ui]
             r_g = np.einsum("ij,ij->i", p - q, n)
             geo = np.isfinite(r_g) & (np.abs(r_g) < cfg.fine_distance_m)
-            r_i = _bilinear(I_bg, u, v) - I0[idx]
-            photo = np.abs(_bilinear(z_bg, u, v) - p[:, 2]) < 0.05
+            at = _bilinear(maps, u, v)
+            r_i = at[:, 0] - I0[idx]
+            photo = np.abs(at[:, 1] - p[:, 2]) < 0.05
             if geo.sum() < 6 or photo.sum() < 6:
                 return SelfRegistration(np.full(6, np.nan), np.full(6, np.inf), 0)
             pg, ng, r1 = p[geo], n[geo], r_g[geo]
@@ -391,8 +396,7 @@ def color_register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
             w1 = _tukey(r1, 1.4826 * float(np.median(np.abs(r1))))
             pp, r2 = p[photo], r_i[photo]
             x, y, zz = pp.T
-            du = _bilinear(gx, u[photo], v[photo]) * K[0, 0] / zz
-            dv = _bilinear(gy, u[photo], v[photo]) * K[1, 1] / zz
+            du, dv = at[photo, 2] * K[0, 0] / zz, at[photo, 3] * K[1, 1] / zz
             grad = np.stack([du, dv, -(du * x + dv * y) / zz], axis=1)      # ∂(grey)/∂(point)
             J2 = np.hstack([np.cross(pp, grad), grad])
             w2 = _tukey(r2, max(1.4826 * float(np.median(np.abs(r2))), 1e-3))
