@@ -4,7 +4,9 @@ Two measurements per camera and window of framesets:
 
 - **Did it move?** The camera's depth is registered (point-to-plane, Gauss–Newton, Tukey
   weights, projective association) onto its own *static background*: the per-pixel median
-  depth of the window the calibration is trusted for, where people passing through are gone.
+  depth (and grey level) of the window the calibration is trusted for, where people passing
+  through are gone; then refined with the colour image too (:func:`color_register`), which
+  pins the pan and sideways shift that walls seen head-on leave to noisy normals.
   A camera that has not moved needs no correction; a knocked one needs exactly its knock, in
   its own frame (``world_to_camera_after = D @ world_to_camera_before``). Registering a
   camera onto itself is free of every calibration error (lens, depth→colour, depth bias),
@@ -62,7 +64,8 @@ class CheckConfig:
     samples a camera's registration may rest on; ``use_color``: refine each registration with
     the colour images too, where there are some (:func:`color_register`), ``color_blur_px``
     the blur of each of its stages (sample-grid pixels) and ``color_iterations`` its steps
-    per stage."""
+    per stage; ``tag_family``: the AprilTags whose reprojection each window reports
+    (:mod:`calibrate.tag_check`; None: none)."""
     window: int = 5
     step: int = 1
     grid_px: int = 4
@@ -80,6 +83,7 @@ class CheckConfig:
     use_color: bool = True
     color_blur_px: tuple[float, ...] = (2.0, 1.0)
     color_iterations: int = 10
+    tag_family: str | None = "tag36h11"
 
 
 @dataclass
@@ -466,6 +470,9 @@ class HealthMonitor:
         self._pending: dict[str, tuple] = {}     # moved cameras waiting for a window to settle on
         self._window: list[int] = []
         self._grids: dict[int, dict] = {}
+        self._tags: dict[int, dict] = {}         # a window's first frameset: camera → (corners, anchors, K)
+        self._anchors: dict[str, dict] = {}      # the tags of each camera's background, in 3-D
+        self._detector = None
         self.windows_checked = 0
         self.seconds = 0.0
 
@@ -475,6 +482,8 @@ class HealthMonitor:
         t0 = time.perf_counter()
         grids = {c: _grid(img, self.cfg) for c, img in images.items() if c in self.poses}
         self._grids[frame] = grids
+        if not self._window and self.cfg.tag_family:
+            self._tags[frame] = self._tags_of(images)
         self._window.append(frame)
         found = []
         if len(self._window) >= self.cfg.window:
@@ -523,7 +532,8 @@ class HealthMonitor:
             h.windows.append({"first": frames[0], "last": frames[-1], "rotation_deg": round(rot, 4),
                               "translation_mm": round(trans, 3), "shift_mm": _round(reg.shift_mm),
                               "sigma_rotation_deg": round(sig_r, 4), "sigma_translation_mm": round(sig_t, 3),
-                              "samples": reg.samples, "agreement_mm": _round(agree.get(cam))})
+                              "samples": reg.samples, "agreement_mm": _round(agree.get(cam)),
+                              **self._tag_figures(cam, frames[0], reg.change)})
             thr_r, thr_s = self._thr[cam]
             moved = np.isfinite(rot) and (rot > max(thr_r, cfg.noise_factor * sig_r) or reg.shift_mm > thr_s)
             if moved:
@@ -532,7 +542,41 @@ class HealthMonitor:
                 self._recent[cam] = grids
         for n in frames:
             self._grids.pop(n, None)
+            self._tags.pop(n, None)
         return found
+
+    def _tags_of(self, images: dict[str, DepthImage]) -> dict[str, tuple[dict, dict, np.ndarray]]:
+        """Each camera's tags in one frameset: the detected corners, and those lifted to 3-D by
+        its depth (the anchors, should this window become the camera's background)."""
+        from .tag_check import anchor_tags, detect_corners, make_detector
+        if self._detector is None:
+            self._detector = make_detector(self.cfg.tag_family)
+        out = {}
+        for c, img in images.items():
+            if c in self.poses and img.color is not None:
+                K = np.asarray(img.K, np.float64)
+                corners = detect_corners(img.color, self._detector)
+                out[c] = (corners, anchor_tags(corners, img.depth_mm, K), K)
+        return out
+
+    def _tag_figures(self, cam: str, frame: int, change: np.ndarray) -> dict:
+        """The window's tag reprojection against the camera's background: as the calibration
+        stands (``tag_px``) and after the estimated ``change`` (``tag_px_estimated``)."""
+        from .tag_check import reprojection_px
+        anchors, seen = self._anchors.get(cam), self._tags.get(frame, {}).get(cam)
+        if not anchors or seen is None:
+            return {}
+        corners, _, K = seen
+        px, n = reprojection_px(anchors, corners, K)
+        if not n:
+            return {}
+        est = reprojection_px(anchors, corners, K, _matrix(change))[0] if np.all(np.isfinite(change)) else np.nan
+        return {"tags": n, "tag_px": _round(px), "tag_px_estimated": _round(est)}
+
+    def _anchor(self, cam: str, frame: int) -> None:
+        seen = self._tags.get(frame, {}).get(cam)
+        if seen is not None:
+            self._anchors[cam] = seen[1]
 
     def _register(self, grids, bg: Background, start: np.ndarray | None = None) -> SelfRegistration:
         """``grids`` ((frame, Grid) pairs, one pose) onto ``bg``: by depth, then refined with
@@ -564,6 +608,7 @@ class HealthMonitor:
                                                   f"{sig_r:.3f}° / {sig_t:.2f} mm")
             return
         self._bg[cam] = bg
+        self._anchor(cam, grids[0][0])
         self._thr[cam] = thr
         h.threshold_rotation_deg, h.threshold_shift_mm = thr
         if np.isfinite(agree) and not np.isfinite(h.agreement_floor_mm):
@@ -624,7 +669,8 @@ class HealthMonitor:
             "sigma_translation_mm": round(sig_t, 3), "samples": reg.samples, "agreement_mm": None,
             "note": (f"against the background before the move at frameset {m.frameset}; re-learnt after it" if steady
                      else f"a step at frameset {m.frameset} did not hold ({drift_deg:.3f}° / {drift_mm:.1f} mm "
-                          f"further in this window): the scene moved, not the camera")})
+                          f"further in this window): the scene moved, not the camera"),
+            **self._tag_figures(cam, grids[0][0], reg.change)})
         if not steady:
             self._recent[cam] = grids
             return None
@@ -636,6 +682,7 @@ class HealthMonitor:
         self.moved.append(m)
         self.health[cam].status = "moved"
         self._bg[cam] = Background.of_grids([g for _, g in grids])
+        self._anchor(cam, grids[0][0])
         self._recent[cam] = grids
         return m
 
@@ -732,9 +779,19 @@ def format_result(result: CheckResult) -> str:
                      f"shift of its view; agreement with the others {h.agreement_floor_mm:.1f} mm"
                      + (f"; largest window step {worst['rotation_deg']:.3f}° / {worst['translation_mm']:.2f} mm, "
                         f"view shifted {worst['shift_mm']} mm (framesets {worst['first']}–{worst['last']})"
-                        if worst else ""))
+                        if worst else "")
+                     + _tag_line(h))
     lines.append(f"{len(result.frames)} framesets in {result.seconds:.1f} s ({result.seconds_per_window:.2f} s per window)")
     return "\n".join(lines)
+
+
+def _tag_line(h: CameraHealth) -> str:
+    tagged = [w for w in h.windows if w.get("tags")]
+    if not tagged:
+        return ""
+    w = max(tagged, key=lambda w: w["tag_px"])
+    return (f"; tags up to {w['tag_px']} px from where its background saw them "
+            f"({w['tag_px_estimated']} px after the estimated change; framesets {w['first']}–{w['last']})")
 
 
 def calibration_of_scene(sc) -> Calibration:

@@ -48,10 +48,10 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--max-focal-pct", type=float, default=None)
     c.add_argument("--json", action="store_true")
     k = sub.add_parser("check", help="from the footage alone: did a camera move during the take?",
-                       description="Per camera and window of framesets, registers each camera's depth onto its "
-                                   "own static background (learnt in the first window; the other cameras' agreement "
-                                   "is reported beside it) and reports which camera moved, at which frameset, by "
-                                   "about how much. Calibration as station-process run takes it.")
+                       description="Per camera and window of framesets, registers each camera's depth and colour "
+                                   "onto its own static background (learnt in the first window; the other cameras' "
+                                   "agreement is reported beside it) and reports which camera moved, at which "
+                                   "frameset, by about how much. Calibration as station-process run takes it.")
     k.add_argument("session")
     k.add_argument("--calibration", default=None, help="calibration.json with the poses to check")
     k.add_argument("--camera-pose", default=None, metavar="DIR", help="a camera_pose folder")
@@ -59,6 +59,9 @@ def _parser() -> argparse.ArgumentParser:
     k.add_argument("--frames", default=None, help="e.g. 1-100 (default: all)")
     k.add_argument("--window", type=int, default=5, help="framesets per window (default 5)")
     k.add_argument("--step", type=int, default=1, help="check every STEP-th frameset (default 1)")
+    k.add_argument("--depth-only", action="store_true",
+                   help="register by depth alone: about half the time per window, but a turn undone by a "
+                        "sideways shift goes unseen (docs/accuracy.md, \"Calibration health\")")
     k.add_argument("--repair", default=None, metavar="OUT",
                    help="write a calibration (OUT.json, or OUT/calibration.json) with each moved camera's "
                         "re-estimated pose valid from the frameset it moved at")
@@ -140,7 +143,7 @@ def check_command(args) -> int:
     from .check import CheckConfig, calibration_of_scene, check_session, format_result, repaired_calibration
     if args.window < 2 or args.step < 1:
         raise ValueError(f"--window must be ≥ 2 and --step ≥ 1 (got {args.window}, {args.step})")
-    cfg = CheckConfig(window=args.window, step=args.step)
+    cfg = CheckConfig(window=args.window, step=args.step, use_color=not args.depth_only)
     result, sc = check_session(args.session, calibration=args.calibration, camera_pose=args.camera_pose,
                                scene=args.scene, frames=args.frames, config=cfg)
     if args.repair:

@@ -45,6 +45,8 @@ EXCEPTIONS = {
                                    "the simulator's rig, the command choosing the backend",
     ("capture.cli", "calibrate.live"): "`station-capture record --check-calibration` runs calibrate's live "
                                        "check on the framesets as they are recorded",
+    ("calibrate.tag_check", "align.tags"): "the check's tag reprojection detects tags with align's detector "
+                                           "(its options and its safe teardown), not a second copy of it",
     ("calibrate.check", "process.scene"): "`station-calibrate check` reads a session's depth, lenses and poses "
                                           "as `station-process run` does (open_scene)",
 }
