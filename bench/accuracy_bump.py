@@ -8,6 +8,9 @@ their true start calibration (the morning's, perfect) and judges the result agai
     python bench/accuracy_bump.py still --seeds 0-9 --frames 9 --json out.json
     python bench/accuracy_bump.py plot --size 0.2:5 --frames 15 --at 8 --png docs/img/check_health.png
 
+``--depth-only`` checks without the colour term (the knob ``CheckConfig.use_color``);
+``--scale`` sets the sessions' resolution (quarter by default; the tags need more).
+
 ``bumps``: one session per size, every camera knocked by that size at frameset ``--at``
 (each camera's check is its own, so four knocks at once are four trials); per camera the
 detection delay (framesets from the knock to the end of the window that revealed it), the
@@ -59,7 +62,8 @@ def run_bumps(args, root: Path) -> dict:
     for k, (deg, mm) in enumerate(_sizes(args.sizes)):
         specs = [f"{c}:{deg:g}deg:{mm:g}mm@{args.at}" for c in CAMERAS]
         t0 = time.perf_counter()
-        session, cal = _session(root, f"bump{k}", seed=args.seed + k, frames=args.frames, bumps=specs)
+        session, cal = _session(root, f"bump{k}", seed=args.seed + k, frames=args.frames, bumps=specs,
+                                scale=args.scale)
         t_sim = time.perf_counter() - t0
         res, _ = check_session(session, calibration=cal, config=cfg)
         truth = {b["camera"]: b for b in json.loads((session / "ground_truth" / "bumps.json").read_text())["bumps"]}
@@ -76,6 +80,10 @@ def run_bumps(args, root: Path) -> dict:
                 row.update({"found_at": m.frameset, "delay_framesets": m.detected_at - args.at,
                             "est_deg": round(m.rotation_deg, 3), "est_mm": round(m.translation_mm, 2),
                             "repair_err_deg": round(rot, 3), "repair_err_mm": round(centre, 2)})
+                # the tags in the window that confirmed it: as the old pose has them, and after the repair
+                w = next((w for w in res.cameras[cam].windows if w["last"] == m.detected_at), {})
+                if w.get("tags"):
+                    row.update({"tags": w["tags"], "tag_px": w["tag_px"], "tag_px_repaired": w["tag_px_estimated"]})
             rot0, centre0 = _pose_error(start[cam], truth[cam]["world_to_color_after"])
             row.update({"unrepaired_err_deg": round(rot0, 3), "unrepaired_err_mm": round(centre0, 2)})
             rows.append(row)
@@ -87,7 +95,7 @@ def run_still(args, root: Path) -> dict:
     rows = []
     cfg = CheckConfig(window=args.window, use_color=not args.depth_only)
     for seed in range(lo, hi + 1):
-        session, cal = _session(root, f"still{seed}", seed=seed, frames=args.frames)
+        session, cal = _session(root, f"still{seed}", seed=seed, frames=args.frames, scale=args.scale)
         res, _ = check_session(session, calibration=cal, config=cfg)
         worst = max((w for h in res.cameras.values() for w in h.windows), key=lambda w: w["rotation_deg"],
                     default={})
@@ -145,6 +153,7 @@ def main() -> None:
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--json", default=None)
         q.add_argument("--depth-only", action="store_true", help="register by depth alone (no colour term)")
+        q.add_argument("--scale", type=float, default=0.25, help="the sessions' resolution (default quarter)")
     args = p.parse_args()
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:

@@ -422,7 +422,7 @@ def color_register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
 
 # ---- cross-camera agreement -----------------------------------------------------------------
 
-def agreement_mm(grids: dict[str, tuple[np.ndarray, np.ndarray]], poses: dict[str, np.ndarray],
+def agreement_mm(grids: dict[str, Grid], poses: dict[str, np.ndarray],
                  reach_m: float = 0.05) -> dict[str, float]:
     """Per camera, the median point-to-plane distance (mm) of its samples to the nearest other
     camera's within ``reach_m``, in the calibration's world."""
