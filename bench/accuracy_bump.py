@@ -83,7 +83,8 @@ def run_bumps(args, root: Path) -> dict:
                 # the tags in the window that confirmed it: as the old pose has them, and after the repair
                 w = next((w for w in res.cameras[cam].windows if w["last"] == m.detected_at), {})
                 if w.get("tags"):
-                    row.update({"tags": w["tags"], "tag_px": w["tag_px"], "tag_px_repaired": w["tag_px_estimated"]})
+                    row.update({"tags": w["tags"], "tag_px": w["tag_px"], "tags_3d": w.get("tags_3d", 0),
+                                "tag_px_repaired": w.get("tag_px_estimated")})
             rot0, centre0 = _pose_error(start[cam], truth[cam]["world_to_color_after"])
             row.update({"unrepaired_err_deg": round(rot0, 3), "unrepaired_err_mm": round(centre0, 2)})
             rows.append(row)

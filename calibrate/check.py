@@ -471,7 +471,7 @@ class HealthMonitor:
         self._window: list[int] = []
         self._grids: dict[int, dict] = {}
         self._tags: dict[int, dict] = {}         # a window's first frameset: camera → (corners, anchors, K)
-        self._anchors: dict[str, dict] = {}      # the tags of each camera's background, in 3-D
+        self._anchors: dict[str, tuple] = {}     # each camera's background tags: (corners, anchors)
         self._detector = None
         self.windows_checked = 0
         self.seconds = 0.0
@@ -560,23 +560,28 @@ class HealthMonitor:
         return out
 
     def _tag_figures(self, cam: str, frame: int, change: np.ndarray) -> dict:
-        """The window's tag reprojection against the camera's background: as the calibration
-        stands (``tag_px``) and after the estimated ``change`` (``tag_px_estimated``)."""
-        from .tag_check import reprojection_px
-        anchors, seen = self._anchors.get(cam), self._tags.get(frame, {}).get(cam)
-        if not anchors or seen is None:
+        """The window's tags against the camera's background: how far their corners are from
+        where the background saw them (``tag_px``: the calibration as it stands; every tag seen
+        in both), and from the background's tags lifted to 3-D and moved by the estimated
+        ``change`` (``tag_px_estimated``; the tags within the depth camera's reach)."""
+        from .tag_check import corner_shift_px, reprojection_px
+        ref, seen = self._anchors.get(cam), self._tags.get(frame, {}).get(cam)
+        if ref is None or seen is None:
             return {}
-        corners, _, K = seen
-        px, n = reprojection_px(anchors, corners, K)
+        px, n = corner_shift_px(ref[0], seen[0])
         if not n:
             return {}
-        est = reprojection_px(anchors, corners, K, _matrix(change))[0] if np.all(np.isfinite(change)) else np.nan
-        return {"tags": n, "tag_px": _round(px), "tag_px_estimated": _round(est)}
+        out = {"tags": n, "tag_px": _round(px)}
+        if ref[1] and np.all(np.isfinite(change)):
+            est, n3 = reprojection_px(ref[1], seen[0], seen[2], _matrix(change))
+            if n3:
+                out.update({"tags_3d": n3, "tag_px_estimated": _round(est)})
+        return out
 
     def _anchor(self, cam: str, frame: int) -> None:
         seen = self._tags.get(frame, {}).get(cam)
         if seen is not None:
-            self._anchors[cam] = seen[1]
+            self._anchors[cam] = seen[:2]
 
     def _register(self, grids, bg: Background, start: np.ndarray | None = None) -> SelfRegistration:
         """``grids`` ((frame, Grid) pairs, one pose) onto ``bg``: by depth, then refined with
@@ -790,8 +795,10 @@ def _tag_line(h: CameraHealth) -> str:
     if not tagged:
         return ""
     w = max(tagged, key=lambda w: w["tag_px"])
+    after = (f"; {w['tag_px_estimated']} px after the estimated change" if w.get("tag_px_estimated") is not None
+             else "")
     return (f"; tags up to {w['tag_px']} px from where its background saw them "
-            f"({w['tag_px_estimated']} px after the estimated change; framesets {w['first']}–{w['last']})")
+            f"(framesets {w['first']}–{w['last']}{after})")
 
 
 def calibration_of_scene(sc) -> Calibration:

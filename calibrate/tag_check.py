@@ -12,7 +12,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["make_detector", "detect_corners", "anchor_tags", "reprojection_px"]
+__all__ = ["make_detector", "detect_corners", "anchor_tags", "corner_shift_px", "reprojection_px"]
 
 
 def make_detector(family: str):
@@ -64,6 +64,16 @@ def anchor_tags(corners: dict[int, np.ndarray], depth_mm: np.ndarray, K: np.ndar
         if np.all(np.isfinite(s)) and np.all(s > 0):
             out[tag_id] = rays * s[:, None]
     return out
+
+
+def corner_shift_px(before: dict[int, np.ndarray], after: dict[int, np.ndarray]) -> tuple[float, int]:
+    """Median distance (px) each tag corner seen in both moved, and how many tags that is:
+    needs no depth, so it covers the tags beyond the depth camera's reach too."""
+    ids = sorted(set(before) & set(after))
+    if not ids:
+        return float("nan"), 0
+    d = np.linalg.norm(np.concatenate([after[i] - before[i] for i in ids]), axis=1)
+    return float(np.median(d)), len(ids)
 
 
 def reprojection_px(anchors: dict[int, np.ndarray], corners: dict[int, np.ndarray], K: np.ndarray,

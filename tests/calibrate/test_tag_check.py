@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from calibrate.camera import invert_pose
 from calibrate.tag_check import anchor_tags, detect_corners, make_detector, reprojection_px
@@ -75,3 +76,11 @@ def test_a_knock_moves_the_tags_by_what_the_knock_predicts():
     assert n == 1 and still_px < 0.05
     assert moved_px > 2.0                        # 0.4° is 3.5 px at f = 500 px
     assert after_px < 0.25, (moved_px, after_px)
+
+
+def test_the_corner_shift_needs_no_depth():
+    from calibrate.tag_check import corner_shift_px
+    before = {3: np.array([[10.0, 10], [20, 10], [20, 20], [10, 20]]), 4: np.zeros((4, 2))}
+    after = {3: before[3] + [3.0, 4.0], 5: np.ones((4, 2))}
+    assert corner_shift_px(before, after) == (5.0, 1)
+    assert corner_shift_px(before, {}) == (pytest.approx(np.nan, nan_ok=True), 0)
