@@ -8,6 +8,11 @@ their true start calibration (the morning's, perfect) and judges the result agai
     python bench/accuracy_bump.py still --seeds 0-9 --frames 9 --json out.json
     python bench/accuracy_bump.py plot --size 0.2:5 --frames 15 --at 8 --png docs/img/check_health.png
 
+    python bench/accuracy_bump.py real --seeds 0-3
+
+``real``: the real Azure Kinect capture (``../shared/data/real/azure_kinect``) re-seen after a
+0.3° / 6 mm knock in each seed's direction (:func:`sim.bump.reseen_rgbd`, fresh depth noise
+on every frame), registered with and without the colour term against the truth.
 ``--depth-only`` checks without the colour term (the knob ``CheckConfig.use_color``);
 ``--scale`` sets the sessions' resolution (quarter by default; the tags need more).
 
@@ -134,6 +139,47 @@ def run_plot(args, root: Path) -> dict:
             "windows": {c: h.windows for c, h in res.cameras.items()}}
 
 
+def run_real(args, root: Path) -> dict:
+    import cv2
+
+    from calibrate.camera import optimal_intrinsics
+    from calibrate.check import Background, DepthImage, _flat, _grid, color_register, self_register
+    from capture.mkv import kinect_calibration
+    from capture.register import register_depth, undistort_color
+    from sim.bump import Bump, bump_delta, remeasured_depth, reseen_rgbd
+    real = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "azure_kinect"
+    f = kinect_calibration(json.loads((real / "calibration.json").read_text()), "720P", "NFOV_UNBINNED")
+    K = optimal_intrinsics(f.color.K, f.color.dist, *f.color.size)
+    depth = register_depth(cv2.imread(str(real / "depth_0000.png"), cv2.IMREAD_UNCHANGED), f, K, f.color.size)
+    color = undistort_color(cv2.imread(str(real / "color_0000.jpg")), f.color, K)
+    cfg = CheckConfig()
+    rng = np.random.default_rng(0)
+    bg = Background.of_grids([_grid(DepthImage(remeasured_depth(depth, rng), K, color), cfg) for _ in range(3)])
+    lo, hi = (int(x) for x in args.seeds.split("-"))
+    rows = []
+    for seed in range(lo, hi + 1):
+        D = bump_delta(Bump("c", 0.3, 6.0, 1), seed=seed, index=0)
+        col, dep = reseen_rgbd(color, depth, K, D)
+        grids = [_grid(DepthImage(remeasured_depth(dep, rng), K, col), cfg) for _ in range(3)]
+        t0 = time.perf_counter()
+        by_depth = self_register([_flat(g) for g in grids], bg, cfg)
+        t1 = time.perf_counter()
+        both = color_register(grids, bg, cfg, by_depth.change)
+        t2 = time.perf_counter()
+        row = {"seed": seed}
+        for name, reg in (("depth", by_depth), ("colour", both)):
+            rot, centre = _pose_error(_change_matrix(reg.change), D)
+            row.update({f"{name}_err_deg": round(rot, 4), f"{name}_err_mm": round(centre, 3)})
+        row.update({"depth_s": round(t1 - t0, 2), "colour_s": round(t2 - t1, 2)})
+        rows.append(row)
+    return {"rows": rows, "knock": "0.3° / 6 mm", "frames": 3}
+
+
+def _change_matrix(change) -> np.ndarray:
+    from calibrate.check import apply_change
+    return apply_change(np.eye(4), change)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -149,7 +195,9 @@ def main() -> None:
     g.add_argument("--frames", type=int, default=15)
     g.add_argument("--at", type=int, default=8)
     g.add_argument("--png", default="docs/img/check_health.png")
-    for q in (b, s, g):
+    r = sub.add_parser("real")
+    r.add_argument("--seeds", default="0-3")
+    for q in (b, s, g, r):
         q.add_argument("--window", type=int, default=3)
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--json", default=None)
@@ -158,7 +206,7 @@ def main() -> None:
     args = p.parse_args()
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        doc = {"bumps": run_bumps, "still": run_still, "plot": run_plot}[args.what](args, Path(tmp))
+        doc = {"bumps": run_bumps, "still": run_still, "plot": run_plot, "real": run_real}[args.what](args, Path(tmp))
     doc.update({"machine": _common.machine(), "elapsed_s": round(time.perf_counter() - t0, 1)})
     if "rows" in doc:
         print(_common.md_table(doc["rows"], list(doc["rows"][0])))

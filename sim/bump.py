@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["Bump", "parse_bump", "bump_delta", "bumped_pose", "bump_truth"]
+__all__ = ["Bump", "parse_bump", "bump_delta", "bumped_pose", "bump_truth", "reseen_rgbd", "remeasured_depth"]
 
 _SPEC = re.compile(r"(?P<cam>[^:@]+):(?P<deg>[-+0-9.eE]+)deg:(?P<mm>[-+0-9.eE]+)mm@(?P<at>\d+)")
 
@@ -134,3 +134,47 @@ def colour_maps(lens, D: np.ndarray, distance_m: float) -> tuple[np.ndarray, np.
     X_before = (X_after - D[:3, 3]) @ D[:3, :3]          # D⁻¹ applied to points
     uv = project(X_before, lens.K, lens.dist).reshape(lens.height_px, lens.width_px, 2).astype(np.float32)
     return uv[..., 0], uv[..., 1]
+
+
+# ---- a real RGB-D frame, knocked ----------------------------------------------------------------
+
+def reseen_rgbd(color: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The RGB-D frame that a camera (pinhole ``K``, no distortion; the depth registered to
+    the colour) sees of a static scene, seen as ``color``/``depth_mm``, after the pose change
+    ``D`` (camera coordinates after = D · before): the depth splatted forward (the nearer
+    surface wins, one-pixel cracks closed), each new pixel's colour sampled back where its
+    point was before. What the frame did not show stays without depth."""
+    import cv2
+    h, w = depth_mm.shape
+    v, u = np.mgrid[:h, :w]
+    z = depth_mm.astype(np.float64) * 1e-3
+    X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)[z > 0]
+    Y = X @ D[:3, :3].T + D[:3, 3]
+    uu = np.round(K[0, 0] * Y[:, 0] / Y[:, 2] + K[0, 2]).astype(int)
+    vv = np.round(K[1, 1] * Y[:, 1] / Y[:, 2] + K[1, 2]).astype(int)
+    inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+    zb = np.full(h * w, np.inf)
+    np.minimum.at(zb, vv[inside] * w + uu[inside], Y[inside, 2])
+    zb = zb.reshape(h, w)
+    near = cv2.dilate(np.where(np.isfinite(zb), -zb, -np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
+    zb = np.where(np.isfinite(zb), zb, -near.astype(np.float64))
+    zb[~np.isfinite(zb)] = 0
+    Di = np.linalg.inv(D)
+    Xs = np.stack([(u - K[0, 2]) / K[0, 0] * zb, (v - K[1, 2]) / K[1, 1] * zb, zb], -1) @ Di[:3, :3].T + Di[:3, 3]
+    with np.errstate(all="ignore"):
+        mu = (K[0, 0] * Xs[..., 0] / Xs[..., 2] + K[0, 2]).astype(np.float32)
+        mv = (K[1, 1] * Xs[..., 1] / Xs[..., 2] + K[1, 2]).astype(np.float32)
+    col = cv2.remap(color, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return col, np.round(np.minimum(zb, 65.535) * 1e3).astype(np.uint16)
+
+
+def remeasured_depth(depth_mm: np.ndarray, rng: np.random.Generator, model=None) -> np.ndarray:
+    """The same surfaces measured again: fresh depth noise of the simulator's unit
+    (:class:`sim.kinect.DepthModel`, σ = 1 mm + 0.8 mm/m² · z² by default) on each call."""
+    from .kinect import DepthModel
+    m = model or DepthModel()
+    z = depth_mm.astype(np.float64)
+    sigma = m.noise_base_mm + m.noise_per_m2_mm * (z * 1e-3) ** 2
+    noisy = z + rng.normal(0.0, 1.0, z.shape) * sigma
+    return np.where(depth_mm > 0, np.round(noisy), 0).clip(0, 65535).astype(np.uint16)
+

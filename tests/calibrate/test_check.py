@@ -13,12 +13,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from calibrate.camera import invert_pose, rotation_angle_deg
-from calibrate.check import (Background, CheckConfig, DepthImage, HealthMonitor, change_vector, self_register,
-                             _flat, _grid)
-from sim.bump import Bump, bump_delta, bumped_pose, parse_bump, warp_depth
+from calibrate.check import (Background, CheckConfig, DepthImage, HealthMonitor, apply_change, change_vector,
+                             self_register, _flat, _grid)
+from sim.bump import Bump, bump_delta, bumped_pose, parse_bump, remeasured_depth, reseen_rgbd, warp_depth
 
 BUMP = "cam1:0.4deg:8mm@7"
 FRAMES = 12
@@ -34,14 +33,6 @@ def _pose_error(est, true) -> tuple[float, float]:
     est, true = np.asarray(est), np.asarray(true)
     return (rotation_angle_deg(est[:3, :3] @ true[:3, :3].T),
             float(np.linalg.norm(_centre(est) - _centre(true)) * 1e3))
-
-
-def _change_matrix(change) -> np.ndarray:
-    """The 4×4 of a check's 6-vector pose change (rotation vector deg, translation mm)."""
-    E = np.eye(4)
-    E[:3, :3] = Rotation.from_rotvec(np.deg2rad(change[:3])).as_matrix()
-    E[:3, 3] = np.asarray(change[3:]) * 1e-3
-    return E
 
 
 def _start_pose(session, cam):
@@ -208,7 +199,7 @@ def test_self_registration_recovers_a_known_knock():
     before = _grid(DepthImage(_render_planes(T, _ROOM), _K), cfg)
     after = _grid(DepthImage(_render_planes(D @ T, _ROOM), _K), cfg)
     reg = self_register([_flat(after)], Background.of([before[0]], before[1]), cfg)
-    rot, centre_mm = _pose_error(_change_matrix(reg.change) @ T, D @ T)
+    rot, centre_mm = _pose_error(apply_change(np.eye(4), reg.change) @ T, D @ T)
     assert rot < 0.01 and centre_mm < 0.5, (rot, centre_mm, change_vector(D), reg.change)
 
 
@@ -234,41 +225,6 @@ def test_monitor_locates_the_step_and_refuses_a_bare_floor():
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "azure_kinect"
 
 
-def _moved_view(color: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, D: np.ndarray):
-    """The RGB-D frame a camera with intrinsics ``K`` sees after the pose change ``D``
-    (camera coordinates after = D · before) of a static scene seen as ``color``/``depth_mm``:
-    the depth splatted forward (nearest surface wins, one-pixel cracks closed), each new
-    pixel's colour sampled where its point was before."""
-    h, w = depth_mm.shape
-    v, u = np.mgrid[:h, :w]
-    z = depth_mm.astype(np.float64) * 1e-3
-    X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1)[z > 0]
-    Y = X @ D[:3, :3].T + D[:3, 3]
-    uu = np.round(K[0, 0] * Y[:, 0] / Y[:, 2] + K[0, 2]).astype(int)
-    vv = np.round(K[1, 1] * Y[:, 1] / Y[:, 2] + K[1, 2]).astype(int)
-    inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-    zb = np.full(h * w, np.inf)
-    np.minimum.at(zb, vv[inside] * w + uu[inside], Y[inside, 2])
-    zb = zb.reshape(h, w)
-    near = cv2.dilate(np.where(np.isfinite(zb), -zb, -np.inf).astype(np.float32), np.ones((3, 3), np.uint8))
-    zb = np.where(np.isfinite(zb), zb, -near.astype(np.float64))
-    zb[~np.isfinite(zb)] = 0
-    Di = invert_pose(D)
-    Xs = np.stack([(u - K[0, 2]) / K[0, 0] * zb, (v - K[1, 2]) / K[1, 1] * zb, zb], -1) @ Di[:3, :3].T + Di[:3, 3]
-    with np.errstate(all="ignore"):
-        mu = (K[0, 0] * Xs[..., 0] / Xs[..., 2] + K[0, 2]).astype(np.float32)
-        mv = (K[1, 1] * Xs[..., 1] / Xs[..., 2] + K[1, 2]).astype(np.float32)
-    col = cv2.remap(color, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return col, np.round(np.minimum(zb, 65.535) * 1e3).astype(np.uint16)
-
-
-def _kinect_noise(depth_mm: np.ndarray, rng) -> np.ndarray:
-    """Fresh depth noise of the Azure Kinect's size (σ = 1 mm + 0.8 mm/m² · z²) on each call."""
-    z = depth_mm.astype(np.float64)
-    noisy = z + rng.normal(0.0, 1.0, z.shape) * (1.0 + 0.8 * (z * 1e-3) ** 2)
-    return np.where(depth_mm > 0, np.round(noisy), 0).clip(0, 65535).astype(np.uint16)
-
-
 @pytest.mark.skipif(not (REAL / "depth_0000.png").is_file(), reason="../shared/data/real/azure_kinect is absent")
 def test_colour_and_depth_recover_a_knock_of_the_real_kinect_capture():
     """A real room (a textured wall, a mug, a table) as the real camera saw it, knocked by a
@@ -284,14 +240,14 @@ def test_colour_and_depth_recover_a_knock_of_the_real_kinect_capture():
     color = undistort_color(cv2.imread(str(REAL / "color_0000.jpg")), f.color, K)
     cfg = CheckConfig()
     rng = np.random.default_rng(0)
-    bg = Background.of_grids([_grid(DepthImage(_kinect_noise(depth, rng), K, color), cfg) for _ in range(3)])
+    bg = Background.of_grids([_grid(DepthImage(remeasured_depth(depth, rng), K, color), cfg) for _ in range(3)])
     for seed in (1, 3):
         D = bump_delta(Bump("c", 0.3, 6.0, 1), seed=seed, index=0)
-        color_after, depth_after = _moved_view(color, depth, K, D)
-        grids = [_grid(DepthImage(_kinect_noise(depth_after, rng), K, color_after), cfg) for _ in range(3)]
+        color_after, depth_after = reseen_rgbd(color, depth, K, D)
+        grids = [_grid(DepthImage(remeasured_depth(depth_after, rng), K, color_after), cfg) for _ in range(3)]
         by_depth = self_register([_flat(g) for g in grids], bg, cfg)
         reg = color_register(grids, bg, cfg, by_depth.change)
-        rot, centre_mm = _pose_error(_change_matrix(reg.change), D)
+        rot, centre_mm = _pose_error(apply_change(np.eye(4), reg.change), D)
         assert rot < 0.05 and centre_mm < 2.0, (seed, rot, centre_mm, change_vector(D), reg.change)
 
 
