@@ -142,16 +142,14 @@ def run_plot(args, root: Path) -> dict:
 def run_real(args, root: Path) -> dict:
     import cv2
 
-    from calibrate.camera import optimal_intrinsics
     from calibrate.check import Background, DepthImage, _flat, _grid, color_register, self_register
     from capture.mkv import kinect_calibration
-    from capture.register import register_depth, undistort_color
+    from capture.register import register_frame
     from sim.bump import Bump, bump_delta, remeasured_depth, reseen_rgbd
     real = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "azure_kinect"
     f = kinect_calibration(json.loads((real / "calibration.json").read_text()), "720P", "NFOV_UNBINNED")
-    K = optimal_intrinsics(f.color.K, f.color.dist, *f.color.size)
-    depth = register_depth(cv2.imread(str(real / "depth_0000.png"), cv2.IMREAD_UNCHANGED), f, K, f.color.size)
-    color = undistort_color(cv2.imread(str(real / "color_0000.jpg")), f.color, K)
+    color, depth, K = register_frame(cv2.imread(str(real / "color_0000.jpg")),
+                                     cv2.imread(str(real / "depth_0000.png"), cv2.IMREAD_UNCHANGED), f)
     cfg = CheckConfig()
     rng = np.random.default_rng(0)
     bg = Background.of_grids([_grid(DepthImage(remeasured_depth(depth, rng), K, color), cfg) for _ in range(3)])

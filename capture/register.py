@@ -18,12 +18,10 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from calibrate.camera import pixel_rays
+from calibrate.camera import FactoryCalibration, Intrinsics, optimal_intrinsics, pixel_rays
 
-from calibrate.camera import FactoryCalibration, Intrinsics
-
-__all__ = ["undistort_color", "register_depth", "depth_rays", "save_depth_rays", "load_depth_rays",
-           "warm_up"]
+__all__ = ["undistort_color", "register_depth", "register_frame", "depth_rays", "save_depth_rays",
+           "load_depth_rays", "warm_up"]
 
 
 def _key(intr: Intrinsics) -> tuple:
@@ -45,6 +43,15 @@ def undistort_color(image: np.ndarray, intr: Intrinsics, K_new: np.ndarray) -> n
                          f"{intr.width_px}×{intr.height_px}")
     m1, m2 = _undistort_maps(_key(intr), tuple(np.asarray(K_new, np.float64).ravel()))
     return cv2.remap(image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+
+def register_frame(color: np.ndarray, depth_mm: np.ndarray,
+                   factory: FactoryCalibration) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One raw frame as a finalize with the unit's factory calibration makes it: ``(colour,
+    depth_mm, K)``, the colour undistorted to the distortion-free ``K`` of the full image
+    (``optimal_intrinsics``, alpha 0) and the depth registered into that camera."""
+    K = optimal_intrinsics(factory.color.K, factory.color.dist, *factory.color.size)
+    return (undistort_color(color, factory.color, K), register_depth(depth_mm, factory, K, factory.color.size), K)
 
 
 _RAYS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}

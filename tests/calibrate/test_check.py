@@ -232,12 +232,10 @@ def test_colour_and_depth_recover_a_knock_of_the_real_kinect_capture():
     0.05° / 2 mm, each frame carrying its own depth noise."""
     from calibrate.check import color_register
     from capture.mkv import kinect_calibration
-    from capture.register import register_depth, undistort_color
-    from calibrate.camera import optimal_intrinsics
+    from capture.register import register_frame
     f = kinect_calibration(json.loads((REAL / "calibration.json").read_text()), "720P", "NFOV_UNBINNED")
-    K = optimal_intrinsics(f.color.K, f.color.dist, *f.color.size)
-    depth = register_depth(cv2.imread(str(REAL / "depth_0000.png"), cv2.IMREAD_UNCHANGED), f, K, f.color.size)
-    color = undistort_color(cv2.imread(str(REAL / "color_0000.jpg")), f.color, K)
+    color, depth, K = register_frame(cv2.imread(str(REAL / "color_0000.jpg")),
+                                     cv2.imread(str(REAL / "depth_0000.png"), cv2.IMREAD_UNCHANGED), f)
     cfg = CheckConfig()
     rng = np.random.default_rng(0)
     bg = Background.of_grids([_grid(DepthImage(remeasured_depth(depth, rng), K, color), cfg) for _ in range(3)])

@@ -160,13 +160,10 @@ def _journal(session: Path) -> list[dict]:
 def _factory_finalized(session, cam: str, n: int):
     """What a plain finalize makes of a spooled frame: colour undistorted and depth registered
     with the unit's factory calibration."""
-    from calibrate.camera import optimal_intrinsics
-    from capture.register import register_depth, undistort_color
-    fc = session.rig.camera(cam).factory
-    K_opt = optimal_intrinsics(fc.color.K, fc.color.dist, *fc.color.size)
+    from capture.register import register_frame
     jpeg, depth = session.read_spool(cam, n)
     bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-    return undistort_color(bgr, fc.color, K_opt), register_depth(depth, fc, K_opt, fc.color.size)
+    return register_frame(bgr, depth, session.rig.camera(cam).factory)[:2]
 
 
 def test_recording_from_the_gui_is_a_complete_finalized_session(window, sim_capture):
