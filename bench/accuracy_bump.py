@@ -28,6 +28,7 @@ import argparse
 import json
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import _common  # noqa: F401  (puts the repository on sys.path)
@@ -142,7 +143,7 @@ def run_plot(args, root: Path) -> dict:
 def run_real(args, root: Path) -> dict:
     import cv2
 
-    from calibrate.check import Background, DepthImage, _flat, _grid, color_register, self_register
+    from calibrate.check import Background, DepthImage, _grid, register
     from capture.mkv import kinect_calibration
     from capture.register import register_frame
     from sim.bump import Bump, bump_delta, remeasured_depth, reseen_rgbd
@@ -160,15 +161,15 @@ def run_real(args, root: Path) -> dict:
         col, dep = reseen_rgbd(color, depth, K, D)
         grids = [_grid(DepthImage(remeasured_depth(dep, rng), K, col), cfg) for _ in range(3)]
         t0 = time.perf_counter()
-        by_depth = self_register([_flat(g) for g in grids], bg, cfg)
+        by_depth = register(grids, bg, replace(cfg, use_color=False))
         t1 = time.perf_counter()
-        both = color_register(grids, bg, cfg, by_depth.change)
+        both = register(grids, bg, cfg)
         t2 = time.perf_counter()
         row = {"seed": seed}
         for name, reg in (("depth", by_depth), ("colour", both)):
             rot, centre = _pose_error(_change_matrix(reg.change), D)
             row.update({f"{name}_err_deg": round(rot, 4), f"{name}_err_mm": round(centre, 3)})
-        row.update({"depth_s": round(t1 - t0, 2), "colour_s": round(t2 - t1, 2)})
+        row.update({"depth_s": round(t1 - t0, 2), "colour_and_depth_s": round(t2 - t1, 2)})
         rows.append(row)
     return {"rows": rows, "knock": "0.3° / 6 mm", "frames": 3}
 

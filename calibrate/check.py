@@ -45,7 +45,7 @@ from .calibration import FORMAT, Calibration, CameraCalibration
 from .camera import invert_pose
 
 __all__ = ["CheckConfig", "DepthImage", "Moved", "CameraHealth", "CheckResult", "Background", "HealthMonitor",
-           "self_register", "color_register", "Grid", "run_check", "check_session", "change_vector", "apply_change", "repaired_calibration",
+           "register", "self_register", "color_register", "Grid", "run_check", "check_session", "change_vector", "apply_change", "repaired_calibration",
            "calibration_of_scene"]
 
 
@@ -422,6 +422,20 @@ def color_register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
 
 # ---- cross-camera agreement -----------------------------------------------------------------
 
+def register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
+             start: np.ndarray | None = None) -> SelfRegistration:
+    """Camera-frames ``grids`` (all taken at one pose) onto ``bg``: by depth
+    (:func:`self_register`), then refined with the colour (:func:`color_register`) where
+    ``cfg.use_color`` and the background and every frame have it."""
+    reg = self_register([_flat(g) for g in grids], bg, cfg, start=start)
+    if (cfg.use_color and bg.gray is not None and all(g.gray is not None for g in grids)
+            and np.all(np.isfinite(reg.change))):
+        refined = color_register(grids, bg, cfg, reg.change)
+        if np.all(np.isfinite(refined.change)):
+            return refined
+    return reg
+
+
 def agreement_mm(grids: dict[str, Grid], poses: dict[str, np.ndarray],
                  reach_m: float = 0.05) -> dict[str, float]:
     """Per camera, the median point-to-plane distance (mm) of its samples to the nearest other
@@ -584,15 +598,7 @@ class HealthMonitor:
             self._anchors[cam] = seen[:2]
 
     def _register(self, grids, bg: Background, start: np.ndarray | None = None) -> SelfRegistration:
-        """``grids`` ((frame, Grid) pairs, one pose) onto ``bg``: by depth, then refined with
-        the colour where the background and every frame have it."""
-        reg = self_register([_flat(g) for _, g in grids], bg, self.cfg, start=start)
-        if (self.cfg.use_color and bg.gray is not None and all(g.gray is not None for _, g in grids)
-                and np.all(np.isfinite(reg.change))):
-            refined = color_register([g for _, g in grids], bg, self.cfg, reg.change)
-            if np.all(np.isfinite(refined.change)):
-                return refined
-        return reg
+        return register([g for _, g in grids], bg, self.cfg, start=start)
 
     def _learn_background(self, cam: str, grids, agree: float) -> None:
         cfg = self.cfg

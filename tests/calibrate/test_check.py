@@ -230,7 +230,7 @@ def test_colour_and_depth_recover_a_knock_of_the_real_kinect_capture():
     """A real room (a textured wall, a mug, a table) as the real camera saw it, knocked by a
     known pose change: the registration with colour finds the change within the issue's
     0.05° / 2 mm, each frame carrying its own depth noise."""
-    from calibrate.check import color_register
+    from calibrate.check import register
     from capture.mkv import kinect_calibration
     from capture.register import register_frame
     f = kinect_calibration(json.loads((REAL / "calibration.json").read_text()), "720P", "NFOV_UNBINNED")
@@ -243,8 +243,7 @@ def test_colour_and_depth_recover_a_knock_of_the_real_kinect_capture():
         D = bump_delta(Bump("c", 0.3, 6.0, 1), seed=seed, index=0)
         color_after, depth_after = reseen_rgbd(color, depth, K, D)
         grids = [_grid(DepthImage(remeasured_depth(depth_after, rng), K, color_after), cfg) for _ in range(3)]
-        by_depth = self_register([_flat(g) for g in grids], bg, cfg)
-        reg = color_register(grids, bg, cfg, by_depth.change)
+        reg = register(grids, bg, cfg)
         rot, centre_mm = _pose_error(apply_change(np.eye(4), reg.change), D)
         assert rot < 0.05 and centre_mm < 2.0, (seed, rot, centre_mm, change_vector(D), reg.change)
 
