@@ -45,8 +45,8 @@ from .calibration import FORMAT, Calibration, CameraCalibration
 from .camera import invert_pose
 
 __all__ = ["CheckConfig", "DepthImage", "Moved", "CameraHealth", "CheckResult", "Background", "HealthMonitor",
-           "register", "self_register", "color_register", "Grid", "run_check", "check_session", "change_vector", "apply_change", "repaired_calibration",
-           "calibration_of_scene"]
+           "Grid", "register", "self_register", "color_register", "run_check", "check_session", "change_vector",
+           "apply_change", "repaired_calibration", "calibration_of_scene"]
 
 
 @dataclass(frozen=True)
@@ -420,8 +420,6 @@ def color_register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
                             point_shift_mm(change, P0[::7]))
 
 
-# ---- cross-camera agreement -----------------------------------------------------------------
-
 def register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
              start: np.ndarray | None = None) -> SelfRegistration:
     """Camera-frames ``grids`` (all taken at one pose) onto ``bg``: by depth
@@ -435,6 +433,8 @@ def register(grids: Sequence[Grid], bg: Background, cfg: CheckConfig,
             return refined
     return reg
 
+
+# ---- cross-camera agreement -----------------------------------------------------------------
 
 def agreement_mm(grids: dict[str, Grid], poses: dict[str, np.ndarray],
                  reach_m: float = 0.05) -> dict[str, float]:
