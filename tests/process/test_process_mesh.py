@@ -365,6 +365,23 @@ def test_an_all_invalid_view_is_ignored():
         assert len(T1) > 1000 and np.array_equal(_canonical(V0, T0), _canonical(V1, T1))
 
 
+def test_the_compiled_mesh_and_its_decimation_repeat_vertex_for_vertex():
+    """What lets the compression benchmark's Draco points repeat from run to run: the same
+    views give the same vertices in the same order, and so the same decimated mesh (Open3D's
+    engine returns them in another order each run, docs/accuracy.md "Compression")."""
+    from geometry.decimate import decimate
+    from geometry.mesh import Mesh
+    views = [_view("cam0", (0.3, -1.2, 1.5), (0, 0, 0), [FLOOR]), _view("cam1", (-0.3, 1.2, 1.5), (0, 0, 0), [FLOOR])]
+    runs = []
+    for _ in range(2):
+        V, T, _, _ = tsdf_mesh(views, MeshConfig(voxel_m=0.02, engine="numba", isolate=False))
+        d = decimate(Mesh(V, T), 90.0)
+        runs.append((V, T, d.vertices, d.triangles))
+    assert len(runs[0][1]) > 1000 and len(runs[0][3]) < 0.2 * len(runs[0][1])
+    for a, b in zip(*runs):
+        assert np.array_equal(a, b)
+
+
 def test_depth_65535_and_beyond_depth_max_are_no_measurement():
     view = _view("cam0", (0.3, -1.2, 1.5), (0, 0, 0), [FLOOR])
     holed = view.depth_mm.copy()
