@@ -94,6 +94,19 @@ def refinement_table(rows):
     return "\n".join(lines)
 
 
+def accuracy_table(rows):
+    """Lenses refined with the rig (the default), seed 0: worst pair and lens error per board
+    count at each noise level, and the time of the 0.1 px run."""
+    def cell(r):
+        return f"{r['rot']:.3g}° / {r['tr']:.3g} mm / {r['fx']:.2g} % / {r['cxy']:.2g} px"
+    lines = ["| board instants | 0.1 px noise: rotation / centre / fx / cx,cy | 0.1–0.5 px noise | time |",
+             "|---|---|---|---|"]
+    for frames in sorted({r["frames"] for r in rows}):
+        at = {tuple(r["noise"]): r for r in rows if r["frames"] == frames and r["mode"] == "refine-radial"}
+        lines.append(f"| {frames} | {cell(at[(0.1, 0.1)])} | {cell(at[(0.1, 0.5)])} | {at[(0.1, 0.1)]['total_s']:.1f} s |")
+    return "\n".join(lines)
+
+
 # --------------------------------------------------------------------------------------------
 # held-out rig (sim.heldout): the old chain against the joint refinement
 # --------------------------------------------------------------------------------------------
@@ -269,5 +282,6 @@ if __name__ == "__main__":
                 for mode in ("refine-radial", "refine-all", "fixed-zhang", "fixed-true"):
                     r = run(0, frames, noise, mode)
                     show(r); rows.append(r)
+        print(accuracy_table(rows))
     os.makedirs("/tmp/rigbench", exist_ok=True)
     json.dump(rows, open(f"/tmp/rigbench/{what}.json", "w"), indent=1)
