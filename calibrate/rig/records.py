@@ -47,7 +47,7 @@ class RigConfig:
     solver: str = "auto"
     """'auto' = 'sparse': the analytic sparse Jacobian, ``tr_solver='lsmr'``, in Schur-whitened
     variables; 'dense': ``tr_solver='exact'`` (an SVD per iteration). Measured on the 4-camera
-    rig: same answer, sparse 10–70× faster (docs/accuracy.md). 'sparse_raw' and 'sparse_block'
+    rig: same answer, sparse 6–18× faster (docs/accuracy.md). 'sparse_raw' and 'sparse_block'
     are the unwhitened and block-whitened LSMR variants, kept for that measurement."""
     max_nfev: int = 200
     """Evaluation budget of each robust-scale round of the joint refinement."""
