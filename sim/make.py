@@ -32,7 +32,7 @@ from tqdm import tqdm
 from calibrate.camera import transform_points
 from capture.device import CameraFrame, DepthGeometry, FrameSet, RigInfo
 from calibrate.camera import Intrinsics
-from capture.register import register_depth, undistort_color
+from capture.register import register_frame
 from capture.session import SessionWriter, write_camera_pose
 from geometry.obj import write_obj
 from geometry.ply import write_ply
@@ -118,11 +118,8 @@ def render_frame(world: SimWorld, out: Path, n: int, *, ir: bool = False, bumps:
         gt_dir.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(gt_dir / f"{n}_color.png"), _gt_depth_png(r.true_depth_color_m), [cv2.IMWRITE_PNG_COMPRESSION, 1])
         cv2.imwrite(str(gt_dir / f"{n}_depth.png"), _gt_depth_png(r.true_depth_depthcam_m), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        fc = cam.info.factory
-        K_opt = cam.K_optimal
         bgr = cv2.imdecode(np.frombuffer(r.color_jpeg, np.uint8), cv2.IMREAD_COLOR)
-        dataset[cam.info.name] = (undistort_color(bgr, fc.color, K_opt),
-                                  register_depth(r.depth_mm, fc, K_opt, fc.color.size))
+        dataset[cam.info.name] = register_frame(bgr, r.depth_mm, cam.info.factory)[:2]
         host = SIM_HOST_EPOCH_NSEC + int((n - 1) * period_usec * 1000) + 4_000_000 + 150_000 * k
         frames[cam.info.name] = CameraFrame(
             camera=cam.info.name, color=r.color_jpeg, depth=r.depth_mm,
