@@ -17,6 +17,10 @@ import numpy as np
 DEMO_FRAMES = 6
 DEMO_SEED = 0
 DEMO_CALIB_FRAMES = 96
+DEMO_KNOCK = "cam1:0.2deg:5mm@7"     # the issue's smallest knock, in a 12-frameset take
+DEMO_KNOCK_FRAMES = 12
+DEMO_SPLAT_SCALE = 1 / 12             # 160 × 90: what a CPU trains in about a minute
+DEMO_SPLAT_ITERATIONS = 100
 
 
 def _complete(session: Path, sequence: str, frames: int, seed: int) -> bool:
@@ -230,6 +234,77 @@ def compress(out: Path, capture: Path, aligned: Path) -> Path:
     return comp
 
 
+def train_splats(out: Path, seed: int) -> Path:
+    """Trained splats (``station-process run --outputs splat``) of a two-frame lab at 160 × 90,
+    on a CPU's budget, judged at the pose variants against the simulator's noise-free truth
+    there; frame 2 warm-starts from frame 1. The truth lines up with the session finalized
+    with its true calibration (the simulator's room frame)."""
+    from capture.finalize import finalize
+    from process.cli import main as process_main
+    from .make import make_session
+    from .novel import write_eval_views
+    from .truth import truth_calibration
+    session = out / "lab_small"
+    if not _complete(session, "capture", 2, seed):
+        if session.exists():
+            shutil.rmtree(session)
+        make_session(session, frames=2, seed=seed, scale=DEMO_SPLAT_SCALE)
+    cal = out / "lab_small_truth_calibration.json"
+    cal.write_text(json.dumps(truth_calibration(session)))
+    finalize(session, calibration=cal)           # re-makes only what another calibration made
+    views = write_eval_views(session, out / "splat_eval_views", [1, 2])
+    trained = out / "splats"
+    print(f"[splat] training {DEMO_SPLAT_ITERATIONS} iterations per frame at 160 × 90 on {session} "
+          "(the presets' schedules are a GPU's; README, \"Trained splats\"):")
+    if process_main(["run", str(session), "--outputs", "splat", "--out", str(trained), "--voxel", "0.1",
+                     "--splat-iterations", str(DEMO_SPLAT_ITERATIONS), "--eval-views", str(views.parent)]) != 0:
+        raise SystemExit("splat training failed")
+    for ev in sorted(trained.glob("geometry/*/*/3dgs/model_*/splat_eval.json")):
+        rec = json.loads(ev.read_text())
+        print(f"[splat] frame {rec['frame']}, PSNR of the trained splats / their initialisation: " + "; ".join(
+            f"{kind} {s['trained_psnr_db']:.1f} / {s['init_psnr_db']:.1f} dB" for kind, s in rec["summary"].items()))
+    return trained
+
+
+def check_knocked(out: Path, calibration: Path, seed: int) -> Path:
+    """A later take of the same rig during which a tripod is knocked, checked from its footage
+    with the rig's calibration as an operator would (``station-calibrate check --repair``), and
+    the knock found against the one the simulator made."""
+    from calibrate.calibration import read_calibration
+    from calibrate.camera import invert_pose, rotation_angle_deg
+    from calibrate.cli import main as calibrate_main
+    from .bump import parse_bump
+    from .make import make_session
+    session = out / "lab_knocked"
+    if _complete(session, "capture", DEMO_KNOCK_FRAMES, seed):
+        print(f"[check] {session} is complete, reusing it")
+    else:
+        if session.exists():
+            shutil.rmtree(session)
+        make_session(session, frames=DEMO_KNOCK_FRAMES, seed=seed, bumps=(parse_bump(DEMO_KNOCK),))
+    repaired = out / "check" / "calibration.json"
+    print(f"[check] {session}: {DEMO_KNOCK_FRAMES} framesets, a tripod knocked during the take; "
+          f"station-calibrate check --window 3 --repair {repaired}:")
+    if calibrate_main(["check", str(session), "--calibration", str(calibration / "calibration.json"), "--window", "3",
+                       "--repair", str(repaired)]) != 0:
+        raise SystemExit("calibration check failed")
+    before = read_calibration(calibration / "calibration.json").poses()
+    truth = json.loads((session / "ground_truth" / "bumps.json").read_text())["bumps"]
+    found = {m["camera"]: m for m in read_calibration(repaired).metadata.get("valid_from", [])}
+    for t in truth:
+        m = found.get(t["camera"])
+        if m is None:
+            print(f"[check] the knock of {t['camera']} at frameset {t['frameset']} was NOT found")
+            continue
+        est = np.asarray(m["world_to_camera"]) @ invert_pose(before[t["camera"]])
+        true = np.asarray(t["delta_world_to_camera"])
+        off_deg = rotation_angle_deg(est[:3, :3] @ true[:3, :3].T)
+        off_mm = float(np.linalg.norm(invert_pose(est)[:3, 3] - invert_pose(true)[:3, 3]) * 1e3)
+        print(f"[check] against the truth: {t['camera']} knocked by {t['spec']}, found at frameset {m['frameset']}; "
+              f"the repaired pose's change is {off_deg:.3f}° / {off_mm:.2f} mm from the knock (target 0.05° / 2 mm)")
+    return repaired
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim.demo", description=__doc__)
     p.add_argument("--out", default="demo_out", help="where the demo writes (default demo_out/)")
@@ -251,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
     processed = process_capture(out, capture, aligned, args.process_frames)
     description = describe(out, capture, aligned, processed, args.process_frames)
     compressed = compress(out, capture, aligned)
+    splats = train_splats(out, args.seed)
+    repaired = check_knocked(out, calibration, args.seed)
     print(f"\nDemo done in {time.perf_counter() - t0:.0f} s. Made:")
     print(f"  {capture}/rgbd/cam*/rgb, trans_depth   the dataset layout (1920×1080, registered depth)")
     print(f"  {capture}/spool, frames.jsonl          the raw record: MJPEG colour + depth as the Kinects deliver it")
@@ -263,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  {processed}/camera_pose/cam_views          the pose variants: original, shifted, interpolated, random")
     print(f"  {description}/table4.md, *.png            the dataset description: Table-4 row, SI–TI and depth-SI–V-TI plots")
     print(f"  {compressed}/compress.json, fig9_compression.png   the compression benchmark: rate against distortion")
+    print(f"  {splats}/geometry/*/*/3dgs   trained splats of a 160 × 90 lab, 3DGS layout, with splat_eval.json")
+    print(f"  {repaired}          a knocked take's calibration, repaired from its footage")
     print(f"\nTo look at it in the browser: station-view {processed} {aligned}   (README, \"3D viewer\")")
     return 0 if report["complete"] == report["framesets"] else 1
 
